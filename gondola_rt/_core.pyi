@@ -1,0 +1,122 @@
+"""Type stubs for the Rust extension `gondola_rt._core` (built from `rust_core/`)."""
+
+from typing import Optional
+
+import numpy as np
+from numpy.typing import NDArray
+
+__version__: str
+
+class FusionError(Exception):
+    """Raised for internal failures of the fusion core that are not bad input."""
+
+SHAPE_CAPSULE: int  # 0
+SHAPE_BOX: int  # 1
+
+class RobotModel:
+    """Per-link collision shapes for the robot self-filter, built once (parry3d shapes inside).
+
+    kind (L,) uint8: SHAPE_CAPSULE or SHAPE_BOX; link_from_shape (L,4,4) float64;
+    size (L,3) float64: capsule (radius, half_length, 0) along shape z, box half extents;
+    gripper (L,) bool: True = points inside get label 1, False = arm link, points removed;
+    padding (L,) and scale (L,) float64: inflation `size*scale + padding`.
+    """
+
+    def __init__(
+        self,
+        kind: NDArray[np.uint8],
+        link_from_shape: NDArray[np.float64],
+        size: NDArray[np.float64],
+        gripper: NDArray[np.bool_],
+        padding: NDArray[np.float64],
+        scale: NDArray[np.float64],
+    ) -> None: ...
+    @property
+    def num_links(self) -> int: ...
+    def world_aabbs(self, world_from_link: NDArray[np.float64]) -> NDArray[np.float64]:
+        """(L,2,3) min/max corners of the inflated shapes in world (from parry3d)."""
+    def classify(
+        self, xyz: NDArray[np.float32], world_from_link: NDArray[np.float64]
+    ) -> NDArray[np.uint8]:
+        """Per point: 0 outside, 1 inside a gripper link, 2 inside an arm link (arm wins)."""
+    def contains_exact(
+        self, xyz: NDArray[np.float32], world_from_link: NDArray[np.float64]
+    ) -> NDArray[np.uint8]:
+        """Same as `classify` but through parry3d's exact `contains_point` (slow; for checks)."""
+
+class Fuser:
+    """The whole pipeline with its scratch buffers kept between calls."""
+
+    def __init__(
+        self,
+        workspace_min: tuple[float, float, float],
+        workspace_max: tuple[float, float, float],
+        table_height: float,
+        voxel_size: float = 0.01,
+        dbscan_eps: float = 0.02,
+        dbscan_min_points: int = 5,
+        dbscan_keep_ratio: float = 0.3,
+        max_points: int = 4096,
+        num_threads: int = 0,
+        robot: Optional[RobotModel] = None,
+    ) -> None: ...
+    def fuse(
+        self,
+        depth: NDArray[np.uint16] | NDArray[np.float32],
+        intrinsics: NDArray[np.float64],
+        world_from_camera: NDArray[np.float64],
+        labels: Optional[NDArray[np.uint8]] = None,
+        rgb: Optional[NDArray[np.uint8]] = None,
+        depth_scale: Optional[NDArray[np.float64]] = None,
+        world_from_link: Optional[NDArray[np.float64]] = None,
+        seed: int = 0,
+    ) -> dict:
+        """Returns {'xyz': (N,3) f32, 'rgb': (N,3) u8, 'label': (N,) u8, 'features': (N,4) f32,
+        'centroid': (3,) f32, 'num_points': int (points that entered the voxel grid: in the box,
+        above the table, not on an arm link), 'num_voxels': int (before sampling),
+        'timings_ms': {'backproject': .., 'voxel': .., 'dbscan': .., 'sample': .., 'total': ..}}."""
+
+def backproject(
+    depth: NDArray[np.uint16] | NDArray[np.float32],
+    intrinsics: NDArray[np.float64],
+    world_from_camera: NDArray[np.float64],
+    labels: Optional[NDArray[np.uint8]] = None,
+    rgb: Optional[NDArray[np.uint8]] = None,
+    depth_scale: Optional[NDArray[np.float64]] = None,
+    num_threads: int = 0,
+) -> tuple[NDArray[np.float32], NDArray[np.uint8], NDArray[np.uint8]]:
+    """Step 1 + 3: every valid pixel as world xyz (N,3) f32, rgb (N,3) u8, label (N,) u8."""
+
+def crop_mask(
+    xyz: NDArray[np.float32],
+    workspace_min: tuple[float, float, float],
+    workspace_max: tuple[float, float, float],
+    table_height: float,
+) -> NDArray[np.bool_]:
+    """Step 2: True where min <= p < max and z > table_height."""
+
+def voxel_downsample(
+    xyz: NDArray[np.float32],
+    rgb: NDArray[np.uint8],
+    label: NDArray[np.uint8],
+    voxel_size: float,
+    origin: tuple[float, float, float],
+) -> tuple[NDArray[np.float32], NDArray[np.uint8], NDArray[np.uint8]]:
+    """Step 5 (hash grid): mean xyz and rgb per voxel, label by priority 2 > 3 > 1 > 0."""
+
+def dbscan_clean(
+    xyz: NDArray[np.float32],
+    label: NDArray[np.uint8],
+    eps: float = 0.02,
+    min_points: int = 5,
+    keep_ratio: float = 0.3,
+) -> NDArray[np.uint8]:
+    """Step 6: new labels; label-2/3 points outside kept clusters become 0."""
+
+def sample_indices(n: int, max_points: int, seed: int) -> NDArray[np.uint32]:
+    """Step 7: sorted indices of the kept points (all of them when n <= max_points)."""
+
+def policy_features(
+    xyz: NDArray[np.float32], table_height: float
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """Step 8: features (N,4) = [xyz - centroid, z - table_height], centroid (3,)."""

@@ -1,0 +1,90 @@
+//! Criterion benches of the fusion core on a synthetic 3×640×480 scene (a tilted plane with holes).
+//! The side-by-side comparison with numpy and Open3D is `python bench/fusion.py`.
+
+use criterion::{criterion_group, criterion_main, Criterion};
+use gondola_core::dbscan::DbscanParams;
+use gondola_core::geometry::Workspace;
+use gondola_core::pipeline::{Fuser, FusionParams};
+use gondola_core::views::{Depth, Views};
+use std::hint::black_box;
+
+fn scene(k: usize, h: usize, w: usize) -> (Vec<u16>, Vec<u8>, Vec<f64>, Vec<f64>) {
+    let mut depth = vec![0u16; k * h * w];
+    let mut labels = vec![0u8; k * h * w];
+    let mut state = 1u64;
+    for (i, d) in depth.iter_mut().enumerate() {
+        state = state
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        let (v, u) = ((i / w) % h, i % w);
+        if state >> 59 != 0 {
+            *d = (700.0 + 0.4 * v as f64 + 0.1 * u as f64) as u16;
+        }
+        if (u / 40 + v / 40) % 7 == 0 {
+            labels[i] = 2;
+        }
+    }
+    let f = 612.0 * w as f64 / 640.0;
+    let intr: Vec<f64> = (0..k)
+        .flat_map(|_| [f, f, w as f64 / 2.0, h as f64 / 2.0])
+        .collect();
+    // Cameras 1 m up looking down, spread along x.
+    let poses: Vec<f64> = (0..k)
+        .flat_map(|c| {
+            [
+                1.,
+                0.,
+                0.,
+                -0.2 + 0.1 * c as f64,
+                0.,
+                -1.,
+                0.,
+                0.,
+                0.,
+                0.,
+                -1.,
+                1.0,
+                0.,
+                0.,
+                0.,
+                1.,
+            ]
+        })
+        .collect();
+    (depth, labels, intr, poses)
+}
+
+fn bench(c: &mut Criterion) {
+    for (name, k, h, w) in [("3x640x480", 3, 480, 640), ("4x256x256", 4, 256, 256)] {
+        let (depth, labels, intr, poses) = scene(k, h, w);
+        let views = Views::new(
+            k,
+            h,
+            w,
+            Depth::U16(&depth),
+            None,
+            &intr,
+            &poses,
+            Some(&labels),
+            None,
+        )
+        .expect("views");
+        let params = FusionParams::new(
+            Workspace::new([-0.6, -0.55, -0.05], [0.6, 0.55, 0.75], 0.0).expect("ws"),
+            0.01,
+            DbscanParams::new(0.02, 5, 0.3).expect("db"),
+            4096,
+        )
+        .expect("params");
+        for threads in [1, 0] {
+            let mut fuser = Fuser::new(params, None, threads).expect("fuser");
+            let label = format!("fuse/{name}/threads={}", fuser.threads());
+            c.bench_function(&label, |b| {
+                b.iter(|| black_box(fuser.fuse(&views, None, 0).expect("fuse")))
+            });
+        }
+    }
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);

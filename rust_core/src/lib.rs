@@ -1,0 +1,19 @@
+//! gondola_core: multi-view RGB-D fusion and point labelling for gondola-rt.
+//!
+//! Pure Rust; the PyO3 bindings (`gondola_rt._core`) live in `python.rs` behind the `python`
+//! feature. Semantics are specified in `docs/fusion.md` and mirrored by the numpy reference in
+//! `tests/fusion_reference.py`.
+
+pub mod dbscan;
+pub mod error;
+pub mod geometry;
+pub mod pipeline;
+pub mod robot;
+pub mod sample;
+pub mod views;
+pub mod voxel;
+
+#[cfg(feature = "python")]
+mod python;
+
+pub use error::{CoreError, Result};

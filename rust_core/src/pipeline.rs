@@ -1,0 +1,476 @@
+//! The whole fusion (steps 1–8) in as few passes as the semantics allow.
+//!
+//! Order and fusion of passes: steps 1–4 run per pixel in one pass that also computes the voxel
+//! key (there is no full-resolution cloud in memory on one thread); the robot test runs per
+//! point, as the reference does, but costs one AABB compare for points away from the robot.
+//! With more than one thread, rows are back-projected in parallel into per-chunk buffers and
+//! then accumulated in stream order, so results are identical for any thread count.
+//! Steps 6–8 run on the voxels (≈10⁴ points).
+
+use crate::dbscan::{dbscan_clean, DbscanParams};
+use crate::error::{CoreError, Result};
+use crate::geometry::Workspace;
+use crate::robot::{PosedRobot, RobotModel, IN_ARM, IN_GRIPPER};
+use crate::sample::{policy_features, sample_indices};
+use crate::views::Views;
+use crate::voxel::{GridSpec, VoxelAccumulator};
+use rayon::prelude::*;
+use std::time::Instant;
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FusionParams {
+    pub workspace: Workspace,
+    pub voxel_size: f64,
+    pub dbscan: DbscanParams,
+    pub max_points: usize,
+}
+
+impl FusionParams {
+    pub fn new(
+        workspace: Workspace,
+        voxel_size: f64,
+        dbscan: DbscanParams,
+        max_points: usize,
+    ) -> Result<FusionParams> {
+        if max_points == 0 {
+            return Err(CoreError::input("max_points", "must be >= 1, got 0"));
+        }
+        GridSpec::for_box(workspace.min, workspace.max, voxel_size)?;
+        Ok(FusionParams {
+            workspace,
+            voxel_size,
+            dbscan,
+            max_points,
+        })
+    }
+}
+
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Timings {
+    pub backproject_ms: f64,
+    pub voxel_ms: f64,
+    pub dbscan_ms: f64,
+    pub sample_ms: f64,
+    pub total_ms: f64,
+}
+
+/// The fused, labelled cloud. Flat arrays: xyz (3N), rgb (3N), label (N), features (4N).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct FusedCloud {
+    pub xyz: Vec<f32>,
+    pub rgb: Vec<u8>,
+    pub label: Vec<u8>,
+    pub features: Vec<f32>,
+    pub centroid: [f32; 3],
+    /// Points that entered the voxel grid (in the box, above the table, not on the arm).
+    pub num_points: usize,
+    pub num_voxels: usize,
+    pub timings: Timings,
+}
+
+/// One emitted point: voxel key, f32 xyz, rgb, label.
+type Emitted = (u64, [f32; 3], [u8; 3], u8);
+
+const ROWS_PER_TASK: usize = 32;
+
+pub struct Fuser {
+    params: FusionParams,
+    robot: Option<RobotModel>,
+    pool: rayon::ThreadPool,
+    threads: usize,
+    acc: VoxelAccumulator,
+}
+
+impl Fuser {
+    /// `threads == 0` means all available cores.
+    pub fn new(params: FusionParams, robot: Option<RobotModel>, threads: usize) -> Result<Fuser> {
+        let threads = if threads == 0 {
+            std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(1)
+        } else {
+            threads
+        };
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .map_err(|e| {
+                CoreError::Internal(format!("cannot start {threads} fusion threads: {e}"))
+            })?;
+        Ok(Fuser {
+            params,
+            robot,
+            pool,
+            threads,
+            acc: VoxelAccumulator::default(),
+        })
+    }
+
+    pub fn params(&self) -> &FusionParams {
+        &self.params
+    }
+
+    pub fn threads(&self) -> usize {
+        self.threads
+    }
+
+    pub fn robot(&self) -> Option<&RobotModel> {
+        self.robot.as_ref()
+    }
+
+    pub fn fuse(
+        &mut self,
+        views: &Views<'_>,
+        world_from_link: Option<&[f64]>,
+        seed: u64,
+    ) -> Result<FusedCloud> {
+        let t0 = Instant::now();
+        let posed = match (&self.robot, world_from_link) {
+            (Some(r), Some(poses)) => Some(r.posed(poses)?),
+            (Some(r), None) if r.num_links() > 0 => return Err(CoreError::input(
+                "world_from_link",
+                format!(
+                    "the fuser has a robot model of {} links, so link poses (L,4,4) are required",
+                    r.num_links()
+                ),
+            )),
+            (None, Some(p)) if !p.is_empty() => {
+                return Err(CoreError::input(
+                    "world_from_link",
+                    "given, but the fuser was built without a robot model",
+                ))
+            }
+            _ => None,
+        };
+        let ws = self.params.workspace;
+        let spec = GridSpec::for_box(ws.min, ws.max, self.params.voxel_size)?;
+        self.acc.reset(spec);
+
+        // Steps 1–4 per pixel, emitting (key, xyz, rgb, label) in stream order.
+        let point_of = |px: crate::views::Pixel| -> Option<Emitted> {
+            if !ws.contains(px.world) {
+                return None;
+            }
+            let mut label = px.label;
+            if let Some(r) = &posed {
+                match r.classify(px.world) {
+                    IN_ARM => return None,
+                    IN_GRIPPER => label = 1,
+                    _ => {}
+                }
+            }
+            let key = spec.key(px.world)?;
+            let w = px.world;
+            Some((key, [w[0] as f32, w[1] as f32, w[2] as f32], px.rgb, label))
+        };
+        let mut num_points = 0usize;
+        let t_bp;
+        if self.threads == 1 {
+            let acc = &mut self.acc;
+            for view in 0..views.k {
+                views.for_each_pixel(view, 0..views.h, |px| {
+                    if let Some((key, xyz, rgb, label)) = point_of(px) {
+                        acc.add(key, xyz, rgb, label);
+                        num_points += 1;
+                    }
+                })?;
+            }
+            t_bp = t0.elapsed();
+        } else {
+            let tasks: Vec<(usize, usize)> = (0..views.k)
+                .flat_map(|v| (0..views.h).step_by(ROWS_PER_TASK).map(move |r| (v, r)))
+                .collect();
+            let chunks: Vec<Result<Vec<Emitted>>> = self.pool.install(|| {
+                tasks
+                    .par_iter()
+                    .map(|&(view, r0)| {
+                        let mut out = Vec::with_capacity(ROWS_PER_TASK * views.w);
+                        views.for_each_pixel(
+                            view,
+                            r0..(r0 + ROWS_PER_TASK).min(views.h),
+                            |px| {
+                                if let Some(e) = point_of(px) {
+                                    out.push(e);
+                                }
+                            },
+                        )?;
+                        Ok(out)
+                    })
+                    .collect()
+            });
+            t_bp = t0.elapsed();
+            for chunk in chunks {
+                for (key, xyz, rgb, label) in chunk? {
+                    self.acc.add(key, xyz, rgb, label);
+                    num_points += 1;
+                }
+            }
+        }
+        let voxels = self.acc.finish();
+        let t_vox = t0.elapsed();
+
+        // Step 6 on the voxels.
+        let mut label = voxels.label;
+        dbscan_clean(&voxels.xyz, &mut label, self.params.dbscan)?;
+        let t_db = t0.elapsed();
+
+        // Steps 7–8.
+        let num_voxels = label.len();
+        let keep = sample_indices(num_voxels, self.params.max_points, seed);
+        let mut xyz = Vec::with_capacity(3 * keep.len());
+        let mut rgb = Vec::with_capacity(3 * keep.len());
+        let mut out_label = Vec::with_capacity(keep.len());
+        for &i in &keep {
+            let i = i as usize;
+            xyz.extend_from_slice(&voxels.xyz[3 * i..3 * i + 3]);
+            rgb.extend_from_slice(&voxels.rgb[3 * i..3 * i + 3]);
+            out_label.push(label[i]);
+        }
+        let (features, centroid) = policy_features(&xyz, ws.table_height);
+        let t_end = t0.elapsed();
+        let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
+        Ok(FusedCloud {
+            xyz,
+            rgb,
+            label: out_label,
+            features,
+            centroid,
+            num_points,
+            num_voxels,
+            timings: Timings {
+                backproject_ms: ms(t_bp),
+                voxel_ms: ms(t_vox) - ms(t_bp),
+                dbscan_ms: ms(t_db) - ms(t_vox),
+                sample_ms: ms(t_end) - ms(t_db),
+                total_ms: ms(t_end),
+            },
+        })
+    }
+}
+
+/// Steps 1 and 3 on their own: every valid pixel, no crop. Returns xyz (3N), rgb (3N), label (N).
+pub fn backproject_all(
+    views: &Views<'_>,
+    pool: &rayon::ThreadPool,
+) -> Result<(Vec<f32>, Vec<u8>, Vec<u8>)> {
+    let chunks: Vec<Result<(Vec<f32>, Vec<u8>, Vec<u8>)>> = pool.install(|| {
+        (0..views.k)
+            .flat_map(|v| (0..views.h).step_by(ROWS_PER_TASK).map(move |r| (v, r)))
+            .collect::<Vec<_>>()
+            .par_iter()
+            .map(|&(view, r0)| {
+                let (mut x, mut c, mut l) = (Vec::new(), Vec::new(), Vec::new());
+                views.for_each_pixel(view, r0..(r0 + ROWS_PER_TASK).min(views.h), |px| {
+                    x.extend([px.world[0] as f32, px.world[1] as f32, px.world[2] as f32]);
+                    c.extend(px.rgb);
+                    l.push(px.label);
+                })?;
+                Ok((x, c, l))
+            })
+            .collect()
+    });
+    let (mut xyz, mut rgb, mut label) = (Vec::new(), Vec::new(), Vec::new());
+    for chunk in chunks {
+        let (x, c, l) = chunk?;
+        xyz.extend(x);
+        rgb.extend(c);
+        label.extend(l);
+    }
+    Ok((xyz, rgb, label))
+}
+
+/// Step 2 on its own: true where the point is in `[min, max)` and above the table.
+pub fn crop_mask(xyz: &[f32], ws: &Workspace) -> Vec<bool> {
+    xyz.chunks_exact(3)
+        .map(|p| ws.contains([p[0] as f64, p[1] as f64, p[2] as f64]))
+        .collect()
+}
+
+/// Per point: 0 outside, 1 gripper, 2 arm.
+pub fn classify_points(posed: &PosedRobot<'_>, xyz: &[f32], exact: bool) -> Vec<u8> {
+    xyz.chunks_exact(3)
+        .map(|p| {
+            let q = [p[0] as f64, p[1] as f64, p[2] as f64];
+            if exact {
+                posed.classify_exact(q)
+            } else {
+                posed.classify(q)
+            }
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::views::Depth;
+
+    const ID: [f64; 16] = [
+        1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1.,
+    ];
+
+    /// A camera 1 m above a table at z = 0 looking straight down, with a 10x10 cm block of label 2.
+    fn top_view(w: usize) -> (Vec<u16>, Vec<u8>, [f64; 4], Vec<f64>) {
+        let f = w as f64; // 90° field of view
+        let c = (w as f64 - 1.0) / 2.0;
+        let mut depth = vec![1000u16; w * w];
+        let mut labels = vec![0u8; w * w];
+        for v in 0..w {
+            for u in 0..w {
+                // block top at z = 0.1 (depth 0.9) under the image centre, ±5 cm
+                let x = (u as f64 - c) / f * 0.9;
+                let y = (v as f64 - c) / f * 0.9;
+                if x.abs() < 0.05 && y.abs() < 0.05 {
+                    depth[v * w + u] = 900;
+                    labels[v * w + u] = 2;
+                }
+            }
+        }
+        // camera z down: world_from_camera = rot x 180°, at height 1
+        let pose = vec![
+            1., 0., 0., 0., 0., -1., 0., 0., 0., 0., -1., 1., 0., 0., 0., 1.,
+        ];
+        (depth, labels, [f, f, c, c], pose)
+    }
+
+    fn params() -> FusionParams {
+        FusionParams::new(
+            Workspace::new([-0.5, -0.5, -0.1], [0.5, 0.5, 0.5], 0.01).expect("ws"),
+            0.01,
+            DbscanParams::new(0.02, 5, 0.3).expect("db"),
+            4096,
+        )
+        .expect("params")
+    }
+
+    #[test]
+    fn table_is_removed_and_block_labelled() {
+        let (depth, labels, intr, pose) = top_view(200);
+        let views = Views::new(
+            1,
+            200,
+            200,
+            Depth::U16(&depth),
+            None,
+            &intr,
+            &pose,
+            Some(&labels),
+            None,
+        )
+        .expect("views");
+        let mut fuser = Fuser::new(params(), None, 1).expect("fuser");
+        let cloud = fuser.fuse(&views, None, 0).expect("fuse");
+        assert!(
+            cloud.num_voxels > 50,
+            "block top should give ~100 voxels, got {}",
+            cloud.num_voxels
+        );
+        assert!(cloud.xyz.chunks_exact(3).all(|p| (p[2] - 0.1).abs() < 1e-3));
+        assert!(cloud.label.iter().all(|l| *l == 2));
+    }
+
+    #[test]
+    fn thread_count_does_not_change_result() {
+        let (depth, labels, intr, pose) = top_view(160);
+        let views = Views::new(
+            1,
+            160,
+            160,
+            Depth::U16(&depth),
+            None,
+            &intr,
+            &pose,
+            Some(&labels),
+            None,
+        )
+        .expect("views");
+        let a = Fuser::new(params(), None, 1)
+            .expect("f")
+            .fuse(&views, None, 3)
+            .expect("fuse");
+        let b = Fuser::new(params(), None, 3)
+            .expect("f")
+            .fuse(&views, None, 3)
+            .expect("fuse");
+        assert_eq!(
+            (a.xyz, a.label, a.num_points),
+            (b.xyz, b.label, b.num_points)
+        );
+    }
+
+    #[test]
+    fn arm_points_removed_gripper_points_labelled() {
+        let (depth, labels, intr, pose) = top_view(200);
+        let views = Views::new(
+            1,
+            200,
+            200,
+            Depth::U16(&depth),
+            None,
+            &intr,
+            &pose,
+            Some(&labels),
+            None,
+        )
+        .expect("views");
+        // A box gripper over the block's +x half, an arm box over its -x half.
+        let robot = RobotModel::new(
+            &[1, 1],
+            &[ID, ID].concat(),
+            &[0.025, 0.05, 0.02, 0.025, 0.05, 0.02],
+            &[true, false],
+            &[0.0, 0.0],
+            &[1.0, 1.0],
+        )
+        .expect("robot");
+        let mut links = ID.to_vec();
+        links[3] = 0.025;
+        links[11] = 0.1;
+        let mut arm = ID.to_vec();
+        arm[3] = -0.025;
+        arm[11] = 0.1;
+        links.extend(arm);
+        let mut fuser = Fuser::new(params(), Some(robot), 1).expect("fuser");
+        let cloud = fuser.fuse(&views, Some(&links), 0).expect("fuse");
+        let xs: Vec<f32> = cloud.xyz.chunks_exact(3).map(|p| p[0]).collect();
+        assert!(xs.iter().all(|x| *x > -0.001), "arm half must be gone");
+        assert!(
+            cloud.label.iter().all(|l| *l == 1),
+            "gripper half is robot: {:?}",
+            cloud.label
+        );
+        assert!(
+            fuser.fuse(&views, None, 0).is_err(),
+            "link poses are required with a robot"
+        );
+    }
+
+    #[test]
+    fn empty_box_gives_empty_cloud() {
+        let (depth, labels, intr, pose) = top_view(50);
+        let views = Views::new(
+            1,
+            50,
+            50,
+            Depth::U16(&depth),
+            None,
+            &intr,
+            &pose,
+            Some(&labels),
+            None,
+        )
+        .expect("views");
+        let far = FusionParams::new(
+            Workspace::new([5.0, 5.0, 5.0], [6.0, 6.0, 6.0], 0.0).expect("ws"),
+            0.01,
+            DbscanParams::new(0.02, 5, 0.3).expect("db"),
+            4096,
+        )
+        .expect("params");
+        let cloud = Fuser::new(far, None, 1)
+            .expect("f")
+            .fuse(&views, None, 0)
+            .expect("fuse");
+        assert!(cloud.xyz.is_empty() && cloud.label.is_empty() && cloud.centroid == [0.0; 3]);
+    }
+}

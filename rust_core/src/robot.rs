@@ -1,0 +1,375 @@
+//! Robot self-filter: one inflated capsule or box per link. parry3d builds the shapes, gives their
+//! world AABBs and answers exact queries; the hot path culls by AABB and uses closed-form tests.
+
+use crate::error::{CoreError, Result};
+use crate::geometry::Rigid;
+use nalgebra::{Point3, Vector3};
+use parry3d_f64::query::PointQuery;
+use parry3d_f64::shape::{Capsule, Cuboid};
+
+pub const SHAPE_CAPSULE: u8 = 0;
+pub const SHAPE_BOX: u8 = 1;
+
+/// What a point is with respect to the robot.
+pub const OUTSIDE: u8 = 0;
+pub const IN_GRIPPER: u8 = 1;
+pub const IN_ARM: u8 = 2;
+
+#[derive(Debug, Clone)]
+enum Inflated {
+    /// Axis = shape z, segment from -half_length to +half_length.
+    Capsule {
+        radius: f64,
+        half_length: f64,
+        parry: Capsule,
+    },
+    Cuboid {
+        half: [f64; 3],
+        parry: Cuboid,
+    },
+}
+
+#[derive(Debug, Clone)]
+struct LinkShape {
+    link_from_shape: Rigid,
+    inflated: Inflated,
+    gripper: bool,
+}
+
+/// The robot's shapes, built once.
+#[derive(Debug, Clone)]
+pub struct RobotModel {
+    links: Vec<LinkShape>,
+}
+
+/// The shapes posed for one frame.
+#[derive(Debug, Clone)]
+pub struct PosedRobot<'a> {
+    model: &'a RobotModel,
+    shape_from_world: Vec<Rigid>,
+    aabbs: Vec<([f64; 3], [f64; 3])>,
+    union: ([f64; 3], [f64; 3]),
+}
+
+impl RobotModel {
+    /// `link_from_shape` is L row-major 4x4s, `size` L triples (capsule: radius, half_length, _; box: half extents).
+    pub fn new(
+        kind: &[u8],
+        link_from_shape: &[f64],
+        size: &[f64],
+        gripper: &[bool],
+        padding: &[f64],
+        scale: &[f64],
+    ) -> Result<RobotModel> {
+        let l = kind.len();
+        let check = |arg: &str, got: usize, want: usize, form: &str| {
+            if got == want {
+                Ok(())
+            } else {
+                Err(CoreError::input(
+                    arg,
+                    format!("expected {form} for {l} links, got {got} values"),
+                ))
+            }
+        };
+        check("link_from_shape", link_from_shape.len(), 16 * l, "(L,4,4)")?;
+        check("size", size.len(), 3 * l, "(L,3)")?;
+        check("gripper", gripper.len(), l, "(L,)")?;
+        check("padding", padding.len(), l, "(L,)")?;
+        check("scale", scale.len(), l, "(L,)")?;
+        let mut links = Vec::with_capacity(l);
+        for i in 0..l {
+            let pose = Rigid::from_4x4(
+                &link_from_shape[16 * i..16 * i + 16],
+                &format!("link_from_shape[{i}]"),
+            )?;
+            let (pad, sc) = (padding[i], scale[i]);
+            if !pad.is_finite() || pad < 0.0 {
+                return Err(CoreError::input(
+                    format!("padding[{i}]"),
+                    format!("must be finite and >= 0, got {pad}"),
+                ));
+            }
+            if !sc.is_finite() || sc <= 0.0 {
+                return Err(CoreError::input(
+                    format!("scale[{i}]"),
+                    format!("must be finite and > 0, got {sc}"),
+                ));
+            }
+            let s = &size[3 * i..3 * i + 3];
+            let inflated = match kind[i] {
+                SHAPE_CAPSULE => {
+                    let (r, h) = (s[0], s[1]);
+                    if !(r.is_finite() && r > 0.0 && h.is_finite() && h >= 0.0) {
+                        return Err(CoreError::input(
+                            format!("size[{i}]"),
+                            format!("capsule needs radius > 0 and half_length >= 0, got {s:?}"),
+                        ));
+                    }
+                    let radius = r * sc + pad;
+                    let half_length = h * sc;
+                    Inflated::Capsule {
+                        radius,
+                        half_length,
+                        parry: Capsule::new(
+                            Point3::new(0.0, 0.0, -half_length),
+                            Point3::new(0.0, 0.0, half_length),
+                            radius,
+                        ),
+                    }
+                }
+                SHAPE_BOX => {
+                    if s.iter().any(|x| !(x.is_finite() && *x > 0.0)) {
+                        return Err(CoreError::input(
+                            format!("size[{i}]"),
+                            format!("box half extents must be > 0, got {s:?}"),
+                        ));
+                    }
+                    let half = [s[0] * sc + pad, s[1] * sc + pad, s[2] * sc + pad];
+                    Inflated::Cuboid {
+                        half,
+                        parry: Cuboid::new(Vector3::new(half[0], half[1], half[2])),
+                    }
+                }
+                k => {
+                    return Err(CoreError::input(
+                        format!("kind[{i}]"),
+                        format!("must be {SHAPE_CAPSULE} (capsule) or {SHAPE_BOX} (box), got {k}"),
+                    ))
+                }
+            };
+            links.push(LinkShape {
+                link_from_shape: pose,
+                inflated,
+                gripper: gripper[i],
+            });
+        }
+        Ok(RobotModel { links })
+    }
+
+    pub fn num_links(&self) -> usize {
+        self.links.len()
+    }
+
+    /// Poses the shapes with `world_from_link` (L row-major 4x4s).
+    pub fn posed(&self, world_from_link: &[f64]) -> Result<PosedRobot<'_>> {
+        let l = self.links.len();
+        if world_from_link.len() != 16 * l {
+            return Err(CoreError::input(
+                "world_from_link",
+                format!(
+                    "expected ({l},4,4) for the robot's {l} links, got {} values",
+                    world_from_link.len()
+                ),
+            ));
+        }
+        let mut shape_from_world = Vec::with_capacity(l);
+        let mut aabbs = Vec::with_capacity(l);
+        let mut union = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+        for (i, link) in self.links.iter().enumerate() {
+            let world_from_link_i = Rigid::from_4x4(
+                &world_from_link[16 * i..16 * i + 16],
+                &format!("world_from_link[{i}]"),
+            )?;
+            let world_from_shape = world_from_link_i.compose(&link.link_from_shape);
+            let iso = world_from_shape.to_isometry();
+            let aabb = match &link.inflated {
+                Inflated::Capsule { parry, .. } => parry.aabb(&iso),
+                Inflated::Cuboid { parry, .. } => parry.aabb(&iso),
+            };
+            // A hair of slack so rounding in the closed-form test never falls outside its own AABB.
+            let lo = [aabb.mins.x - 1e-9, aabb.mins.y - 1e-9, aabb.mins.z - 1e-9];
+            let hi = [aabb.maxs.x + 1e-9, aabb.maxs.y + 1e-9, aabb.maxs.z + 1e-9];
+            for a in 0..3 {
+                union.0[a] = union.0[a].min(lo[a]);
+                union.1[a] = union.1[a].max(hi[a]);
+            }
+            aabbs.push((lo, hi));
+            shape_from_world.push(world_from_shape.inverse());
+        }
+        Ok(PosedRobot {
+            model: self,
+            shape_from_world,
+            aabbs,
+            union,
+        })
+    }
+}
+
+#[inline(always)]
+fn in_aabb(p: [f64; 3], b: &([f64; 3], [f64; 3])) -> bool {
+    p[0] >= b.0[0]
+        && p[0] <= b.1[0]
+        && p[1] >= b.0[1]
+        && p[1] <= b.1[1]
+        && p[2] >= b.0[2]
+        && p[2] <= b.1[2]
+}
+
+impl PosedRobot<'_> {
+    pub fn aabbs(&self) -> &[([f64; 3], [f64; 3])] {
+        &self.aabbs
+    }
+
+    /// OUTSIDE, IN_GRIPPER or IN_ARM (arm wins), by AABB culling then closed-form tests.
+    #[inline]
+    pub fn classify(&self, p: [f64; 3]) -> u8 {
+        if !in_aabb(p, &self.union) {
+            return OUTSIDE;
+        }
+        let mut result = OUTSIDE;
+        for (i, link) in self.model.links.iter().enumerate() {
+            if !in_aabb(p, &self.aabbs[i]) {
+                continue;
+            }
+            let q = self.shape_from_world[i].apply(p);
+            let inside = match &link.inflated {
+                Inflated::Capsule {
+                    radius,
+                    half_length,
+                    ..
+                } => {
+                    let dz = q[2] - q[2].clamp(-half_length, *half_length);
+                    q[0] * q[0] + q[1] * q[1] + dz * dz <= radius * radius
+                }
+                Inflated::Cuboid { half, .. } => {
+                    q[0].abs() <= half[0] && q[1].abs() <= half[1] && q[2].abs() <= half[2]
+                }
+            };
+            if inside {
+                if !link.gripper {
+                    return IN_ARM;
+                }
+                result = IN_GRIPPER;
+            }
+        }
+        result
+    }
+
+    /// The same answer through parry's exact `contains_point` (no culling); slow, for checks.
+    pub fn classify_exact(&self, p: [f64; 3]) -> u8 {
+        let mut result = OUTSIDE;
+        let pt = Point3::new(p[0], p[1], p[2]);
+        for (i, link) in self.model.links.iter().enumerate() {
+            let iso = self.shape_from_world[i].inverse().to_isometry();
+            let inside = match &link.inflated {
+                Inflated::Capsule { parry, .. } => parry.contains_point(&iso, &pt),
+                Inflated::Cuboid { parry, .. } => parry.contains_point(&iso, &pt),
+            };
+            if inside {
+                if !link.gripper {
+                    return IN_ARM;
+                }
+                result = IN_GRIPPER;
+            }
+        }
+        result
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn identity() -> Vec<f64> {
+        vec![
+            1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0,
+        ]
+    }
+
+    fn translated(t: [f64; 3]) -> Vec<f64> {
+        let mut m = identity();
+        m[3] = t[0];
+        m[7] = t[1];
+        m[11] = t[2];
+        m
+    }
+
+    fn two_links() -> RobotModel {
+        // Link 0: an arm capsule r 0.05, half length 0.2 along z; link 1: a gripper box 0.02^3.
+        let mut lfs = identity();
+        lfs.extend(identity());
+        RobotModel::new(
+            &[SHAPE_CAPSULE, SHAPE_BOX],
+            &lfs,
+            &[0.05, 0.2, 0.0, 0.02, 0.02, 0.02],
+            &[false, true],
+            &[0.01, 0.01],
+            &[1.0, 1.0],
+        )
+        .expect("valid model")
+    }
+
+    #[test]
+    fn capsule_and_box_inflation() {
+        let m = two_links();
+        let mut poses = identity();
+        poses.extend(translated([1.0, 0.0, 0.0]));
+        let posed = m.posed(&poses).expect("posed");
+        assert_eq!(posed.classify([0.059, 0.0, 0.0]), IN_ARM);
+        assert_eq!(posed.classify([0.061, 0.0, 0.0]), OUTSIDE);
+        assert_eq!(posed.classify([0.0, 0.0, 0.2 + 0.059]), IN_ARM); // cap carries the padding
+        assert_eq!(posed.classify([1.029, 0.0, 0.0]), IN_GRIPPER);
+        assert_eq!(posed.classify([1.031, 0.0, 0.0]), OUTSIDE);
+    }
+
+    #[test]
+    fn arm_wins_over_gripper() {
+        let m = two_links();
+        let mut poses = identity();
+        poses.extend(identity());
+        let posed = m.posed(&poses).expect("posed");
+        assert_eq!(posed.classify([0.0, 0.0, 0.0]), IN_ARM);
+    }
+
+    #[test]
+    fn closed_form_matches_parry_exact() {
+        let m = two_links();
+        let (s, c) = 0.6f64.sin_cos();
+        let rotated = vec![
+            c, 0.0, s, 0.3, 0.0, 1.0, 0.0, -0.1, -s, 0.0, c, 0.2, 0.0, 0.0, 0.0, 1.0,
+        ];
+        let mut poses = rotated.clone();
+        poses.extend(translated([0.35, -0.1, 0.1]));
+        let posed = m.posed(&poses).expect("posed");
+        let mut state = 12345u64;
+        let mut next = || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((state >> 11) as f64) / ((1u64 << 53) as f64)
+        };
+        let mut inside = 0;
+        for _ in 0..20000 {
+            let p = [0.0 + 0.6 * next(), -0.4 + 0.6 * next(), -0.2 + 0.6 * next()];
+            let a = posed.classify(p);
+            assert_eq!(a, posed.classify_exact(p), "point {p:?}");
+            inside += (a != OUTSIDE) as usize;
+        }
+        assert!(inside > 100, "test must hit the shapes, got {inside}");
+    }
+
+    #[test]
+    fn bad_shapes_are_rejected() {
+        let e = RobotModel::new(
+            &[7],
+            &identity(),
+            &[0.1, 0.1, 0.1],
+            &[false],
+            &[0.0],
+            &[1.0],
+        );
+        assert!(matches!(e, Err(CoreError::Input { ref arg, .. }) if arg == "kind[0]"));
+        let e = RobotModel::new(
+            &[SHAPE_BOX],
+            &identity(),
+            &[0.1, -0.1, 0.1],
+            &[false],
+            &[0.0],
+            &[1.0],
+        );
+        assert!(e.is_err());
+        let m = two_links();
+        assert!(m.posed(&identity()).is_err());
+    }
+}

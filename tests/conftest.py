@@ -1,0 +1,92 @@
+"""Shared fixtures for the fusion tests: cached scenes, the Rust core (skip if not built), runners."""
+
+from __future__ import annotations
+
+import functools
+import pathlib
+import sys
+
+import numpy as np
+import pytest
+
+_HERE = pathlib.Path(__file__).resolve().parent
+sys.path.insert(0, str(_HERE))  # fusion_reference
+# Appended, not prepended: an installed gondola_rt (with the built _core) must win over the tree.
+sys.path.append(str(_HERE.parent))
+
+import fusion_reference as ref  # noqa: E402
+from gondola_rt.scenes import make_scene  # noqa: E402
+
+@functools.lru_cache(maxsize=None)
+def cached_scene(layout: str = "d435x3", seed: int = 0, holes: float = 0.02, noise_m: float = 0.0):
+    return make_scene(layout, seed, holes=holes, noise_m=noise_m)
+
+
+def default_params(scene, **overrides) -> ref.FuseParams:
+    base = dict(workspace_min=scene.workspace_min, workspace_max=scene.workspace_max, table_height=scene.table_height)
+    base.update(overrides)
+    return ref.FuseParams(**base)
+
+
+_REF_CACHE: dict = {}
+
+
+def reference_fuse(scene, params: ref.FuseParams, seed: int = 0, with_robot: bool = True) -> dict:
+    key = (id(scene), params, seed, with_robot)
+    if key not in _REF_CACHE:
+        _REF_CACHE[key] = (scene, ref.fuse_scene(scene, params, seed, with_robot))  # keep scene alive: id stays unique
+    return _REF_CACHE[key][1]
+
+
+@pytest.fixture(scope="session")
+def core():
+    """The Rust extension; tests that need it skip until the lead has built and installed it."""
+    return pytest.importorskip("gondola_rt._core")
+
+
+@pytest.fixture(scope="session")
+def scene():
+    return cached_scene
+
+
+@pytest.fixture(scope="session")
+def ref_fuse():
+    return reference_fuse
+
+
+@pytest.fixture(scope="session")
+def params_for():
+    return default_params
+
+
+@pytest.fixture(scope="session")
+def rust_fuse(core):
+    """rust_fuse(scene, params, seed=0, threads=1, with_robot=True, **input_overrides) -> dict."""
+
+    def run(scene, params: ref.FuseParams, seed: int = 0, threads: int = 1, with_robot: bool = True, **inputs):
+        robot = core.RobotModel(**scene.robot_arrays()) if with_robot else None
+        fuser = core.Fuser(**params.fuser_kwargs(), num_threads=threads, robot=robot)
+        args = scene.fuse_inputs()
+        if not with_robot:
+            args["world_from_link"] = None
+        args.update(inputs)
+        return fuser.fuse(**args, seed=seed)
+
+    return run
+
+
+@pytest.fixture(scope="session")
+def assert_clouds_equal():
+    return _assert_clouds_equal
+
+
+def _assert_clouds_equal(got: dict, want: dict, atol: float = 1e-5) -> None:
+    """Exact for counts, labels and colours; `atol` metres for the float outputs (means)."""
+    assert got["num_points_in_box"] == want["num_points_in_box"]
+    assert got["num_voxels"] == want["num_voxels"]
+    assert got["xyz"].shape == want["xyz"].shape, (got["xyz"].shape, want["xyz"].shape)
+    np.testing.assert_array_equal(got["label"], want["label"])
+    np.testing.assert_array_equal(got["rgb"], want["rgb"])
+    np.testing.assert_allclose(got["xyz"], want["xyz"], rtol=0, atol=atol)
+    np.testing.assert_allclose(got["features"], want["features"], rtol=0, atol=atol)
+    np.testing.assert_allclose(got["centroid"], want["centroid"], rtol=0, atol=atol)
