@@ -118,14 +118,11 @@ fn kept_members(pts: &[[f64; 3]], params: DbscanParams) -> Vec<bool> {
         cluster[i] = if core[i] {
             Some(find(&mut parent, i as u32))
         } else {
-            match nbrs[start[i]..start[i + 1]]
+            nbrs[start[i]..start[i + 1]]
                 .iter()
                 .filter(|j| core[**j as usize])
                 .min()
-            {
-                Some(&j) => Some(find(&mut parent, j)),
-                None => None,
-            }
+                .map(|&j| find(&mut parent, j))
         };
     }
     let mut sizes: KeyMap<usize> = KeyMap::default();

@@ -68,17 +68,13 @@ pub struct FusedCloud {
     pub timings: Timings,
 }
 
-/// One emitted point: voxel key, f32 xyz, rgb, label.
-type Emitted = (u64, [f32; 3], [u8; 3], u8);
-
-const ROWS_PER_TASK: usize = 32;
-
 pub struct Fuser {
     params: FusionParams,
     robot: Option<RobotModel>,
     pool: rayon::ThreadPool,
     threads: usize,
-    acc: VoxelAccumulator,
+    /// One accumulator per thread, kept between frames (their dense grids are the big buffers).
+    accs: Vec<VoxelAccumulator>,
 }
 
 impl Fuser {
@@ -102,7 +98,7 @@ impl Fuser {
             robot,
             pool,
             threads,
-            acc: VoxelAccumulator::default(),
+            accs: (0..threads).map(|_| VoxelAccumulator::default()).collect(),
         })
     }
 
@@ -127,13 +123,15 @@ impl Fuser {
         let t0 = Instant::now();
         let posed = match (&self.robot, world_from_link) {
             (Some(r), Some(poses)) => Some(r.posed(poses)?),
-            (Some(r), None) if r.num_links() > 0 => return Err(CoreError::input(
-                "world_from_link",
-                format!(
+            (Some(r), None) if r.num_links() > 0 => {
+                return Err(CoreError::input(
+                    "world_from_link",
+                    format!(
                     "the fuser has a robot model of {} links, so link poses (L,4,4) are required",
                     r.num_links()
                 ),
-            )),
+                ))
+            }
             (None, Some(p)) if !p.is_empty() => {
                 return Err(CoreError::input(
                     "world_from_link",
@@ -144,69 +142,67 @@ impl Fuser {
         };
         let ws = self.params.workspace;
         let spec = GridSpec::for_box(ws.min, ws.max, self.params.voxel_size)?;
-        self.acc.reset(spec);
 
-        // Steps 1–4 per pixel, emitting (key, xyz, rgb, label) in stream order.
-        let point_of = |px: crate::views::Pixel| -> Option<Emitted> {
-            if !ws.contains(px.world) {
-                return None;
-            }
-            let mut label = px.label;
-            if let Some(r) = &posed {
-                match r.classify(px.world) {
-                    IN_ARM => return None,
-                    IN_GRIPPER => label = 1,
-                    _ => {}
-                }
-            }
-            let key = spec.key(px.world)?;
-            let w = px.world;
-            Some((key, [w[0] as f32, w[1] as f32, w[2] as f32], px.rgb, label))
-        };
-        let mut num_points = 0usize;
-        let t_bp;
-        if self.threads == 1 {
-            let acc = &mut self.acc;
-            for view in 0..views.k {
-                views.for_each_pixel(view, 0..views.h, |px| {
-                    if let Some((key, xyz, rgb, label)) = point_of(px) {
-                        acc.add(key, xyz, rgb, label);
-                        num_points += 1;
-                    }
-                })?;
-            }
-            t_bp = t0.elapsed();
-        } else {
-            let tasks: Vec<(usize, usize)> = (0..views.k)
-                .flat_map(|v| (0..views.h).step_by(ROWS_PER_TASK).map(move |r| (v, r)))
-                .collect();
-            let chunks: Vec<Result<Vec<Emitted>>> = self.pool.install(|| {
-                tasks
-                    .par_iter()
-                    .map(|&(view, r0)| {
-                        let mut out = Vec::with_capacity(ROWS_PER_TASK * views.w);
-                        views.for_each_pixel(
-                            view,
-                            r0..(r0 + ROWS_PER_TASK).min(views.h),
-                            |px| {
-                                if let Some(e) = point_of(px) {
-                                    out.push(e);
+        // Steps 1–5 in one pass: each thread takes a contiguous run of rows of the K×H row stream
+        // and accumulates its own voxels; merging is exact (see `voxel::Acc`).
+        let rows_total = views.k * views.h;
+        let per_thread = rows_total.div_ceil(self.threads).max(1);
+        let posed = &posed;
+        let counts: Vec<Result<usize>> = self.pool.install(|| {
+            self.accs
+                .par_iter_mut()
+                .enumerate()
+                .map(|(t, acc)| {
+                    acc.reset(spec);
+                    let (r0, r1) = (t * per_thread, ((t + 1) * per_thread).min(rows_total));
+                    let mut n = 0usize;
+                    let mut r = r0;
+                    while r < r1 {
+                        let (view, row) = (r / views.h, r % views.h);
+                        let end = (row + (r1 - r)).min(views.h);
+                        views.for_each_pixel(view, row..end, |px| {
+                            if !ws.contains(px.world) {
+                                return;
+                            }
+                            let mut label = px.label;
+                            if let Some(robot) = posed {
+                                match robot.classify(px.world) {
+                                    IN_ARM => return,
+                                    IN_GRIPPER => label = 1,
+                                    _ => {}
                                 }
-                            },
-                        )?;
-                        Ok(out)
-                    })
-                    .collect()
-            });
-            t_bp = t0.elapsed();
-            for chunk in chunks {
-                for (key, xyz, rgb, label) in chunk? {
-                    self.acc.add(key, xyz, rgb, label);
-                    num_points += 1;
-                }
-            }
+                            }
+                            if let Some(key) = spec.key(px.world) {
+                                let w = px.world;
+                                acc.add(
+                                    key,
+                                    px.index,
+                                    [w[0] as f32, w[1] as f32, w[2] as f32],
+                                    px.rgb,
+                                    label,
+                                );
+                                n += 1;
+                            }
+                        })?;
+                        r += end - row;
+                    }
+                    Ok(n)
+                })
+                .collect()
+        });
+        let mut num_points = 0usize;
+        for c in counts {
+            num_points += c?;
         }
-        let voxels = self.acc.finish();
+        let t_bp = t0.elapsed();
+        let (head, rest) = self
+            .accs
+            .split_first_mut()
+            .ok_or_else(|| CoreError::Internal("fuser has no accumulator".into()))?;
+        for other in rest.iter() {
+            head.merge(other);
+        }
+        let voxels = head.finish();
         let t_vox = t0.elapsed();
 
         // Step 6 on the voxels.
@@ -248,12 +244,15 @@ impl Fuser {
     }
 }
 
-/// Steps 1 and 3 on their own: every valid pixel, no crop. Returns xyz (3N), rgb (3N), label (N).
-pub fn backproject_all(
-    views: &Views<'_>,
-    pool: &rayon::ThreadPool,
-) -> Result<(Vec<f32>, Vec<u8>, Vec<u8>)> {
-    let chunks: Vec<Result<(Vec<f32>, Vec<u8>, Vec<u8>)>> = pool.install(|| {
+/// Rows of one view per task in the standalone back-projection.
+const ROWS_PER_TASK: usize = 32;
+
+/// Flat xyz (3N), rgb (3N), label (N).
+pub type FlatCloud = (Vec<f32>, Vec<u8>, Vec<u8>);
+
+/// Steps 1 and 3 on their own: every valid pixel, no crop.
+pub fn backproject_all(views: &Views<'_>, pool: &rayon::ThreadPool) -> Result<FlatCloud> {
+    let chunks: Vec<Result<FlatCloud>> = pool.install(|| {
         (0..views.k)
             .flat_map(|v| (0..views.h).step_by(ROWS_PER_TASK).map(move |r| (v, r)))
             .collect::<Vec<_>>()

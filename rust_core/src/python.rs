@@ -35,13 +35,11 @@ impl From<CoreError> for PyErr {
 fn describe(obj: &Bound<'_, PyAny>) -> String {
     match (obj.getattr("dtype"), obj.getattr("shape")) {
         (Ok(d), Ok(s)) => format!("{} array of shape {}", d, s),
-        _ => format!(
-            "{}",
-            obj.get_type()
-                .name()
-                .map(|n| n.to_string())
-                .unwrap_or_else(|_| "object".into())
-        ),
+        _ => obj
+            .get_type()
+            .name()
+            .map(|n| n.to_string())
+            .unwrap_or_else(|_| "object".into()),
     }
 }
 
@@ -248,7 +246,7 @@ fn rows<'py, T: numpy::Element>(
     v: Vec<T>,
     cols: usize,
 ) -> PyResult<Bound<'py, PyAny>> {
-    let n = if cols == 0 { 0 } else { v.len() / cols };
+    let n = v.len().checked_div(cols).unwrap_or(0);
     let a =
         Array2::from_shape_vec((n, cols), v).map_err(|e| FusionError::new_err(e.to_string()))?;
     Ok(a.into_pyarray(py).into_any())

@@ -31,6 +31,8 @@ pub struct Views<'a> {
 /// One back-projected pixel.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Pixel {
+    /// Position in the stream: `(view * H + row) * W + col`.
+    pub index: u64,
     pub world: [f64; 3],
     pub rgb: [u8; 3],
     pub label: u8,
@@ -169,11 +171,51 @@ impl<'a> Views<'a> {
         &self,
         view: usize,
         rows: std::ops::Range<usize>,
+        emit: F,
+    ) -> Result<()> {
+        let scale = self.depth_scale[view];
+        match self.depth {
+            Depth::U16(d) => self.scan(
+                view,
+                rows,
+                d,
+                |raw: u16| {
+                    if raw == 0 {
+                        None
+                    } else {
+                        Some(raw as f64 * scale)
+                    }
+                },
+                emit,
+            ),
+            Depth::F32(d) => self.scan(
+                view,
+                rows,
+                d,
+                |m: f32| {
+                    if m.is_finite() && m > 0.0 {
+                        Some(m as f64)
+                    } else {
+                        None
+                    }
+                },
+                emit,
+            ),
+        }
+    }
+
+    /// The per-pixel loop, monomorphised per depth type so the inner loop has no dtype branch.
+    #[inline(always)]
+    fn scan<T: Copy, M: Fn(T) -> Option<f64>, F: FnMut(Pixel)>(
+        &self,
+        view: usize,
+        rows: std::ops::Range<usize>,
+        depth: &[T],
+        metres: M,
         mut emit: F,
     ) -> Result<()> {
         let intr = self.intrinsics[view];
         let pose = self.world_from_camera[view];
-        let scale = self.depth_scale[view];
         let ax: Vec<f64> = (0..self.w)
             .map(|u| (u as f64 - intr.cx) / intr.fx)
             .collect();
@@ -181,24 +223,10 @@ impl<'a> Views<'a> {
         for v in rows {
             let ay = (v as f64 - intr.cy) / intr.fy;
             let row = base + v * self.w;
-            for (u, axu) in ax.iter().enumerate() {
+            let depth_row = &depth[row..row + self.w];
+            for (u, (axu, d)) in ax.iter().zip(depth_row).enumerate() {
+                let Some(z) = metres(*d) else { continue };
                 let i = row + u;
-                let z = match self.depth {
-                    Depth::U16(d) => {
-                        let raw = d[i];
-                        if raw == 0 {
-                            continue;
-                        }
-                        raw as f64 * scale
-                    }
-                    Depth::F32(d) => {
-                        let m = d[i];
-                        if !(m.is_finite() && m > 0.0) {
-                            continue;
-                        }
-                        m as f64
-                    }
-                };
                 let label = match self.labels {
                     Some(l) => {
                         let x = l[i];
@@ -217,7 +245,12 @@ impl<'a> Views<'a> {
                     None => [0, 0, 0],
                 };
                 let world = pose.apply([z * axu, z * ay, z]);
-                emit(Pixel { world, rgb, label });
+                emit(Pixel {
+                    index: i as u64,
+                    world,
+                    rgb,
+                    label,
+                });
             }
         }
         Ok(())

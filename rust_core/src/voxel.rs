@@ -99,15 +99,20 @@ impl GridSpec {
     /// The voxel key of a world point `floor((p - origin) * inv_voxel)`, linearised; None when out of range.
     #[inline(always)]
     pub fn key(&self, p: [f64; 3]) -> Option<u64> {
-        let kx = ((p[0] - self.origin[0]) * self.inv_voxel).floor() as i64;
-        let ky = ((p[1] - self.origin[1]) * self.inv_voxel).floor() as i64;
-        let kz = ((p[2] - self.origin[2]) * self.inv_voxel).floor() as i64;
+        let kx = floor_i64((p[0] - self.origin[0]) * self.inv_voxel);
+        let ky = floor_i64((p[1] - self.origin[1]) * self.inv_voxel);
+        let kz = floor_i64((p[2] - self.origin[2]) * self.inv_voxel);
         match self.dims {
             Some(d) => {
-                // Points come from the cropped box, so keys are in range; clamp guards rounding only.
-                let kx = kx.clamp(0, d[0] as i64 - 1) as u64;
-                let ky = ky.clamp(0, d[1] as i64 - 1) as u64;
-                let kz = kz.clamp(0, d[2] as i64 - 1) as u64;
+                // Points come from the cropped box, so 0 <= key < dims by monotonic rounding;
+                // out-of-range keys (points from outside the box) are refused, not wrapped.
+                if kx < 0 || ky < 0 || kz < 0 {
+                    return None;
+                }
+                let (kx, ky, kz) = (kx as u64, ky as u64, kz as u64);
+                if kx >= d[0] || ky >= d[1] || kz >= d[2] {
+                    return None;
+                }
                 Some(kx + d[0] * (ky + d[1] * kz))
             }
             None => {
@@ -122,6 +127,17 @@ impl GridSpec {
     }
 }
 
+/// `x.floor() as i64` without the libm call that baseline x86-64 (no SSE4.1 `roundsd`) makes.
+#[inline(always)]
+pub fn floor_i64(x: f64) -> i64 {
+    let t = x as i64;
+    if (t as f64) > x {
+        t - 1
+    } else {
+        t
+    }
+}
+
 fn check_voxel(voxel_size: f64) -> Result<()> {
     if voxel_size.is_finite() && voxel_size > 0.0 {
         Ok(())
@@ -133,6 +149,20 @@ fn check_voxel(voxel_size: f64) -> Result<()> {
     }
 }
 
+/// One voxel's running sums. Sums of f32 coordinates in f64 are exact for any realistic count
+/// (a voxel's coordinates share an exponent range), so accumulation order does not change the
+/// result: threads accumulate separately and merge, and the output still matches the sequential
+/// reference bit for bit.
+#[derive(Debug, Clone, Copy, Default)]
+struct Acc {
+    sum: [f64; 3],
+    rgb: [u32; 3],
+    count: u32,
+    rank: u8,
+    /// Stream position of the voxel's first point: the output order.
+    first: u64,
+}
+
 /// Accumulates points into voxels; reusable across frames without reallocating the grid.
 #[derive(Debug, Default)]
 pub struct VoxelAccumulator {
@@ -141,10 +171,9 @@ pub struct VoxelAccumulator {
     dense: Vec<u32>,
     hash: KeyMap<u32>,
     keys: Vec<u64>,
-    sums: Vec<[f64; 3]>,
-    rgb_sums: Vec<[u32; 3]>,
-    counts: Vec<u32>,
-    ranks: Vec<u8>,
+    accs: Vec<Acc>,
+    /// Consecutive pixels mostly fall in the same voxel: skip the lookup for them.
+    last: Option<(u64, u32)>,
 }
 
 /// The downsampled cloud, flat: xyz (3N), rgb (3N), label (N).
@@ -180,15 +209,18 @@ impl VoxelAccumulator {
         }
         self.hash.clear();
         self.keys.clear();
-        self.sums.clear();
-        self.rgb_sums.clear();
-        self.counts.clear();
-        self.ranks.clear();
+        self.accs.clear();
+        self.last = None;
         self.spec = Some(spec);
     }
 
     #[inline(always)]
-    fn slot(&mut self, key: u64) -> usize {
+    fn slot(&mut self, key: u64, first: u64) -> usize {
+        if let Some((k, s)) = self.last {
+            if k == key {
+                return s as usize;
+            }
+        }
         let next = self.keys.len() as u32;
         let s = if self.dense.is_empty() {
             *self.hash.entry(key).or_insert(next)
@@ -201,30 +233,43 @@ impl VoxelAccumulator {
         };
         if s == next {
             self.keys.push(key);
-            self.sums.push([0.0; 3]);
-            self.rgb_sums.push([0; 3]);
-            self.counts.push(0);
-            self.ranks.push(0);
+            self.accs.push(Acc {
+                first,
+                ..Acc::default()
+            });
         }
+        self.last = Some((key, s));
         s as usize
     }
 
-    /// Adds one point (its xyz already cast to f32, per the reference semantics).
+    /// Adds one point (its xyz already cast to f32, per the reference semantics) found at stream
+    /// position `pos`; positions must grow within one accumulator.
     #[inline(always)]
-    pub fn add(&mut self, key: u64, xyz: [f32; 3], rgb: [u8; 3], label: u8) {
-        let s = self.slot(key);
-        let sum = &mut self.sums[s];
-        sum[0] += xyz[0] as f64;
-        sum[1] += xyz[1] as f64;
-        sum[2] += xyz[2] as f64;
-        let c = &mut self.rgb_sums[s];
-        c[0] += rgb[0] as u32;
-        c[1] += rgb[1] as u32;
-        c[2] += rgb[2] as u32;
-        self.counts[s] += 1;
-        let r = label_rank(label);
-        if r > self.ranks[s] {
-            self.ranks[s] = r;
+    pub fn add(&mut self, key: u64, pos: u64, xyz: [f32; 3], rgb: [u8; 3], label: u8) {
+        let s = self.slot(key, pos);
+        let a = &mut self.accs[s];
+        a.sum[0] += xyz[0] as f64;
+        a.sum[1] += xyz[1] as f64;
+        a.sum[2] += xyz[2] as f64;
+        a.rgb[0] += rgb[0] as u32;
+        a.rgb[1] += rgb[1] as u32;
+        a.rgb[2] += rgb[2] as u32;
+        a.count += 1;
+        a.rank = a.rank.max(label_rank(label));
+    }
+
+    /// Folds another accumulator of the same grid into this one.
+    pub fn merge(&mut self, other: &VoxelAccumulator) {
+        for (key, o) in other.keys.iter().zip(&other.accs) {
+            let s = self.slot(*key, o.first);
+            let a = &mut self.accs[s];
+            for i in 0..3 {
+                a.sum[i] += o.sum[i];
+                a.rgb[i] += o.rgb[i];
+            }
+            a.count += o.count;
+            a.rank = a.rank.max(o.rank);
+            a.first = a.first.min(o.first);
         }
     }
 
@@ -232,20 +277,25 @@ impl VoxelAccumulator {
         self.keys.len()
     }
 
+    /// Means per voxel, ordered by each voxel's first point.
     pub fn finish(&self) -> Voxels {
         let n = self.keys.len();
+        let mut order: Vec<u32> = (0..n as u32).collect();
+        if self.accs.windows(2).any(|w| w[0].first > w[1].first) {
+            order.sort_unstable_by_key(|i| self.accs[*i as usize].first);
+        }
         let mut out = Voxels {
             xyz: Vec::with_capacity(3 * n),
             rgb: Vec::with_capacity(3 * n),
             label: Vec::with_capacity(n),
         };
-        for s in 0..n {
-            let c = self.counts[s];
-            for a in 0..3 {
-                out.xyz.push((self.sums[s][a] / c as f64) as f32);
-                out.rgb.push(((self.rgb_sums[s][a] + c / 2) / c) as u8);
+        for i in order {
+            let a = &self.accs[i as usize];
+            for k in 0..3 {
+                out.xyz.push((a.sum[k] / a.count as f64) as f32);
+                out.rgb.push(((a.rgb[k] + a.count / 2) / a.count) as u8);
             }
-            out.label.push(LABEL_OF_RANK[self.ranks[s] as usize]);
+            out.label.push(LABEL_OF_RANK[a.rank as usize]);
         }
         out
     }
@@ -286,6 +336,7 @@ pub fn voxel_downsample(
             .ok_or_else(|| CoreError::input("xyz", format!("point {i} {p:?} is too far from origin {origin:?} for voxel_size {voxel_size}")))?;
         acc.add(
             key,
+            i as u64,
             p,
             [rgb[3 * i], rgb[3 * i + 1], rgb[3 * i + 2]],
             label[i],
@@ -342,7 +393,13 @@ mod tests {
                     0.5 + round as f64 * 0.1,
                 ];
                 let k = spec_dense.key(p).expect("in range");
-                acc.add(k, [p[0] as f32, p[1] as f32, p[2] as f32], [0; 3], 0);
+                acc.add(
+                    k,
+                    i as u64,
+                    [p[0] as f32, p[1] as f32, p[2] as f32],
+                    [0; 3],
+                    0,
+                );
             }
             assert!(acc.num_voxels() > 0 && acc.num_voxels() <= 1000);
         }
@@ -354,6 +411,7 @@ mod tests {
             let p = [(i % 97) as f64 / 97.0, (i % 13) as f64 / 13.0, 0.6];
             hashed.add(
                 spec_hash.key(p).expect("in range"),
+                i as u64,
                 [p[0] as f32, p[1] as f32, p[2] as f32],
                 [0; 3],
                 0,
@@ -363,9 +421,53 @@ mod tests {
     }
 
     #[test]
+    fn floor_matches_std() {
+        for x in [
+            -2.5, -1.0, -0.5, -0.0, 0.0, 0.3, 1.0, 1.999_999, 7.5e9, -7.5e9,
+        ] {
+            assert_eq!(floor_i64(x), x.floor() as i64, "{x}");
+        }
+    }
+
+    #[test]
     fn rejects_bad_voxel_size() {
         assert!(voxel_downsample(&[], &[], &[], 0.0, [0.0; 3]).is_err());
         assert!(voxel_downsample(&[], &[], &[], f64::NAN, [0.0; 3]).is_err());
         assert!(GridSpec::for_box([0.0; 3], [1e6; 3], 1e-4).is_err());
+    }
+}
+
+#[cfg(test)]
+mod merge_tests {
+    use super::*;
+
+    #[test]
+    fn merged_halves_equal_one_pass() {
+        let spec = GridSpec::for_box([0.0; 3], [1.0; 3], 0.05).expect("spec");
+        let pts: Vec<[f32; 3]> = (0..5000)
+            .map(|i| {
+                let t = i as f32 * 0.618;
+                [t.fract(), (t * 1.3).fract(), (t * 0.7).fract()]
+            })
+            .collect();
+        let add_range = |acc: &mut VoxelAccumulator, r: std::ops::Range<usize>| {
+            for i in r {
+                let p = pts[i];
+                let key = spec
+                    .key([p[0] as f64, p[1] as f64, p[2] as f64])
+                    .expect("key");
+                acc.add(key, i as u64, p, [i as u8, 0, 0], (i % 4) as u8);
+            }
+        };
+        let mut whole = VoxelAccumulator::default();
+        whole.reset(spec);
+        add_range(&mut whole, 0..5000);
+        let (mut a, mut b) = (VoxelAccumulator::default(), VoxelAccumulator::default());
+        a.reset(spec);
+        b.reset(spec);
+        add_range(&mut a, 2500..5000);
+        add_range(&mut b, 0..2500);
+        a.merge(&b);
+        assert_eq!(whole.finish(), a.finish());
     }
 }

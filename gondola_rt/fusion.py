@@ -1,0 +1,144 @@
+"""Typed front of the Rust fusion core: parameters, the fused cloud, and the per-observation call.
+
+The work happens in `gondola_rt._core` (see docs/fusion.md for the exact semantics); this module
+only validates the boundary into dataclasses and keeps one `_core.Fuser` (with its scratch grids)
+alive across frames.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from gondola_rt.interfaces import Observation
+
+
+def _core() -> Any:
+    try:
+        from gondola_rt import _core
+    except ImportError as e:  # pragma: no cover - only without a built extension
+        raise ImportError(
+            "gondola_rt._core (the Rust fusion core) is not built; install the package with "
+            "`pip install -e .` (needs a Rust toolchain)"
+        ) from e
+    return _core
+
+
+@dataclass(frozen=True)
+class FusionParams:
+    """Defaults are 3D-LOTUS++'s (the real cell uses eps 0.015 m and keep ratio 0.4)."""
+
+    workspace_min: tuple[float, float, float]
+    workspace_max: tuple[float, float, float]
+    table_height: float
+    voxel_size: float = 0.01
+    dbscan_eps: float = 0.02
+    dbscan_min_points: int = 5
+    dbscan_keep_ratio: float = 0.3
+    max_points: int = 4096
+    num_threads: int = 0  # 0 = all cores
+
+
+@dataclass(frozen=True)
+class FusedCloud:
+    """The policy's input: ≤ max_points labelled voxels (0 obstacle, 1 robot, 2 object, 3 target)."""
+
+    xyz: NDArray[np.float32]  # (N,3) world metres
+    rgb: NDArray[np.uint8]  # (N,3)
+    label: NDArray[np.uint8]  # (N,)
+    features: NDArray[np.float32]  # (N,4): xyz - centroid, z - table height
+    centroid: NDArray[np.float32]  # (3,)
+    num_points: int = 0  # points that entered the voxel grid
+    num_voxels: int = 0  # voxels before sampling
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(self.label.shape[0])
+
+    def label_counts(self) -> dict[int, int]:
+        counts = np.bincount(self.label, minlength=4)
+        return {i: int(c) for i, c in enumerate(counts[:4])}
+
+    def points_with(self, label: int) -> NDArray[np.float32]:
+        return self.xyz[self.label == label]
+
+
+class Fusion:
+    """One fuser for a cell: parameters and robot shapes fixed, observations streamed through."""
+
+    def __init__(self, params: FusionParams, robot_model: Any | None = None) -> None:
+        self.params = params
+        core = _core()
+        self._fuser = core.Fuser(
+            tuple(float(x) for x in params.workspace_min),
+            tuple(float(x) for x in params.workspace_max),
+            float(params.table_height),
+            voxel_size=params.voxel_size,
+            dbscan_eps=params.dbscan_eps,
+            dbscan_min_points=params.dbscan_min_points,
+            dbscan_keep_ratio=params.dbscan_keep_ratio,
+            max_points=params.max_points,
+            num_threads=params.num_threads,
+            robot=robot_model,
+        )
+        self._has_robot = robot_model is not None
+
+    @property
+    def num_threads(self) -> int:
+        return int(self._fuser.num_threads)
+
+    def fuse_arrays(
+        self,
+        depth: NDArray,
+        intrinsics: NDArray,
+        world_from_camera: NDArray,
+        labels: NDArray[np.uint8] | None = None,
+        rgb: NDArray[np.uint8] | None = None,
+        depth_scale: NDArray | None = None,
+        world_from_link: NDArray | None = None,
+        seed: int = 0,
+    ) -> FusedCloud:
+        out = self._fuser.fuse(
+            depth,
+            np.asarray(intrinsics, dtype=np.float64),
+            np.asarray(world_from_camera, dtype=np.float64),
+            labels=labels,
+            rgb=rgb,
+            depth_scale=None if depth_scale is None else np.asarray(depth_scale, dtype=np.float64),
+            world_from_link=None if world_from_link is None else np.asarray(world_from_link, dtype=np.float64),
+            seed=seed,
+        )
+        return FusedCloud(**out)
+
+    def fuse(self, obs: Observation, labels: NDArray[np.uint8] | None, seed: int = 0) -> FusedCloud:
+        """Fuses an observation with per-view label images (K,H,W) of 0 / 2 / 3."""
+        return self.fuse_arrays(
+            obs.depth,
+            obs.intrinsics,
+            obs.world_from_camera,
+            labels=labels,
+            rgb=obs.rgb,
+            depth_scale=obs.depth_scale,
+            world_from_link=obs.world_from_link if self._has_robot else None,
+            seed=seed,
+        )
+
+
+def label_images(
+    object_masks: NDArray[np.bool_] | None,
+    location_masks: NDArray[np.bool_] | None,
+    shape: tuple[int, int, int],
+) -> NDArray[np.uint8]:
+    """Per-view uint8 label images from a plan's masks: 2 object, 3 location (object wins)."""
+    out = np.zeros(shape, dtype=np.uint8)
+    for masks, value, name in ((location_masks, 3, "location_masks"), (object_masks, 2, "object_masks")):
+        if masks is None:
+            continue
+        m = np.asarray(masks)
+        if m.shape != shape:
+            raise ValueError(f"{name}: expected (K,H,W)={shape} like the depth images, got {m.shape}")
+        out[m.astype(bool)] = value
+    return out
