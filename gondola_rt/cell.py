@@ -39,13 +39,30 @@ def robot_dir() -> Path:
     env = os.environ.get("GONDOLA_RT_ROBOT_DIR")
     if env:
         return Path(env)
-    return Path(__file__).resolve().parent.parent / "robot"
+    here = Path(__file__).resolve().parent.parent / "robot"  # editable install / source tree
+    if here.is_dir():
+        return here
+    # a non-editable install has no robot/ beside it: look for a checkout around the cwd
+    for d in (Path.cwd(), *Path.cwd().parents):
+        if (d / "robot" / BUILTIN_CELLS["d435x3"]).is_file():
+            return d / "robot"
+    return here
 
 
 # --- the dataclasses -----------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
+def _frozen(a: NDArray[np.float64] | None) -> NDArray[np.float64] | None:
+    """A read-only float64 copy: a loaded cell is shared by drivers and must not drift."""
+    if a is None:
+        return None
+    out = np.array(a, dtype=np.float64)
+    out.setflags(write=False)
+    return out
+
+
+# eq=False: the fields hold numpy arrays, which have no single truth value for ==
+@dataclass(frozen=True, eq=False)
 class CameraSpec:
     """One camera. Static cameras have `world_from_camera`; a camera on the robot has
     `attached_to` (a URDF link) and `link_from_camera` instead (world pose follows the link)."""
@@ -64,6 +81,10 @@ class CameraSpec:
     attached_to: str | None = None
     link_from_camera: NDArray[np.float64] | None = None
 
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "world_from_camera", _frozen(self.world_from_camera))
+        object.__setattr__(self, "link_from_camera", _frozen(self.link_from_camera))
+
     @property
     def intrinsics(self) -> NDArray[np.float64]:
         """(4,) fx fy cx cy."""
@@ -79,12 +100,16 @@ class CameraSpec:
         return self.attached_to is not None
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class WorkspaceSpec:
     """Axis-aligned box in the robot base frame: the fusion crop and the safety envelope."""
 
     min: NDArray[np.float64]
     max: NDArray[np.float64]
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "min", _frozen(self.min))
+        object.__setattr__(self, "max", _frozen(self.max))
 
     def contains(self, xyz: NDArray[np.float64]) -> bool:
         p = np.asarray(xyz, dtype=np.float64)
@@ -124,7 +149,7 @@ class GripperSpec:
         return float(min(max(f, self.force_min), self.force_max))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class RobotSpec:
     model: str
     host: str
@@ -132,6 +157,10 @@ class RobotSpec:
     tcp_link: str
     tcp_offset: NDArray[np.float64]  # (6,) [x y z rx ry rz] for ur_rtde setTcp
     home_joints: NDArray[np.float64]  # (6,) radians
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "tcp_offset", _frozen(self.tcp_offset))
+        object.__setattr__(self, "home_joints", _frozen(self.home_joints))
 
 
 @dataclass(frozen=True)
@@ -153,7 +182,7 @@ class SelfFilterSpec:
         return self.links.get(name, LinkFilter(self.padding, self.scale))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Cell:
     name: str
     description: str
@@ -395,7 +424,8 @@ def cell_from_dict(data: Any, where: str = "<cell>", base_dir: Path | None = Non
     if not 0 <= wr[0] < wr[1] <= 0.3:
         raise v.fail("gripper.width_range", f"must be [min, max] metres with 0 <= min < max <= 0.3 (got {wr.tolist()})")
     if not 0 < fr[0] <= fr[1] <= 500:
-        raise v.fail("gripper.force_range", f"must be [min, max] newtons with 0 < min <= max <= 500 (got {fr.tolist()})")
+        raise v.fail("gripper.force_range",
+                     f"must be [min, max] newtons with 0 < min <= max <= 500 (got {fr.tolist()})")
     default_force = v.num(g, "default_force", "gripper", lo=float(fr[0]), hi=float(fr[1]), default=float(fr[0]))
     gripper = GripperSpec(
         model=v.str_(g, "model", "gripper"), host=v.str_(g, "host", "gripper"),
