@@ -282,4 +282,6 @@ def export_rerun(directory: str | os.PathLike, out_path: str | os.PathLike | Non
             if "label_images" in a:
                 rr.log(f"{cam}/labels", rr.SegmentationImage(a["label_images"][k]))
     rr.log("episode", rr.TextLog(f"{instruction}: {(ep.end or {}).get('status', 'incomplete')}"))
+    if hasattr(rr, "disconnect"):
+        rr.disconnect()  # flushes and closes the .rrd
     return out

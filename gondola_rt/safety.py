@@ -28,6 +28,7 @@ class Verdict:
 
 
 OK = Verdict(True)
+CELL_MIN_CLEARANCE = 0.02  # TCP above the table for `from_cell`: fingertips 15 mm below + 5 mm
 
 
 @dataclass(frozen=True)
@@ -99,32 +100,42 @@ class SafetyEnvelope:
 
     @classmethod
     def from_cell(cls, cell: Any, **overrides: Any) -> "SafetyEnvelope":
-        """Build from a cell description: `workspace_min/max`, `table_height` and
-        `limits.tcp_speed/tcp_accel/max_step` (plus optional `limits.margin`, `min_clearance`,
-        `keep_out`, `max_rotation_step`); keyword overrides win."""
+        """Build from a cell description (`gondola_rt.cell.Cell`: `workspace.min/max`,
+        `table_height` = the physical table top, `limits.tcp_speed/tcp_accel/max_step` and
+        `limits.max_step_angle`); flat `workspace_min/max` attributes and optional `margin`,
+        `min_clearance`, `keep_out` are read too. Keyword overrides win."""
+        name = type(cell).__name__
         lim = getattr(cell, "limits", None)
         if lim is None:
-            raise ValueError(f"cell {type(cell).__name__} has no `limits` (tcp_speed, tcp_accel, max_step)")
+            raise ValueError(f"cell {name} has no `limits` (tcp_speed, tcp_accel, max_step)")
+        ws = getattr(cell, "workspace", None)
         kw: dict[str, Any] = {}
-        for name in ("workspace_min", "workspace_max", "table_height"):
-            if not hasattr(cell, name):
-                raise ValueError(f"cell {type(cell).__name__} has no `{name}`")
-            kw[name] = getattr(cell, name)
-        for name in ("tcp_speed", "tcp_accel", "max_step"):
-            if not hasattr(lim, name):
-                raise ValueError(f"cell.limits has no `{name}`")
-            kw[name] = float(getattr(lim, name))
-        for name in ("margin", "min_clearance", "keep_out", "max_rotation_step"):
-            v = getattr(lim, name, getattr(cell, name, None))
+        for key, attr in (("workspace_min", "min"), ("workspace_max", "max")):
+            v = getattr(cell, key, None)
+            if v is None and ws is not None:
+                v = getattr(ws, attr, None)
+            if v is None:
+                raise ValueError(f"cell {name} has no `{key}` (nor `workspace.{attr}`)")
+            kw[key] = tuple(float(x) for x in np.asarray(v, float).ravel())
+        if not hasattr(cell, "table_height"):
+            raise ValueError(f"cell {name} has no `table_height`")
+        kw["table_height"] = float(cell.table_height)
+        for key in ("tcp_speed", "tcp_accel", "max_step"):
+            if not hasattr(lim, key):
+                raise ValueError(f"cell.limits has no `{key}`")
+            kw[key] = float(getattr(lim, key))
+        angle = getattr(lim, "max_step_angle", getattr(lim, "max_rotation_step", None))
+        if angle is not None:
+            kw["max_rotation_step"] = float(angle)
+        # The cell's TCP is the RG6 pad centre and the fingertips reach 15 mm below it
+        # (robot/ur5_rg6.urdf), so 5 mm for the TCP would put them in the table.
+        kw["min_clearance"] = CELL_MIN_CLEARANCE
+        for key in ("margin", "min_clearance", "keep_out"):
+            v = getattr(lim, key, getattr(cell, key, None))
             if v is not None:
-                kw[name] = v
-        kw["workspace_min"] = tuple(float(x) for x in kw["workspace_min"])
-        kw["workspace_max"] = tuple(float(x) for x in kw["workspace_max"])
-        kw["table_height"] = float(kw["table_height"])
+                kw[key] = v
         if "keep_out" in kw:
-            kw["keep_out"] = tuple(
-                (tuple(map(float, b[0])), tuple(map(float, b[1]))) for b in kw["keep_out"]
-            )
+            kw["keep_out"] = tuple((tuple(map(float, b[0])), tuple(map(float, b[1]))) for b in kw["keep_out"])
         kw.update(overrides)
         return cls(EnvelopeLimits(**kw))
 

@@ -43,7 +43,7 @@ class PrimitiveParams:
     move_delta: float = 0.10  # move grasped object up / down
     out_distance: float = 0.15  # move grasped object out: towards the robot base, horizontally
     rotate_angle: float = math.pi / 2  # rotate grasped object: yaw change
-    tcp_clearance: float = 0.01  # lowest TCP height above the table the primitives use
+    tcp_clearance: float = 0.02  # lowest TCP above the table: the RG6 fingertips reach 15 mm below it
     min_points: int = 5  # fewer points of a needed label is an empty grounding
     closing_axis: str = "y"  # TCP axis the fingers close along
 
