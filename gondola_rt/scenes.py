@@ -50,7 +50,7 @@ class Primitive:
     colour: tuple[int, int, int]
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True, eq=False, repr=False)
 class Scene:
     depth: np.ndarray  # (K,H,W) uint16, times depth_scale = metres, 0 = no reading
     depth_scale: np.ndarray  # (K,) float64
@@ -72,6 +72,9 @@ class Scene:
     table_top: float = TABLE_TOP
     camera_names: tuple[str, ...] = ()
     primitives: tuple[Primitive, ...] = field(default=())  # everything rendered, robot included
+
+    def __repr__(self) -> str:
+        return f"Scene({self.name!r})"
 
     @property
     def num_views(self) -> int:
@@ -406,7 +409,9 @@ def _cameras(layout: str):
             look_at((0.05, -0.50, 0.62), (-0.38, 0.0, 0.0)),
             look_at((-0.44, 0.0, 0.24), (-0.40, 0.0, 0.0)),  # on the wrist, fingers at the image edge
         ]
-        return names, np.array([[f, f, 128.0, 128.0]] * 4), np.array(poses), 256, 256
+        # cx = cy = 127.5: the optical axis between pixels, so no pixel column back-projects exactly
+        # onto the y = 0 plane (a voxel face), which would make voxelisation rounding-sensitive.
+        return names, np.array([[f, f, 127.5, 127.5]] * 4), np.array(poses), 256, 256
     raise ValueError(f"layout must be 'd435x3' or 'gembench4', got {layout!r}")
 
 
@@ -432,13 +437,49 @@ def _render(primitives, intrinsics, world_from_camera, height, width, seed, hole
     return depth, colours[ids], label_of[ids]
 
 
-def make_scene(layout: str = "d435x3", seed: int = 0, *, holes: float = 0.02, noise_m: float = 0.0) -> Scene:
-    """A seeded table scene for `layout` ("d435x3": 3x640x480 RealSense cell; "gembench4": 4x256x256)."""
+def _dilate(mask: np.ndarray, radius: int) -> np.ndarray:
+    """Binary dilation of (K,H,W) masks by a (2r+1)^2 square, by shifted ORs."""
+    padded = np.pad(mask, ((0, 0), (radius, radius), (radius, radius)))
+    h, w = mask.shape[1:]
+    out = np.zeros_like(mask)
+    for dv in range(2 * radius + 1):
+        for du in range(2 * radius + 1):
+            out |= padded[:, dv : dv + h, du : du + w]
+    return out
+
+
+def _add_mask_errors(labels: np.ndarray, seed: int) -> np.ndarray:
+    """Mask errors as a segmenter makes them: masks bleed 2 px over their edges (onto whatever
+    lies behind), and each view gets two false-positive blobs per label somewhere else."""
+    rng = np.random.default_rng([seed, 3])
+    out = labels.copy()
+    k, h, w = labels.shape
+    vv, uu = np.mgrid[0:h, 0:w]
+    for value in (LABEL_OBJECT, LABEL_TARGET):
+        bleed = _dilate(labels == value, 2) & (out == 0)
+        for view in range(k):
+            for _ in range(2):
+                cv, cu, r = rng.integers(0, h), rng.integers(0, w), rng.integers(3, 7)
+                bleed[view] |= ((vv - cv) ** 2 + (uu - cu) ** 2 <= r * r) & (out[view] == 0)
+        out[bleed] = value
+    return out
+
+
+def make_scene(
+    layout: str = "d435x3", seed: int = 0, *, holes: float = 0.02, noise_m: float = 0.0, mask_errors: bool = False
+) -> Scene:
+    """A seeded table scene for `layout` ("d435x3": 3x640x480 RealSense cell; "gembench4": 4x256x256).
+
+    `holes`: fraction of pixels with no depth reading; `noise_m`: Gaussian depth noise (metres);
+    `mask_errors`: labels bleed over edges and gain false-positive blobs (what DBSCAN cleans up).
+    """
     names, intrinsics, world_from_camera, height, width = _cameras(layout)
     rng = np.random.default_rng([seed, 0])
     robot_prims, world_from_link, link_from_shape = _robot_primitives()
     prims = tuple(_table_primitives(rng) + robot_prims)
     depth, rgb, labels = _render(prims, intrinsics, world_from_camera, height, width, seed, holes, noise_m)
+    if mask_errors:
+        labels = _add_mask_errors(labels, seed)
 
     num_links = len(robot_prims)
     return Scene(
@@ -458,7 +499,7 @@ def make_scene(layout: str = "d435x3", seed: int = 0, *, holes: float = 0.02, no
         workspace_min=WORKSPACE_MIN,
         workspace_max=WORKSPACE_MAX,
         table_height=TABLE_HEIGHT,
-        name=f"{layout}/seed{seed}",
+        name=f"{layout}/seed{seed}/holes{holes}/noise{noise_m}" + ("/mask_errors" if mask_errors else ""),
         table_top=TABLE_TOP,
         camera_names=names,
         primitives=prims,

@@ -18,8 +18,8 @@ import fusion_reference as ref  # noqa: E402
 from gondola_rt.scenes import make_scene  # noqa: E402
 
 @functools.lru_cache(maxsize=None)
-def cached_scene(layout: str = "d435x3", seed: int = 0, holes: float = 0.02, noise_m: float = 0.0):
-    return make_scene(layout, seed, holes=holes, noise_m=noise_m)
+def cached_scene(layout: str = "d435x3", seed: int = 0, holes: float = 0.02, noise_m: float = 0.0, mask_errors: bool = False):
+    return make_scene(layout, seed, holes=holes, noise_m=noise_m, mask_errors=mask_errors)
 
 
 def default_params(scene, **overrides) -> ref.FuseParams:
@@ -82,7 +82,7 @@ def assert_clouds_equal():
 
 def _assert_clouds_equal(got: dict, want: dict, atol: float = 1e-5) -> None:
     """Exact for counts, labels and colours; `atol` metres for the float outputs (means)."""
-    assert got["num_points_in_box"] == want["num_points_in_box"]
+    assert got["num_points"] == want["num_points"]
     assert got["num_voxels"] == want["num_voxels"]
     assert got["xyz"].shape == want["xyz"].shape, (got["xyz"].shape, want["xyz"].shape)
     np.testing.assert_array_equal(got["label"], want["label"])

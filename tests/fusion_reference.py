@@ -337,9 +337,9 @@ def fuse(
         not_arm = cls != 2
         p, label, colour = p[not_arm], label[not_arm], colour[not_arm]
 
-    # num_points_in_box: the points that enter the voxel grid (in the box, above the table, not on
-    # the arm); docs/fusion.md does not define it, this is the Rust core's documented meaning.
-    num_in_box = len(p)
+    # num_points: the points that enter the voxel grid (in the box, above the table, not on
+    # an arm link), as _core.pyi defines it.
+    num_points = len(p)
     keys = voxel_keys(p, params.workspace_min, params.voxel_size)
     xyz, colour, label = voxel_reduce(keys, p.astype(np.float32), colour, label)
     num_voxels = len(xyz)
@@ -353,7 +353,7 @@ def fuse(
         label=label,
         features=features,
         centroid=centroid,
-        num_points_in_box=num_in_box,
+        num_points=num_points,
         num_voxels=num_voxels,
     )
 

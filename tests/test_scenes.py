@@ -81,7 +81,7 @@ def test_d435x3_intrinsics_are_realsense_like():
 
 
 def test_make_scene_d435x3_under_one_second():
-    best = min(_timed(lambda: make_scene("d435x3", 7)) for _ in range(2))
+    best = min(_timed(lambda: make_scene("d435x3", 7)) for _ in range(3))  # min: the machine is shared
     assert best < 1.0, f"make_scene('d435x3') took {best:.2f} s"
 
 
@@ -109,6 +109,15 @@ def test_holes_and_noise():
     np.testing.assert_array_equal(noisy.labels, clean.labels)
     diff = noisy.depth[hit].astype(np.int64) - clean.depth[hit]
     assert 1.5 < diff.std() < 2.5  # millimetres
+
+
+def test_mask_errors_bleed_and_add_blobs():
+    clean = cached_scene("gembench4", 2)
+    noisy = make_scene("gembench4", 2, mask_errors=True)
+    np.testing.assert_array_equal(noisy.depth, clean.depth)
+    changed = noisy.labels != clean.labels
+    assert changed.any() and np.all(clean.labels[changed] == 0)  # only unlabelled pixels gain a label
+    assert set(np.unique(noisy.labels)) == {0, 2, 3}
 
 
 def test_unknown_layout_is_refused():

@@ -104,7 +104,9 @@ impl Rigid {
         let r = Matrix3::new(
             m[0][0], m[0][1], m[0][2], m[1][0], m[1][1], m[1][2], m[2][0], m[2][1], m[2][2],
         );
-        let rot = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix(&r));
+        // `from_matrix_unchecked`: the matrix was validated as orthonormal; nalgebra's iterative
+        // `from_matrix` stalls on exact half-turns.
+        let rot = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r));
         Isometry3::from_parts(
             Translation3::from(Vector3::new(m[0][3], m[1][3], m[2][3])),
             rot,

@@ -160,30 +160,21 @@ impl Fuser {
                     while r < r1 {
                         let (view, row) = (r / views.h, r % views.h);
                         let end = (row + (r1 - r)).min(views.h);
-                        views.for_each_pixel(view, row..end, |px| {
-                            if !ws.contains(px.world) {
-                                return;
-                            }
-                            let mut label = px.label;
+                        views.for_each_pixel_in(view, row..end, Some(&ws), |i, world| {
+                            let mut label = views.label(i);
                             if let Some(robot) = posed {
-                                match robot.classify(px.world) {
+                                match robot.classify(world) {
                                     IN_ARM => return,
                                     IN_GRIPPER => label = 1,
                                     _ => {}
                                 }
                             }
-                            if let Some(key) = spec.key(px.world) {
-                                let w = px.world;
-                                acc.add(
-                                    key,
-                                    px.index,
-                                    [w[0] as f32, w[1] as f32, w[2] as f32],
-                                    px.rgb,
-                                    label,
-                                );
+                            if let Some(key) = spec.key(world) {
+                                let xyz = [world[0] as f32, world[1] as f32, world[2] as f32];
+                                acc.add(key, i as u64, xyz, views.rgb(i), label);
                                 n += 1;
                             }
-                        })?;
+                        });
                         r += end - row;
                     }
                     Ok(n)
@@ -252,25 +243,24 @@ pub type FlatCloud = (Vec<f32>, Vec<u8>, Vec<u8>);
 
 /// Steps 1 and 3 on their own: every valid pixel, no crop.
 pub fn backproject_all(views: &Views<'_>, pool: &rayon::ThreadPool) -> Result<FlatCloud> {
-    let chunks: Vec<Result<FlatCloud>> = pool.install(|| {
+    let chunks: Vec<FlatCloud> = pool.install(|| {
         (0..views.k)
             .flat_map(|v| (0..views.h).step_by(ROWS_PER_TASK).map(move |r| (v, r)))
             .collect::<Vec<_>>()
             .par_iter()
             .map(|&(view, r0)| {
                 let (mut x, mut c, mut l) = (Vec::new(), Vec::new(), Vec::new());
-                views.for_each_pixel(view, r0..(r0 + ROWS_PER_TASK).min(views.h), |px| {
-                    x.extend([px.world[0] as f32, px.world[1] as f32, px.world[2] as f32]);
-                    c.extend(px.rgb);
-                    l.push(px.label);
-                })?;
-                Ok((x, c, l))
+                views.for_each_pixel(view, r0..(r0 + ROWS_PER_TASK).min(views.h), |i, p| {
+                    x.extend([p[0] as f32, p[1] as f32, p[2] as f32]);
+                    c.extend(views.rgb(i));
+                    l.push(views.label(i));
+                });
+                (x, c, l)
             })
             .collect()
     });
     let (mut xyz, mut rgb, mut label) = (Vec::new(), Vec::new(), Vec::new());
-    for chunk in chunks {
-        let (x, c, l) = chunk?;
+    for (x, c, l) in chunks {
         xyz.extend(x);
         rgb.extend(c);
         label.extend(l);

@@ -105,8 +105,62 @@ fn floats(
     Ok(data)
 }
 
-fn triple(v: (f64, f64, f64)) -> [f64; 3] {
-    [v.0, v.1, v.2]
+// Scalar arguments arrive as Python objects so that a bad one gets an error naming it
+// (pyo3's own conversion errors do not).
+
+fn real(obj: Option<&Bound<'_, PyAny>>, arg: &str, default: f64) -> PyResult<f64> {
+    match obj {
+        None => Ok(default),
+        Some(o) if o.is_instance_of::<pyo3::types::PyBool>() => Err(PyTypeError::new_err(format!(
+            "{arg}: expected a real number, got a bool"
+        ))),
+        Some(o) => o.extract::<f64>().map_err(|_| {
+            PyTypeError::new_err(format!(
+                "{arg}: expected a real number, got {}",
+                describe(o)
+            ))
+        }),
+    }
+}
+
+fn count(obj: Option<&Bound<'_, PyAny>>, arg: &str, default: u64) -> PyResult<u64> {
+    let Some(o) = obj else { return Ok(default) };
+    if o.is_instance_of::<pyo3::types::PyBool>() {
+        return Err(PyTypeError::new_err(format!(
+            "{arg}: expected a non-negative integer, got a bool"
+        )));
+    }
+    let v: i128 = o.extract().map_err(|_| {
+        PyTypeError::new_err(format!(
+            "{arg}: expected a non-negative integer, got {}",
+            describe(o)
+        ))
+    })?;
+    u64::try_from(v).map_err(|_| {
+        PyValueError::new_err(format!("{arg}: expected an integer in [0, 2^64), got {v}"))
+    })
+}
+
+fn size(obj: Option<&Bound<'_, PyAny>>, arg: &str, default: usize) -> PyResult<usize> {
+    let v = count(obj, arg, default as u64)?;
+    usize::try_from(v).map_err(|_| PyValueError::new_err(format!("{arg}: {v} is too large")))
+}
+
+fn vec3(obj: &Bound<'_, PyAny>, arg: &str) -> PyResult<[f64; 3]> {
+    let bad = || {
+        PyTypeError::new_err(format!(
+            "{arg}: expected 3 numbers (x, y, z), got {}",
+            describe(obj)
+        ))
+    };
+    let v: Vec<f64> = obj.extract().map_err(|_| bad())?;
+    match v.as_slice() {
+        [x, y, z] => Ok([*x, *y, *z]),
+        _ => Err(PyValueError::new_err(format!(
+            "{arg}: expected 3 numbers (x, y, z), got {}",
+            v.len()
+        ))),
+    }
 }
 
 struct ViewArrays<'py> {
@@ -408,25 +462,53 @@ struct PyFuser {
 #[pymethods]
 impl PyFuser {
     #[new]
-    #[pyo3(signature = (workspace_min, workspace_max, table_height, voxel_size=0.01, dbscan_eps=0.02,
-        dbscan_min_points=5, dbscan_keep_ratio=0.3, max_points=4096, num_threads=0, robot=None))]
+    #[pyo3(signature = (workspace_min, workspace_max, table_height, voxel_size=None, dbscan_eps=None,
+        dbscan_min_points=None, dbscan_keep_ratio=None, max_points=None, num_threads=None, robot=None))]
     #[allow(clippy::too_many_arguments)]
     fn new(
-        workspace_min: (f64, f64, f64),
-        workspace_max: (f64, f64, f64),
-        table_height: f64,
-        voxel_size: f64,
-        dbscan_eps: f64,
-        dbscan_min_points: usize,
-        dbscan_keep_ratio: f64,
-        max_points: usize,
-        num_threads: usize,
-        robot: Option<PyRef<'_, PyRobotModel>>,
+        workspace_min: &Bound<'_, PyAny>,
+        workspace_max: &Bound<'_, PyAny>,
+        table_height: &Bound<'_, PyAny>,
+        voxel_size: Option<&Bound<'_, PyAny>>,
+        dbscan_eps: Option<&Bound<'_, PyAny>>,
+        dbscan_min_points: Option<&Bound<'_, PyAny>>,
+        dbscan_keep_ratio: Option<&Bound<'_, PyAny>>,
+        max_points: Option<&Bound<'_, PyAny>>,
+        num_threads: Option<&Bound<'_, PyAny>>,
+        robot: Option<&Bound<'_, PyAny>>,
     ) -> PyResult<Self> {
-        let ws = Workspace::new(triple(workspace_min), triple(workspace_max), table_height)?;
-        let db = DbscanParams::new(dbscan_eps, dbscan_min_points, dbscan_keep_ratio)?;
-        let params = FusionParams::new(ws, voxel_size, db, max_points)?;
-        let inner = pipeline::Fuser::new(params, robot.map(|r| r.inner.clone()), num_threads)?;
+        let ws = Workspace::new(
+            vec3(workspace_min, "workspace_min")?,
+            vec3(workspace_max, "workspace_max")?,
+            real(Some(table_height), "table_height", 0.0)?,
+        )?;
+        let db = DbscanParams::new(
+            real(dbscan_eps, "dbscan_eps", 0.02)?,
+            size(dbscan_min_points, "dbscan_min_points", 5)?,
+            real(dbscan_keep_ratio, "dbscan_keep_ratio", 0.3)?,
+        )?;
+        let params = FusionParams::new(
+            ws,
+            real(voxel_size, "voxel_size", 0.01)?,
+            db,
+            size(max_points, "max_points", 4096)?,
+        )?;
+        let robot = match robot {
+            Some(r) if !r.is_none() => Some(
+                r.cast::<PyRobotModel>()
+                    .map_err(|_| {
+                        PyTypeError::new_err(format!(
+                            "robot: expected a gondola_rt._core.RobotModel, got {}",
+                            describe(r)
+                        ))
+                    })?
+                    .get()
+                    .inner
+                    .clone(),
+            ),
+            _ => None,
+        };
+        let inner = pipeline::Fuser::new(params, robot, size(num_threads, "num_threads", 0)?)?;
         Ok(PyFuser { inner })
     }
 
@@ -435,7 +517,7 @@ impl PyFuser {
         self.inner.threads()
     }
 
-    #[pyo3(signature = (depth, intrinsics, world_from_camera, labels=None, rgb=None, depth_scale=None, world_from_link=None, seed=0))]
+    #[pyo3(signature = (depth, intrinsics, world_from_camera, labels=None, rgb=None, depth_scale=None, world_from_link=None, seed=None))]
     #[allow(clippy::too_many_arguments)]
     fn fuse<'py>(
         &mut self,
@@ -447,8 +529,9 @@ impl PyFuser {
         rgb: Option<&Bound<'py, PyAny>>,
         depth_scale: Option<&Bound<'py, PyAny>>,
         world_from_link: Option<&Bound<'py, PyAny>>,
-        seed: u64,
+        seed: Option<&Bound<'py, PyAny>>,
     ) -> PyResult<Bound<'py, PyDict>> {
+        let seed = count(seed, "seed", 0)?;
         let arrays = ViewArrays::extract(
             depth,
             intrinsics,
@@ -477,7 +560,7 @@ impl PyFuser {
 }
 
 #[pyfunction]
-#[pyo3(signature = (depth, intrinsics, world_from_camera, labels=None, rgb=None, depth_scale=None, num_threads=0))]
+#[pyo3(signature = (depth, intrinsics, world_from_camera, labels=None, rgb=None, depth_scale=None, num_threads=None))]
 #[allow(clippy::too_many_arguments)]
 fn backproject<'py>(
     py: Python<'py>,
@@ -487,8 +570,9 @@ fn backproject<'py>(
     labels: Option<&Bound<'py, PyAny>>,
     rgb: Option<&Bound<'py, PyAny>>,
     depth_scale: Option<&Bound<'py, PyAny>>,
-    num_threads: usize,
+    num_threads: Option<&Bound<'py, PyAny>>,
 ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>, Bound<'py, PyAny>)> {
+    let num_threads = size(num_threads, "num_threads", 0)?;
     let arrays = ViewArrays::extract(
         depth,
         intrinsics,
@@ -510,11 +594,15 @@ fn backproject<'py>(
 fn crop_mask<'py>(
     py: Python<'py>,
     xyz: &Bound<'py, PyAny>,
-    workspace_min: (f64, f64, f64),
-    workspace_max: (f64, f64, f64),
-    table_height: f64,
+    workspace_min: &Bound<'py, PyAny>,
+    workspace_max: &Bound<'py, PyAny>,
+    table_height: &Bound<'py, PyAny>,
 ) -> PyResult<Bound<'py, PyAny>> {
-    let ws = Workspace::new(triple(workspace_min), triple(workspace_max), table_height)?;
+    let ws = Workspace::new(
+        vec3(workspace_min, "workspace_min")?,
+        vec3(workspace_max, "workspace_max")?,
+        real(Some(table_height), "table_height", 0.0)?,
+    )?;
     let pts = borrow::<f32>(xyz, "xyz", 2, "(N,3) float32")?;
     let pts = xyz_slice(&pts, "xyz")?;
     let mask = py.detach(|| pipeline::crop_mask(pts, &ws));
@@ -527,9 +615,11 @@ fn voxel_downsample<'py>(
     xyz: &Bound<'py, PyAny>,
     rgb: &Bound<'py, PyAny>,
     label: &Bound<'py, PyAny>,
-    voxel_size: f64,
-    origin: (f64, f64, f64),
+    voxel_size: &Bound<'py, PyAny>,
+    origin: &Bound<'py, PyAny>,
 ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>, Bound<'py, PyAny>)> {
+    let voxel_size = real(Some(voxel_size), "voxel_size", 0.0)?;
+    let origin = vec3(origin, "origin")?;
     let pts = borrow::<f32>(xyz, "xyz", 2, "(N,3) float32")?;
     let pts = xyz_slice(&pts, "xyz")?;
     let n = pts.len() / 3;
@@ -543,21 +633,25 @@ fn voxel_downsample<'py>(
         )));
     }
     let (c, l) = (colours.as_slice()?, labels.as_slice()?);
-    let v = py.detach(|| voxel::voxel_downsample(pts, c, l, voxel_size, triple(origin)))?;
+    let v = py.detach(|| voxel::voxel_downsample(pts, c, l, voxel_size, origin))?;
     Ok((rows(py, v.xyz, 3)?, rows(py, v.rgb, 3)?, flat(py, v.label)))
 }
 
 #[pyfunction]
-#[pyo3(signature = (xyz, label, eps=0.02, min_points=5, keep_ratio=0.3))]
+#[pyo3(signature = (xyz, label, eps=None, min_points=None, keep_ratio=None))]
 fn dbscan_clean<'py>(
     py: Python<'py>,
     xyz: &Bound<'py, PyAny>,
     label: &Bound<'py, PyAny>,
-    eps: f64,
-    min_points: usize,
-    keep_ratio: f64,
+    eps: Option<&Bound<'py, PyAny>>,
+    min_points: Option<&Bound<'py, PyAny>>,
+    keep_ratio: Option<&Bound<'py, PyAny>>,
 ) -> PyResult<Bound<'py, PyAny>> {
-    let params = DbscanParams::new(eps, min_points, keep_ratio)?;
+    let params = DbscanParams::new(
+        real(eps, "eps", 0.02)?,
+        size(min_points, "min_points", 5)?,
+        real(keep_ratio, "keep_ratio", 0.3)?,
+    )?;
     let pts = borrow::<f32>(xyz, "xyz", 2, "(N,3) float32")?;
     let pts = xyz_slice(&pts, "xyz")?;
     let n = pts.len() / 3;
@@ -574,12 +668,17 @@ fn dbscan_clean<'py>(
 }
 
 #[pyfunction]
-fn sample_indices(
-    py: Python<'_>,
-    n: usize,
-    max_points: usize,
-    seed: u64,
-) -> PyResult<Bound<'_, PyAny>> {
+fn sample_indices<'py>(
+    py: Python<'py>,
+    n: &Bound<'py, PyAny>,
+    max_points: &Bound<'py, PyAny>,
+    seed: &Bound<'py, PyAny>,
+) -> PyResult<Bound<'py, PyAny>> {
+    let (n, max_points, seed) = (
+        size(Some(n), "n", 0)?,
+        size(Some(max_points), "max_points", 0)?,
+        count(Some(seed), "seed", 0)?,
+    );
     if max_points == 0 {
         return Err(PyValueError::new_err("max_points: must be >= 1, got 0"));
     }
@@ -596,8 +695,9 @@ fn sample_indices(
 fn policy_features<'py>(
     py: Python<'py>,
     xyz: &Bound<'py, PyAny>,
-    table_height: f64,
+    table_height: &Bound<'py, PyAny>,
 ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
+    let table_height = real(Some(table_height), "table_height", 0.0)?;
     if !table_height.is_finite() {
         return Err(PyValueError::new_err(format!(
             "table_height: must be finite, got {table_height}"

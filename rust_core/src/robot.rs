@@ -3,7 +3,7 @@
 
 use crate::error::{CoreError, Result};
 use crate::geometry::Rigid;
-use nalgebra::{Point3, Vector3};
+use nalgebra::{Isometry3, Point3, Vector3};
 use parry3d_f64::query::PointQuery;
 use parry3d_f64::shape::{Capsule, Cuboid};
 
@@ -47,6 +47,8 @@ pub struct RobotModel {
 pub struct PosedRobot<'a> {
     model: &'a RobotModel,
     shape_from_world: Vec<Rigid>,
+    /// world_from_shape for parry's exact queries.
+    isometries: Vec<Isometry3<f64>>,
     aabbs: Vec<([f64; 3], [f64; 3])>,
     union: ([f64; 3], [f64; 3]),
 }
@@ -165,6 +167,7 @@ impl RobotModel {
         }
         let mut shape_from_world = Vec::with_capacity(l);
         let mut aabbs = Vec::with_capacity(l);
+        let mut isometries = Vec::with_capacity(l);
         let mut union = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
         for (i, link) in self.links.iter().enumerate() {
             let world_from_link_i = Rigid::from_4x4(
@@ -186,10 +189,12 @@ impl RobotModel {
             }
             aabbs.push((lo, hi));
             shape_from_world.push(world_from_shape.inverse());
+            isometries.push(iso);
         }
         Ok(PosedRobot {
             model: self,
             shape_from_world,
+            isometries,
             aabbs,
             union,
         })
@@ -251,10 +256,10 @@ impl PosedRobot<'_> {
         let mut result = OUTSIDE;
         let pt = Point3::new(p[0], p[1], p[2]);
         for (i, link) in self.model.links.iter().enumerate() {
-            let iso = self.shape_from_world[i].inverse().to_isometry();
+            let iso = &self.isometries[i];
             let inside = match &link.inflated {
-                Inflated::Capsule { parry, .. } => parry.contains_point(&iso, &pt),
-                Inflated::Cuboid { parry, .. } => parry.contains_point(&iso, &pt),
+                Inflated::Capsule { parry, .. } => parry.contains_point(iso, &pt),
+                Inflated::Cuboid { parry, .. } => parry.contains_point(iso, &pt),
             };
             if inside {
                 if !link.gripper {
@@ -347,6 +352,41 @@ mod tests {
             inside += (a != OUTSIDE) as usize;
         }
         assert!(inside > 100, "test must hit the shapes, got {inside}");
+    }
+
+    #[test]
+    fn half_turn_poses_keep_their_aabb() {
+        // A reflection-like symmetric rotation (trace -1): a half-turn about a tilted axis.
+        let n = [0.0, 20f64.to_radians().sin(), 20f64.to_radians().cos()];
+        let mut pose = identity();
+        for i in 0..3 {
+            for j in 0..3 {
+                pose[4 * i + j] = 2.0 * n[i] * n[j] - if i == j { 1.0 } else { 0.0 };
+            }
+        }
+        let m = RobotModel::new(
+            &[SHAPE_CAPSULE],
+            &identity(),
+            &[0.05, 0.3, 0.0],
+            &[false],
+            &[0.0],
+            &[1.0],
+        )
+        .expect("model");
+        let posed = m.posed(&pose).expect("posed");
+        let (lo, hi) = posed.aabbs()[0];
+        let half_y = 0.3 * (2.0 * n[1] * n[2]).abs() + 0.05;
+        assert!(
+            (hi[1] - half_y).abs() < 1e-6 && (lo[1] + half_y).abs() < 1e-6,
+            "aabb {lo:?} {hi:?}"
+        );
+        let on_axis = [
+            0.0,
+            0.25 * 2.0 * n[1] * n[2],
+            0.25 * (2.0 * n[2] * n[2] - 1.0),
+        ];
+        assert_eq!(posed.classify(on_axis), IN_ARM);
+        assert_eq!(posed.classify_exact(on_axis), IN_ARM);
     }
 
     #[test]

@@ -1,7 +1,7 @@
 //! The K camera views of one observation, validated, and their back-projection (steps 1–3).
 
 use crate::error::{CoreError, Result};
-use crate::geometry::{Intrinsics, Rigid};
+use crate::geometry::{Intrinsics, Rigid, Workspace};
 
 /// Depth images, (K,H,W) row-major: uint16 with a per-view scale, or float32 metres.
 #[derive(Debug, Clone, Copy)]
@@ -28,14 +28,27 @@ pub struct Views<'a> {
     pub rgb: Option<&'a [u8]>,
 }
 
-/// One back-projected pixel.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Pixel {
-    /// Position in the stream: `(view * H + row) * W + col`.
-    pub index: u64,
-    pub world: [f64; 3],
-    pub rgb: [u8; 3],
-    pub label: u8,
+/// Label images may hold only these values; one vectorisable pass finds any other.
+fn check_labels(labels: &[u8], h: usize, w: usize) -> Result<()> {
+    let bad = |x: &u8| *x == 1 || *x > 3;
+    // An OR-fold per chunk vectorises; `any` with its early exit does not.
+    let clean = labels
+        .chunks(4096)
+        .all(|c| !c.iter().fold(false, |acc, x| acc | bad(x)));
+    if clean {
+        return Ok(());
+    }
+    let i = labels.iter().position(bad).unwrap_or(0);
+    let (view, rest) = (i / (h * w), i % (h * w));
+    Err(CoreError::input(
+        "labels",
+        format!(
+            "view {view} pixel (row {}, col {}) has label {}; label images may hold only 0, 2 or 3",
+            rest / w,
+            rest % w,
+            labels[i]
+        ),
+    ))
 }
 
 impl<'a> Views<'a> {
@@ -103,6 +116,7 @@ impl<'a> Views<'a> {
                     ),
                 ));
             }
+            check_labels(l, h, w)?;
         }
         if let Some(c) = rgb {
             if c.len() != 3 * n {
@@ -164,39 +178,56 @@ impl<'a> Views<'a> {
         self.k * self.h * self.w
     }
 
-    /// Back-projects rows `rows` of view `view`, calling `emit` for each valid pixel in row-major order.
-    /// Fails on the first label value outside {0, 2, 3}.
-    #[inline]
-    pub fn for_each_pixel<F: FnMut(Pixel)>(
+    /// Label of stream pixel `i` (0 without label images).
+    #[inline(always)]
+    pub fn label(&self, i: usize) -> u8 {
+        self.labels.map_or(0, |l| l[i])
+    }
+
+    /// Colour of stream pixel `i` (black without colour images).
+    #[inline(always)]
+    pub fn rgb(&self, i: usize) -> [u8; 3] {
+        self.rgb
+            .map_or([0; 3], |c| [c[3 * i], c[3 * i + 1], c[3 * i + 2]])
+    }
+
+    /// Back-projects rows `rows` of view `view`, calling `emit(stream_index, world_point)` for each
+    /// valid pixel in row-major order; `stream_index = (view * H + row) * W + col`.
+    #[inline(always)]
+    pub fn for_each_pixel<F: FnMut(usize, [f64; 3])>(
         &self,
         view: usize,
         rows: std::ops::Range<usize>,
         emit: F,
-    ) -> Result<()> {
+    ) {
+        self.for_each_pixel_in(view, rows, None, emit)
+    }
+
+    /// As `for_each_pixel`, but only for points inside `crop` (steps 1–2 fused). World z is
+    /// computed first and tested before x and y: table and background pixels, the majority,
+    /// cost a third of the transform. Each coordinate is the same expression as in `Rigid::apply`.
+    #[inline(always)]
+    pub fn for_each_pixel_in<F: FnMut(usize, [f64; 3])>(
+        &self,
+        view: usize,
+        rows: std::ops::Range<usize>,
+        crop: Option<&Workspace>,
+        emit: F,
+    ) {
         let scale = self.depth_scale[view];
         match self.depth {
-            Depth::U16(d) => self.scan(
-                view,
-                rows,
-                d,
-                |raw: u16| {
-                    if raw == 0 {
-                        None
-                    } else {
-                        Some(raw as f64 * scale)
-                    }
-                },
-                emit,
-            ),
+            Depth::U16(d) => self.scan(view, rows, d, crop, |raw: u16| raw as f64 * scale, emit),
+            // NaN, inf, zero and negative readings all become 0 (no reading).
             Depth::F32(d) => self.scan(
                 view,
                 rows,
                 d,
+                crop,
                 |m: f32| {
-                    if m.is_finite() && m > 0.0 {
-                        Some(m as f64)
+                    if m > 0.0 && m < f32::INFINITY {
+                        m as f64
                     } else {
-                        None
+                        0.0
                     }
                 },
                 emit,
@@ -204,56 +235,70 @@ impl<'a> Views<'a> {
         }
     }
 
-    /// The per-pixel loop, monomorphised per depth type so the inner loop has no dtype branch.
+    /// The per-pixel loop, monomorphised per depth type. Two passes per row: a branch-free pass
+    /// (which the compiler vectorises) computes world z of every pixel and flags those with a valid
+    /// depth inside the z range; a second pass computes x and y for the flagged ones only. Table and
+    /// background pixels, the majority, cost a few instructions each.
     #[inline(always)]
-    fn scan<T: Copy, M: Fn(T) -> Option<f64>, F: FnMut(Pixel)>(
+    fn scan<T: Copy, M: Fn(T) -> f64, F: FnMut(usize, [f64; 3])>(
         &self,
         view: usize,
         rows: std::ops::Range<usize>,
         depth: &[T],
+        crop: Option<&Workspace>,
         metres: M,
         mut emit: F,
-    ) -> Result<()> {
+    ) {
         let intr = self.intrinsics[view];
-        let pose = self.world_from_camera[view];
+        let m = self.world_from_camera[view].m;
+        let everywhere = Workspace {
+            min: [f64::NEG_INFINITY; 3],
+            max: [f64::INFINITY; 3],
+            table_height: f64::NEG_INFINITY,
+        };
+        let ws = crop.unwrap_or(&everywhere);
+        // The crop in z is `z > table` and `min_z <= z < max_z`; fold the two lower bounds into one.
+        let (z_lo, z_lo_strict) = if ws.table_height >= ws.min[2] {
+            (ws.table_height, true)
+        } else {
+            (ws.min[2], false)
+        };
         let ax: Vec<f64> = (0..self.w)
             .map(|u| (u as f64 - intr.cx) / intr.fx)
             .collect();
+        let mut zs = vec![0.0f64; self.w];
+        let mut keep = vec![false; self.w];
         let base = view * self.h * self.w;
         for v in rows {
             let ay = (v as f64 - intr.cy) / intr.fy;
             let row = base + v * self.w;
             let depth_row = &depth[row..row + self.w];
-            for (u, (axu, d)) in ax.iter().zip(depth_row).enumerate() {
-                let Some(z) = metres(*d) else { continue };
-                let i = row + u;
-                let label = match self.labels {
-                    Some(l) => {
-                        let x = l[i];
-                        if x != 0 && x != 2 && x != 3 {
-                            return Err(CoreError::input(
-                                "labels",
-                                format!("view {view} pixel (row {v}, col {u}) has label {x}; label images may hold only 0, 2 or 3"),
-                            ));
-                        }
-                        x
-                    }
-                    None => 0,
-                };
-                let rgb = match self.rgb {
-                    Some(c) => [c[3 * i], c[3 * i + 1], c[3 * i + 2]],
-                    None => [0, 0, 0],
-                };
-                let world = pose.apply([z * axu, z * ay, z]);
-                emit(Pixel {
-                    index: i as u64,
-                    world,
-                    rgb,
-                    label,
-                });
+            for u in 0..self.w {
+                // `metres` returns 0 for no reading, so such pixels fail `z > 0`.
+                let z = metres(depth_row[u]);
+                let wz = m[2][0] * (z * ax[u]) + m[2][1] * (z * ay) + m[2][2] * z + m[2][3];
+                let above = if z_lo_strict { wz > z_lo } else { wz >= z_lo };
+                zs[u] = z;
+                keep[u] = (z > 0.0) & above & (wz < ws.max[2]);
+            }
+            for u in 0..self.w {
+                if !keep[u] {
+                    continue;
+                }
+                let z = zs[u];
+                let (x, y) = (z * ax[u], z * ay);
+                let wx = m[0][0] * x + m[0][1] * y + m[0][2] * z + m[0][3];
+                if !(wx >= ws.min[0] && wx < ws.max[0]) {
+                    continue;
+                }
+                let wy = m[1][0] * x + m[1][1] * y + m[1][2] * z + m[1][3];
+                if !(wy >= ws.min[1] && wy < ws.max[1]) {
+                    continue;
+                }
+                let wz = m[2][0] * x + m[2][1] * y + m[2][2] * z + m[2][3];
+                emit(row + u, [wx, wy, wz]);
             }
         }
-        Ok(())
     }
 }
 
@@ -281,9 +326,8 @@ mod tests {
         )
         .expect("views");
         let mut got = vec![];
-        views.for_each_pixel(0, 0..2, |p| got.push(p)).expect("ok");
-        assert_eq!(got.len(), 1);
-        assert_eq!(got[0].world, [0.0, 0.0, 1.0]);
+        views.for_each_pixel(0, 0..2, |i, p| got.push((i, p)));
+        assert_eq!(got, vec![(1, [0.0, 0.0, 1.0])]);
     }
 
     #[test]
@@ -302,16 +346,15 @@ mod tests {
         )
         .expect("views");
         let mut got = vec![];
-        views.for_each_pixel(0, 0..2, |p| got.push(p)).expect("ok");
-        assert_eq!(got.len(), 1);
-        assert_eq!(got[0].world, [0.5, 0.5, 0.5]);
+        views.for_each_pixel(0, 0..2, |i, p| got.push((i, p)));
+        assert_eq!(got, vec![(3, [0.5, 0.5, 0.5])]);
     }
 
     #[test]
     fn bad_label_and_shapes_are_errors() {
         let depth = [1u16; 4];
         let labels = [0u8, 2, 3, 1];
-        let views = Views::new(
+        let err = Views::new(
             1,
             2,
             2,
@@ -322,11 +365,10 @@ mod tests {
             Some(&labels),
             None,
         )
-        .expect("views");
-        let err = views
-            .for_each_pixel(0, 0..2, |_| ())
-            .expect_err("label 1 is not allowed");
-        assert!(matches!(err, CoreError::Input { ref arg, .. } if arg == "labels"));
+        .expect_err("label 1 is not allowed");
+        assert!(
+            matches!(err, CoreError::Input { ref arg, ref msg } if arg == "labels" && msg.contains("row 1, col 1"))
+        );
         assert!(Views::new(0, 2, 2, Depth::U16(&[]), None, &[], &[], None, None).is_err());
         assert!(Views::new(
             1,
