@@ -10,7 +10,7 @@
 use crate::dbscan::{dbscan_clean, DbscanParams};
 use crate::error::{CoreError, Result};
 use crate::geometry::Workspace;
-use crate::robot::{PosedRobot, RobotModel, IN_ARM, IN_GRIPPER};
+use crate::robot::{PosedRobot, RobotModel, IN_ARM, IN_GRIPPER, OUTSIDE};
 use crate::sample::{policy_features, sample_indices};
 use crate::views::Views;
 use crate::voxel::{GridSpec, VoxelAccumulator};
@@ -147,7 +147,10 @@ impl Fuser {
         // and accumulates its own voxels; merging is exact (see `voxel::Acc`).
         let rows_total = views.k * views.h;
         let per_thread = rows_total.div_ceil(self.threads).max(1);
+        // Coarse cells of 4 voxels: a point's candidate links are one lookup away.
+        let link_cells = posed.as_ref().and_then(|r| r.link_cells(&spec, 2));
         let posed = &posed;
+        let link_cells = &link_cells;
         let counts: Vec<Result<usize>> = self.pool.install(|| {
             self.accs
                 .par_iter_mut()
@@ -161,19 +164,25 @@ impl Fuser {
                         let (view, row) = (r / views.h, r % views.h);
                         let end = (row + (r1 - r)).min(views.h);
                         views.for_each_pixel_in(view, row..end, Some(&ws), |i, world| {
+                            let Some(cell) = spec.cell(world) else { return };
                             let mut label = views.label(i);
                             if let Some(robot) = posed {
-                                match robot.classify(world) {
+                                let class = match link_cells {
+                                    Some(lc) => match lc.links_at(cell) {
+                                        0 => OUTSIDE,
+                                        mask => robot.classify_links(world, mask),
+                                    },
+                                    None => robot.classify(world),
+                                };
+                                match class {
                                     IN_ARM => return,
                                     IN_GRIPPER => label = 1,
                                     _ => {}
                                 }
                             }
-                            if let Some(key) = spec.key(world) {
-                                let xyz = [world[0] as f32, world[1] as f32, world[2] as f32];
-                                acc.add(key, i as u64, xyz, views.rgb(i), label);
-                                n += 1;
-                            }
+                            let xyz = [world[0] as f32, world[1] as f32, world[2] as f32];
+                            acc.add(spec.linear(cell), i as u64, xyz, views.rgb(i), label);
+                            n += 1;
                         });
                         r += end - row;
                     }

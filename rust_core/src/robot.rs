@@ -211,9 +211,97 @@ fn in_aabb(p: [f64; 3], b: &([f64; 3], [f64; 3])) -> bool {
         && p[2] <= b.1[2]
 }
 
+/// Which links may contain a point, per coarse cell of a voxel grid: one bit per link (≤ 64
+/// links), so most points skip the robot test with a single lookup.
+#[derive(Debug, Clone, Default)]
+pub struct LinkCells {
+    shift: u32,
+    dims: [u64; 3],
+    bits: Vec<u64>,
+}
+
+impl LinkCells {
+    /// Coarse cell coordinates of voxel `k` (cells are 2^shift voxels on a side).
+    #[inline(always)]
+    pub fn links_at(&self, k: [u64; 3]) -> u64 {
+        let c = [k[0] >> self.shift, k[1] >> self.shift, k[2] >> self.shift];
+        let i = c[0] + self.dims[0] * (c[1] + self.dims[1] * c[2]);
+        self.bits.get(i as usize).copied().unwrap_or(0)
+    }
+}
+
 impl PosedRobot<'_> {
     pub fn aabbs(&self) -> &[([f64; 3], [f64; 3])] {
         &self.aabbs
+    }
+
+    /// Rasterises the link AABBs into coarse cells of `spec` (None with more than 64 links).
+    pub fn link_cells(&self, spec: &crate::voxel::GridSpec, shift: u32) -> Option<LinkCells> {
+        let d = spec.dims?;
+        if self.aabbs.len() > 64 {
+            return None;
+        }
+        let dims = [
+            (d[0] >> shift) + 1,
+            (d[1] >> shift) + 1,
+            (d[2] >> shift) + 1,
+        ];
+        let mut bits = vec![0u64; (dims[0] * dims[1] * dims[2]) as usize];
+        let cell_of = |x: f64, a: usize| -> u64 {
+            let k = crate::voxel::floor_i64((x - spec.origin[a]) * spec.inv_voxel)
+                .clamp(0, d[a] as i64 - 1);
+            (k as u64) >> shift
+        };
+        for (l, (lo, hi)) in self.aabbs.iter().enumerate() {
+            let c0 = [cell_of(lo[0], 0), cell_of(lo[1], 1), cell_of(lo[2], 2)];
+            let c1 = [cell_of(hi[0], 0), cell_of(hi[1], 1), cell_of(hi[2], 2)];
+            for z in c0[2]..=c1[2] {
+                for y in c0[1]..=c1[1] {
+                    for x in c0[0]..=c1[0] {
+                        bits[(x + dims[0] * (y + dims[1] * z)) as usize] |= 1 << l;
+                    }
+                }
+            }
+        }
+        Some(LinkCells { shift, dims, bits })
+    }
+
+    /// `classify` restricted to the links in `mask` (from `LinkCells::links_at`).
+    #[inline]
+    pub fn classify_links(&self, p: [f64; 3], mut mask: u64) -> u8 {
+        let mut result = OUTSIDE;
+        while mask != 0 {
+            let i = mask.trailing_zeros() as usize;
+            mask &= mask - 1;
+            if self.inside(i, p) {
+                if !self.model.links[i].gripper {
+                    return IN_ARM;
+                }
+                result = IN_GRIPPER;
+            }
+        }
+        result
+    }
+
+    #[inline(always)]
+    fn inside(&self, i: usize, p: [f64; 3]) -> bool {
+        if !in_aabb(p, &self.aabbs[i]) {
+            return false;
+        }
+        let q = self.shape_from_world[i].apply(p);
+        match &self.model.links[i].inflated {
+            Inflated::Capsule {
+                radius,
+                half_length,
+                ..
+            } => {
+                let dz = q[2] - q[2].clamp(-half_length, *half_length);
+                q[0] * q[0] + q[1] * q[1] + dz * dz <= radius * radius
+            }
+            Inflated::Cuboid { half, .. } => {
+                q[0].abs() <= half[0] && q[1].abs() <= half[1] && q[2].abs() <= half[2]
+            }
+        }
     }
 
     /// OUTSIDE, IN_GRIPPER or IN_ARM (arm wins), by AABB culling then closed-form tests.
@@ -224,24 +312,7 @@ impl PosedRobot<'_> {
         }
         let mut result = OUTSIDE;
         for (i, link) in self.model.links.iter().enumerate() {
-            if !in_aabb(p, &self.aabbs[i]) {
-                continue;
-            }
-            let q = self.shape_from_world[i].apply(p);
-            let inside = match &link.inflated {
-                Inflated::Capsule {
-                    radius,
-                    half_length,
-                    ..
-                } => {
-                    let dz = q[2] - q[2].clamp(-half_length, *half_length);
-                    q[0] * q[0] + q[1] * q[1] + dz * dz <= radius * radius
-                }
-                Inflated::Cuboid { half, .. } => {
-                    q[0].abs() <= half[0] && q[1].abs() <= half[1] && q[2].abs() <= half[2]
-                }
-            };
-            if inside {
+            if self.inside(i, p) {
                 if !link.gripper {
                     return IN_ARM;
                 }
@@ -352,6 +423,40 @@ mod tests {
             inside += (a != OUTSIDE) as usize;
         }
         assert!(inside > 100, "test must hit the shapes, got {inside}");
+    }
+
+    #[test]
+    fn link_cells_agree_with_full_classify() {
+        let m = two_links();
+        let (s, c) = 0.6f64.sin_cos();
+        let mut poses = vec![
+            c, 0.0, s, 0.3, 0.0, 1.0, 0.0, -0.1, -s, 0.0, c, 0.2, 0.0, 0.0, 0.0, 1.0,
+        ];
+        poses.extend(translated([0.35, -0.1, 0.1]));
+        let posed = m.posed(&poses).expect("posed");
+        let spec = crate::voxel::GridSpec::for_box([0.0, -0.4, -0.2], [0.6, 0.2, 0.4], 0.01)
+            .expect("spec");
+        let cells = posed.link_cells(&spec, 2).expect("cells");
+        let mut state = 99u64;
+        let mut next = || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((state >> 11) as f64) / ((1u64 << 53) as f64)
+        };
+        let mut hits = 0;
+        for _ in 0..20000 {
+            let p = [0.6 * next(), -0.4 + 0.6 * next(), -0.2 + 0.6 * next()];
+            let k = spec.cell(p).expect("inside the grid");
+            let full = posed.classify(p);
+            assert_eq!(
+                posed.classify_links(p, cells.links_at(k)),
+                full,
+                "point {p:?}"
+            );
+            hits += (full != OUTSIDE) as usize;
+        }
+        assert!(hits > 100);
     }
 
     #[test]

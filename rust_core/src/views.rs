@@ -257,12 +257,14 @@ impl<'a> Views<'a> {
             table_height: f64::NEG_INFINITY,
         };
         let ws = crop.unwrap_or(&everywhere);
-        // The crop in z is `z > table` and `min_z <= z < max_z`; fold the two lower bounds into one.
-        let (z_lo, z_lo_strict) = if ws.table_height >= ws.min[2] {
-            (ws.table_height, true)
+        // The crop in z is `z > table` and `min_z <= z < max_z`: one strict lower bound
+        // (`z >= min_z` is `z > next_down(min_z)` for finite z).
+        let z_lo = if ws.table_height >= ws.min[2] {
+            ws.table_height
         } else {
-            (ws.min[2], false)
+            ws.min[2].next_down()
         };
+        let z_hi = ws.max[2];
         let ax: Vec<f64> = (0..self.w)
             .map(|u| (u as f64 - intr.cx) / intr.fx)
             .collect();
@@ -273,13 +275,15 @@ impl<'a> Views<'a> {
             let ay = (v as f64 - intr.cy) / intr.fy;
             let row = base + v * self.w;
             let depth_row = &depth[row..row + self.w];
-            for u in 0..self.w {
+            // Iterators, not indices: no bounds checks, so this loop vectorises.
+            for (((z_out, k_out), d), axu) in
+                zs.iter_mut().zip(keep.iter_mut()).zip(depth_row).zip(&ax)
+            {
                 // `metres` returns 0 for no reading, so such pixels fail `z > 0`.
-                let z = metres(depth_row[u]);
-                let wz = m[2][0] * (z * ax[u]) + m[2][1] * (z * ay) + m[2][2] * z + m[2][3];
-                let above = if z_lo_strict { wz > z_lo } else { wz >= z_lo };
-                zs[u] = z;
-                keep[u] = (z > 0.0) & above & (wz < ws.max[2]);
+                let z = metres(*d);
+                let wz = m[2][0] * (z * axu) + m[2][1] * (z * ay) + m[2][2] * z + m[2][3];
+                *z_out = z;
+                *k_out = (z > 0.0) & (wz > z_lo) & (wz < z_hi);
             }
             for u in 0..self.w {
                 if !keep[u] {

@@ -96,6 +96,32 @@ impl GridSpec {
             .filter(|c| *c <= DENSE_MAX_CELLS)
     }
 
+    /// Integer voxel coordinates of a point in a bounded grid; None outside it.
+    #[inline(always)]
+    pub fn cell(&self, p: [f64; 3]) -> Option<[u64; 3]> {
+        let d = self.dims?;
+        let k = [
+            floor_i64((p[0] - self.origin[0]) * self.inv_voxel),
+            floor_i64((p[1] - self.origin[1]) * self.inv_voxel),
+            floor_i64((p[2] - self.origin[2]) * self.inv_voxel),
+        ];
+        if k[0] < 0 || k[1] < 0 || k[2] < 0 {
+            return None;
+        }
+        let k = [k[0] as u64, k[1] as u64, k[2] as u64];
+        if k[0] >= d[0] || k[1] >= d[1] || k[2] >= d[2] {
+            return None;
+        }
+        Some(k)
+    }
+
+    /// The linear key of bounded-grid coordinates from `cell`.
+    #[inline(always)]
+    pub fn linear(&self, k: [u64; 3]) -> u64 {
+        let d = self.dims.unwrap_or([0; 3]);
+        k[0] + d[0] * (k[1] + d[1] * k[2])
+    }
+
     /// The voxel key of a world point `floor((p - origin) * inv_voxel)`, linearised; None when out of range.
     #[inline(always)]
     pub fn key(&self, p: [f64; 3]) -> Option<u64> {
