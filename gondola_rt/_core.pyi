@@ -60,6 +60,9 @@ class Fuser:
         num_threads: int = 0,
         robot: Optional[RobotModel] = None,
     ) -> None: ...
+    @property
+    def num_threads(self) -> int:
+        """Threads actually used (num_threads=0 resolves to the core count)."""
     def fuse(
         self,
         depth: NDArray[np.uint16] | NDArray[np.float32],
