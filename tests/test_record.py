@@ -1,5 +1,5 @@
-import importlib.util
 import json
+import sys
 from types import SimpleNamespace
 
 import numpy as np
@@ -100,8 +100,8 @@ def test_refuses_to_mix_episodes(tmp_path):
         load_episode(tmp_path / "nope")
 
 
-@pytest.mark.skipif(importlib.util.find_spec("rerun") is not None, reason="rerun-sdk is installed")
-def test_rerun_export_says_what_to_install(tmp_path):
+def test_rerun_export_says_what_to_install(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "rerun", None)  # as if rerun-sdk were not installed
     rec = EpisodeRecorder(tmp_path)
     rec.begin("x")
     rec.end(status="success")
@@ -110,7 +110,6 @@ def test_rerun_export_says_what_to_install(tmp_path):
 
 
 def test_rerun_export(tmp_path):
-    pytest.importorskip("rerun")
     o = obs()
     with EpisodeRecorder(tmp_path) as rec:
         rec.begin("x")
