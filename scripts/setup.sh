@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # Creates .venv and installs gondola-rt into it (editable: the Rust core is built by maturin)
-# with the extras named in $GONDOLA_EXTRAS (default: sim,dev). Needs python3 >= 3.10 and cargo.
+# with the extras named in $GONDOLA_EXTRAS (default: sim,robot,dev). Needs python3 >= 3.10 and cargo.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-extras="${GONDOLA_EXTRAS:-sim,dev}"
+extras="${GONDOLA_EXTRAS:-sim,robot,dev}"
 command -v cargo >/dev/null || { echo "setup: cargo not found; install Rust (https://rustup.rs) first" >&2; exit 1; }
 if [ ! -x .venv/bin/python ]; then
   echo "setup: creating .venv"
