@@ -108,19 +108,20 @@ def test_grasp_crosses_the_narrow_side(yaw):
     pol = GeometricPolicy()
     kp = pol.predict("grasp", cloud((obstacles(), 0), (obj, 2)))
     p = kp.poses
-    assert isinstance(kp, KeyPoses) and p.shape == (4, 9) and p.dtype == np.float32
+    assert isinstance(kp, KeyPoses) and p.shape == (3, 9) and p.dtype == np.float32
     assert_down(p)
     # fingers close along TCP y, so TCP x lies along the long side
     r = rot(p[1, 3:7])
     long_axis = [math.cos(yaw), math.sin(yaw), 0]
     assert abs(np.dot(r[:, 0], long_axis)) == pytest.approx(1.0, abs=1e-3)
     assert abs(np.dot(r[:, 1], long_axis)) < 1e-3
-    assert p[:, :2] == pytest.approx(np.tile([-0.30, -0.05], (4, 1)), abs=3e-3)
+    assert p[:, :2] == pytest.approx(np.tile([-0.30, -0.05], (3, 1)), abs=3e-3)
     top = TABLE - 0.01 + 0.04
     assert TABLE < p[1, 2] < top  # descends between table and top
-    assert p[0, 2] > top + 0.05 and p[3, 2] > top + 0.05  # approach and lift clear the object
-    assert p[:, 7].tolist() == [1, 1, 0, 0]  # open, open, close, (closed) lift
-    assert p[:, 8].tolist() == [0, 0, 0, 1]  # stop after the lift
+    assert p[0, 2] > top + 0.05  # the approach clears the object
+    assert p[2, :7] == pytest.approx(p[1, :7])  # closes where it descended, no lift
+    assert p[:, 7].tolist() == [1, 1, 0]  # open, open, close
+    assert p[:, 8].tolist() == [0, 0, 1]  # stop once closed
 
 
 def test_grasp_closing_axis_x_turns_the_yaw():
@@ -165,7 +166,7 @@ def test_grasp_refuses_too_wide():
 
 def test_dict_cloud_is_accepted():
     p = GeometricPolicy().predict("grasp", cloud((cube(), 2), as_dict=True)).poses
-    assert p.shape == (4, 9)
+    assert p.shape == (3, 9)
 
 
 # --- move, push, release ------------------------------------------------------------------------
@@ -184,14 +185,16 @@ def test_move_to_location_clears_it_and_keeps_the_grasp_yaw():
     g = run_all(pol, "grasp", cloud((obj, 2)))
     bowl = box_surface([-0.45, 0.25, 0.03], [0.06, 0.06, 0.03])  # top at 0.06
     m = run_all(pol, "move grasped object", cloud((bowl, 3), (obstacles(), 0)))
-    assert m.shape == (2, 9)
+    assert m.shape == (3, 9)
     assert_down(m)
-    assert m[:, :2] == pytest.approx(np.tile([-0.45, 0.25], (2, 1)), abs=2e-3)
+    assert m[0, :2] == pytest.approx(g[-1, :2], abs=1e-6)  # straight up from the grasp first
+    assert m[1:, :2] == pytest.approx(np.tile([-0.45, 0.25], (2, 1)), abs=2e-3)
     hang = g[1, 2] - (TABLE + 0.0025)  # grasp height - object's lowest kept points (approx)
-    assert m[1, 2] == pytest.approx(0.06 + hang + 0.02, abs=5e-3)  # object bottom 2 cm above the rim
-    assert m[0, 2] > m[1, 2]
-    assert yaw_of(m[1, 3:7]) == pytest.approx(yaw_of(g[1, 3:7]), abs=1e-5)
-    assert m[:, 7].tolist() == [0, 0] and m[:, 8].tolist() == [0, 1]
+    assert m[2, 2] == pytest.approx(0.06 + hang + 0.02, abs=5e-3)  # object bottom 2 cm above the rim
+    assert m[0, 2] == pytest.approx(m[1, 2]) and m[1, 2] > m[2, 2]
+    assert m[0, 2] >= TABLE + hang + 0.15 - 5e-3  # the object's bottom 15 cm above the table in transit
+    assert yaw_of(m[2, 3:7]) == pytest.approx(yaw_of(g[1, 3:7]), abs=1e-5)
+    assert m[:, 7].tolist() == [0, 0, 0] and m[:, 8].tolist() == [0, 0, 1]
 
 
 def test_move_needs_location_points():
@@ -203,7 +206,7 @@ def test_push_down_presses_below_the_top():
     btn = box_surface([-0.2, 0.2, 0.04], [0.02, 0.02, 0.01])  # top at 0.05
     p = GeometricPolicy().predict("push down", cloud((btn, 2), (obstacles(), 0))).poses
     assert p.shape == (3, 9)
-    assert p[1, 2] == pytest.approx(0.04, abs=1e-3)  # 1 cm below the top
+    assert p[1, 2] == pytest.approx(0.04 + 0.015, abs=1e-3)  # fingertips (15 mm below the TCP) 1 cm below the top
     assert p[0, 2] > 0.1 and p[2, 2] > 0.1
     assert p[:, 7].tolist() == [0, 0, 0] and p[:, 8].tolist() == [0, 0, 1]
     assert p[:, :2] == pytest.approx(np.tile([-0.2, 0.2], (3, 1)), abs=2e-3)
@@ -264,13 +267,33 @@ def test_rotate_up_down_out_start_from_the_last_pose():
     assert rot_p[0, 7] == 0 and rot_p[0, 8] == 1  # keeps holding
     up = run_all(pol, "move grasped object up", cloud())
     assert up[0, 2] == pytest.approx(last[2] + 0.10, abs=1e-6)
+    run_all(pol, "move grasped object up", cloud())
     down = run_all(pol, "move grasped object down", cloud())
-    assert down[0, 2] == pytest.approx(last[2], abs=1e-6)
+    assert down[0, 2] == pytest.approx(last[2] + 0.10, abs=1e-6)
     out = run_all(pol, "move grasped object out", cloud())
     r0, r1 = np.hypot(*down[0, :2]), np.hypot(*out[0, :2])
     assert r1 == pytest.approx(r0 - 0.15, abs=1e-5) and out[0, 2] == pytest.approx(down[0, 2])
     # direction kept: towards the base
     assert out[0, :2] / r1 == pytest.approx(down[0, :2] / r0, abs=1e-5)
+
+
+def test_yaw_stays_within_a_quarter_turn_of_the_last_pose():
+    """A parallel gripper turned by pi is the same: each primitive picks the yaw + k*pi closest to
+    the last executed one, so consecutive moves never wind the wrist up by more than pi/2."""
+    pol = GeometricPolicy()
+    g = run_all(pol, "grasp", cloud((cube(center=(-0.30, 0.0), size=0.04, long=0.10, yaw=1.4), 2)))
+    last = yaw_of(g[-1, 3:7])
+    assert angle_mod(last - 1.4, math.pi) == pytest.approx(0.0, abs=0.02)
+    run_all(pol, "release", cloud())
+    d = -1.45  # push direction: folded into (-pi/2, pi/2] it is ~pi away from the last yaw
+    obj = cube(center=(-0.30, 0.0), size=0.04)
+    tgt = box_surface([-0.30 + 0.15 * math.cos(d), 0.15 * math.sin(d), 0.012], [0.04, 0.04, 0.002])
+    p = run_all(pol, "push forward", cloud((obj, 2), (tgt, 3)))
+    y = yaw_of(p[0, 3:7])
+    assert abs(math.remainder(y - last, 2 * math.pi)) <= math.pi / 2 + 1e-6
+    assert angle_mod(y - d, math.pi) == pytest.approx(0.0, abs=0.02)  # still along the push
+    b = run_all(pol, "push down", cloud((cube(center=(-0.2, 0.1), size=0.04, yaw=-1.5), 2)))
+    assert abs(math.remainder(yaw_of(b[0, 3:7]) - yaw_of(p[-1, 3:7]), 2 * math.pi)) <= math.pi / 2 + 1e-6
 
 
 def test_unknown_action():
@@ -294,10 +317,10 @@ def test_ac1_continues_the_primitive_instead_of_restarting():
     pol.on_executed(1, False)
     pol.on_plan("Grasp the <p> blue cube </p>[SEG].")  # a different plan starts afresh
     fresh = pol.predict("grasp", cloud((cube(center=(-0.2, 0.0)), 2))).poses
-    assert len(fresh) == 4 and fresh[0, 0] == pytest.approx(-0.2, abs=2e-3)
-    pol.on_executed(4, True)
+    assert len(fresh) == 3 and fresh[0, 0] == pytest.approx(-0.2, abs=2e-3)
+    pol.on_executed(3, True)
     pol.on_plan("Grasp the <p> blue cube </p>[SEG].")  # same text after completion: afresh too
-    assert len(pol.predict("grasp", c).poses) == 4
+    assert len(pol.predict("grasp", c).poses) == 3
     pol.reset()
     with pytest.raises(GroundingError):
         pol.predict("release", cloud())

@@ -202,9 +202,9 @@ def test_ac5_one_step_per_plan():
     assert res.success and res.status == "success" and res.num_steps == 3 and res.failed_steps == 0
     assert [p.history_text() for p in res.history] == HIST
     assert planner.calls == [[], HIST[:1], HIST[:2]]
-    assert len(arm.moves) == 4 + 2 + 2 and arm.stops == 0
+    assert len(arm.moves) == 3 + 3 + 2 and arm.stops == 0
     assert gripper.commands == ["open", "close", "open"]
-    assert [s.executed for s in res.steps] == [4, 2, 2] and all(s.completed for s in res.steps)
+    assert [s.executed for s in res.steps] == [3, 3, 2] and all(s.completed for s in res.steps)
 
 
 def test_ac1_replans_every_pose_and_history_grows_on_stop_only():
@@ -212,8 +212,8 @@ def test_ac1_replans_every_pose_and_history_grows_on_stop_only():
     # success is checked after every step: the cube is placed once the gripper opens, before
     # the release's retreat
     assert res.success and res.num_steps == 7 and len(arm.moves) == 7
-    assert [len(c) for c in planner.calls] == [0, 0, 0, 0, 1, 1, 2]
-    assert [s.completed for s in res.steps] == [False, False, False, True, False, True, False]
+    assert [len(c) for c in planner.calls] == [0, 0, 0, 1, 1, 1, 2]
+    assert [s.completed for s in res.steps] == [False, False, True, False, False, True, False]
     assert [p.history_text() for p in res.history] == HIST[:2]
     # AC=1 reaches the same poses as AC=5
     res5, _, arm5, _ = episode(action_chunk=5)
@@ -221,9 +221,9 @@ def test_ac1_replans_every_pose_and_history_grows_on_stop_only():
 
 
 def test_max_steps_without_success():
-    res, planner, arm, _ = episode(action_chunk=1, max_steps=3, success_fn=lambda: False)
-    assert res.status == "max_steps" and not res.success and res.num_steps == 3
-    assert res.history == [] and len(arm.moves) == 3
+    res, planner, arm, _ = episode(action_chunk=1, max_steps=2, success_fn=lambda: False)
+    assert res.status == "max_steps" and not res.success and res.num_steps == 2
+    assert res.history == [] and len(arm.moves) == 2
 
 
 def test_timings_by_stage():
@@ -300,17 +300,19 @@ def test_refused_far_target_never_reaches_the_arm():
 
 
 def test_refusal_mid_chunk_stops_that_chunk():
-    # Start above the cube; a keep-out box where the lift would end.
-    arm = RecordingArm(start=(-0.35, 0.10, 0.15))
-    env = envelope(keep_out=(((-0.40, 0.05, 0.17), (-0.30, 0.15, 0.30)),))
-    res, planner, arm, gripper = episode(arm=arm, env=env, action_chunk=5, max_steps=2)
-    s = res.steps[0]
-    assert s.executed == 3 and not s.completed and "keep-out box 0" in s.refused
-    assert len(arm.moves) == 3 and all(m[2] < 0.17 for m in arm.moves)
+    # A keep-out box where the transit above the bowl would end: the move's lift runs, the
+    # transit is refused.
+    box = ((-0.50, 0.20, 0.15), (-0.40, 0.30, 0.30))
+    res, planner, arm, gripper = episode(env=envelope(keep_out=(box,)), action_chunk=5, max_steps=3)
+    assert res.steps[0].executed == 3 and res.steps[0].completed  # the grasp
+    s = res.steps[1]
+    assert s.num_poses == 3 and s.executed == 1 and not s.completed and "keep-out box 0" in s.refused
+    assert len(arm.moves) == 4
+    assert not any(np.all((m[:3] >= box[0]) & (m[:3] <= box[1])) for m in arm.moves)
     assert gripper.commands == ["open", "close"]
-    assert res.history == []  # the grasp never completed
-    # the next step retries the refused lift, not the whole grasp
-    assert res.steps[1].num_poses == 1 and res.steps[1].executed == 0
+    assert [p.history_text() for p in res.history] == HIST[:1]  # the move never completed
+    # the next step retries the refused transit, not the whole move
+    assert res.steps[2].num_poses == 2 and res.steps[2].executed == 0
 
 
 def test_arm_fault_stops_safely():
@@ -333,7 +335,7 @@ def test_keyboard_interrupt_stops_the_arm_and_keeps_the_recording(tmp_path):
     assert ep.end["status"] == "interrupted" and "KeyboardInterrupt" in ep.end["reason"]
     a = ep.steps[1].arrays()
     assert a["label_images"].shape == (K, H, W) and (a["label_images"] == 2).any()
-    assert a["cloud_xyz"].shape[1] == 3 and a["key_poses"].shape == (3, 9)
+    assert a["cloud_xyz"].shape[1] == 3 and a["key_poses"].shape == (2, 9)  # the grasp's last two
     assert a["executed_poses"].shape == (1, 9)
     assert ep.steps[0].info["plan_text"] == "Grasp the <p> red cube </p>[SEG]."
 
@@ -353,7 +355,7 @@ def test_recording_of_a_full_episode(tmp_path):
     res, *_ = episode(action_chunk=5, recorder=rec)
     ep = load_episode(tmp_path)
     assert ep.complete and ep.end["status"] == "success" and ep.end["history"] == HIST
-    assert [s.info["executed"] for s in ep.steps] == [4, 2, 2]
+    assert [s.info["executed"] for s in ep.steps] == [3, 3, 2]
     assert ep.begin["action_chunk"] == 5
 
 

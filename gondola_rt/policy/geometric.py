@@ -8,8 +8,9 @@ always points down (TCP z = world -z); only the yaw varies. Nothing here reads s
 The policy is stateful in one way the learned one is not: it freezes a primitive's poses when the
 primitive starts and hands out the rest as the loop reports progress (`PolicyFeedback`), so with
 AC=1 each re-plan of the same plan continues the primitive instead of restarting it. It also keeps
-the last executed pose, which `release`, `rotate` and `move … up/down/out` start from (the cloud
-alone does not give the TCP pose precisely; label-1 points are the fallback).
+the last executed pose, which `release`, `rotate` and `move … up/down/out` start from, and where
+`move grasped object to` lifts from (the cloud alone does not give the TCP pose precisely; label-1
+points are the fallback). Each primitive's yaw is the one closest to that pose's, modulo pi.
 """
 
 from __future__ import annotations
@@ -31,11 +32,12 @@ OBSTACLE, ROBOT, OBJECT, TARGET = 0, 1, 2, 3
 class PrimitiveParams:
     approach_height: float = 0.10  # pre-grasp / pre-push TCP height above the object's top
     grasp_depth: float = 0.03  # TCP below the object's top when closing (at most half its height)
-    lift_height: float = 0.15  # lift after closing, above the grasp height
+    lift_height: float = 0.15  # "move grasped object to": the held object's bottom above the table in transit
     max_grasp_width: float = 0.15  # RG6 opens 160 mm; wider narrow sides cannot be grasped
     place_clearance: float = 0.02  # held object's bottom above the location's top
     default_hang: float = 0.05  # held object below the TCP when no grasp was seen
-    press_depth: float = 0.01  # push down: TCP below the object's top
+    press_depth: float = 0.01  # push down: fingertips below the object's top
+    fingertip_below_tcp: float = 0.015  # the RG6 fingertips reach this far below the TCP
     push_behind: float = 0.03  # push forward: start this far behind the object's back face
     finger_half: float = 0.01  # half thickness of the closed fingers along the push
     push_step: float = 0.10  # longest single push segment
@@ -245,7 +247,16 @@ class GeometricPolicy:
 
     def _grip_yaw(self, fp: Footprint) -> float:
         # Fingers close across the short side: the closing axis is perpendicular to the long side.
-        return fp.yaw if self.params.closing_axis == "y" else _fold(fp.yaw + math.pi / 2)
+        return self._near_yaw(fp.yaw if self.params.closing_axis == "y" else _fold(fp.yaw + math.pi / 2))
+
+    def _near_yaw(self, yaw: float) -> float:
+        """The yaw + k*pi closest to the last executed pose's yaw (a parallel gripper is the same
+        turned by pi): the wrist turns at most pi/2 per primitive instead of winding up towards
+        its joint limit. Without an executed pose: the yaw folded into (-pi/2, pi/2]."""
+        if self._last_pose is None:
+            return _fold(yaw)
+        ref = yaw_of(self._last_pose[3:])
+        return _wrap(ref + _fold(yaw - ref))
 
     def _current(self, action: str, xyz: NDArray, label: NDArray) -> NDArray[np.float64]:
         """The TCP pose the primitive starts from: last executed, else from the gripper points."""
@@ -273,7 +284,7 @@ class GeometricPolicy:
             fp, top = footprint(obj[:, :2]), float(np.percentile(obj[:, 2], 98))
             yaw = self._grip_yaw(fp)
             above = np.array([*fp.center, top + p.approach_height])
-            press = np.array([*fp.center, max(top - p.press_depth, floor)])
+            press = np.array([*fp.center, max(top - p.press_depth + p.fingertip_below_tcp, floor)])
             return [_pose(above, yaw, 0, 0), _pose(press, yaw, 0, 0), _pose(above, yaw, 0, 1)]
         if action == "push forward":
             return self._push_forward(xyz, label, table, floor)
@@ -282,8 +293,15 @@ class GeometricPolicy:
             fp, top = footprint(loc[:, :2]), float(np.percentile(loc[:, 2], 98))
             yaw = yaw_of(self._last_pose[3:]) if self._last_pose is not None else self._grip_yaw(fp)
             place = np.array([*fp.center, max(top + self._hang + p.place_clearance, floor)])
-            transit = place + [0, 0, p.approach_height]
-            return [_pose(transit, yaw, 0, 0), _pose(place, yaw, 0, 1)]
+            # transit with the held object's bottom >= lift_height above the table, never lower
+            # than the gripper is now; straight up first, so it clears what is around it
+            high = max(place[2] + p.approach_height, table + self._hang + p.lift_height)
+            poses = []
+            if self._last_pose is not None:
+                high = max(high, float(self._last_pose[2]))
+                if self._last_pose[2] < high - 1e-3:
+                    poses.append(_pose([*self._last_pose[:2], high], yaw, 0, 0))
+            return poses + [_pose([*place[:2], high], yaw, 0, 0), _pose(place, yaw, 0, 1)]
 
         cur = self._current(action, xyz, label)
         pos, yaw = cur[:3], yaw_of(cur[3:])
@@ -323,8 +341,10 @@ class GeometricPolicy:
         self._hang = max(grasp_z - bottom, 0.0)
         above = np.array([*fp.center, top + p.approach_height])
         at = np.array([*fp.center, grasp_z])
-        lift = at + [0, 0, p.lift_height]
-        return [_pose(above, yaw, 1, 0), _pose(at, yaw, 1, 0), _pose(at, yaw, 0, 0), _pose(lift, yaw, 0, 1)]
+        # The grasp ends closed where it closed: lifting is the next plan's job ("move grasped
+        # object to X" lifts first; "... out" pulls a handle horizontally, which a lift would tear
+        # out of the fingers).
+        return [_pose(above, yaw, 1, 0), _pose(at, yaw, 1, 0), _pose(at, yaw, 0, 1)]
 
     def _push_forward(self, xyz: NDArray, label: NDArray, table: float, floor: float) -> list[NDArray]:
         p = self.params
@@ -339,7 +359,7 @@ class GeometricPolicy:
         back = float(np.max(-(obj[:, :2] - fo.center) @ d))  # object's extent behind its centre
         top = float(np.percentile(obj[:, 2], 98))
         push_z = max(table + 0.5 * (top - table), floor)
-        yaw = _fold(math.atan2(d[1], d[0]))  # TCP x along the push: the fingers' broad face leads
+        yaw = self._near_yaw(math.atan2(d[1], d[0]))  # TCP x along the push: the fingers' broad face leads
         start = fo.center - d * (back + p.push_behind + p.finger_half)
         end = ft.center - d * (back + p.finger_half)
         travel = float((end - start) @ d)

@@ -1,0 +1,114 @@
+"""`gondola-rt --sim`: a tiny run writes valid JSON; bad options are one clear error each."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from gondola_rt.cli import main
+
+
+def _error(capsys, argv):
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 2
+    return capsys.readouterr().err.strip().splitlines()[-1]
+
+
+def test_help_describes_what_exists(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    for opt in ("--sim", "--task", "--level", "--episodes", "--seed", "--planner", "--policy", "--ac", "--cams",
+                "--record", "--out", "--jobs", "fusion-demo"):
+        assert opt in out
+    assert "bundle" not in out.lower() and "onnx" not in out.lower()  # not available yet: not advertised
+
+
+def test_help_needs_no_pybullet():
+    code = ("import sys; from gondola_rt.cli import main\n"
+            "try: main(['--help'])\nexcept SystemExit: pass\n"
+            "assert 'pybullet' not in sys.modules and 'gondola_rt._core' not in sys.modules")
+    subprocess.run([sys.executable, "-c", code], check=True, capture_output=True)
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--task", "pick_cube+0"], "--task needs --sim"),
+        (["--episodes", "3"], "--episodes needs --sim"),
+        (["--planner", "oracle", "--seed", "4"], "--seed needs --sim"),
+        (["--sim", "--task", "pick_cub+0"], "--task: unknown task(s) 'pick_cub+0' (known: pick_cube+0"),
+        (["--sim", "--task", "pick_cube+0,nope"], "unknown task(s) 'nope'"),
+        (["--sim", "--level", "5"], "--level '5': levels are 1, 2, 3, 4"),
+        (["--sim", "--ac", "3"], "--ac '3': the action chunk is 1"),
+        (["--sim", "--ac", "1,x"], "--ac 'x'"),
+        (["--sim", "--planner", "bundles/gondola-2b"], "--planner 'bundles/gondola-2b': the ONNX planner"),
+        (["--sim", "--policy", "policy.onnx"], "--policy 'policy.onnx': the learned ONNX policy"),
+        (["--sim", "--cams", "d435x4"], "--cams 'd435x4': unknown cell 'd435x4'"),
+        (["--sim", "--episodes", "0"], "argument --episodes: expected a positive integer, got 0"),
+        (["--sim", "--jobs", "two"], "argument --jobs: expected a positive integer, got 'two'"),
+        (["--sim", "fusion-demo"], "--sim cannot be combined with the 'fusion-demo' subcommand"),
+    ],
+)
+def test_bad_options_are_clear_errors(capsys, argv, message):
+    assert message in _error(capsys, argv)
+
+
+def test_out_must_not_be_a_directory(capsys, tmp_path):
+    assert f"--out {str(tmp_path)!r} is a directory" in _error(capsys, ["--sim", "--out", str(tmp_path)])
+
+
+def test_record_refuses_to_overwrite(capsys, tmp_path):
+    ep = tmp_path / "push_button+0" / "seed0002_ac1"
+    ep.mkdir(parents=True)
+    (ep / "episode.jsonl").write_text("{}\n")
+    msg = _error(capsys, ["--sim", "--task", "push_button+0", "--seed", "2", "--record", str(tmp_path)])
+    assert "already holds a recording of push_button+0 seed 2 AC=1" in msg
+
+
+def test_list_tasks(capsys):
+    assert main(["--sim", "--list-tasks"]) == 0
+    out = capsys.readouterr().out
+    assert "L1  pick_cube+0" in out and "L1  open_drawer+0" in out
+
+
+def test_tiny_run_writes_valid_json(capsys, tmp_path):
+    pytest.importorskip("pybullet")
+    pytest.importorskip("gondola_rt._core")
+    out = tmp_path / "r" / "results.json"
+    rc = main(["--sim", "--task", "push_button+0", "--cams", "gembench4", "--ac", "1,5", "--seed", "3",
+               "--out", str(out)])
+    assert rc == 0
+    captured = capsys.readouterr()
+    assert "push_button+0 seed 3 AC=1: SUCCESS" in captured.err and "AC=5" in captured.err
+    assert "level 1 (1 task)" in captured.out and "observe" in captured.out
+    doc = json.loads(out.read_text())
+    assert doc["format"] == "gondola-rt-sim-results/1" and not doc["interrupted"]
+    assert doc["config"]["tasks"] == ["push_button+0"] and doc["config"]["action_chunks"] == [1, 5]
+    assert doc["config"]["cams"] == "gembench4" and doc["config"]["planner"] == "oracle"
+    assert [(e["seed"], e["action_chunk"], e["success"]) for e in doc["episodes"]] == [(3, 1, True), (3, 5, True)]
+    assert set(doc["summary"]) == {"1", "5"}
+    assert doc["summary"]["1"]["levels"]["1"]["success_rate"] == 1.0
+    assert set(doc["summary"]["5"]["all"]["step_ms"]) == {"observe", "plan", "fuse", "policy", "execute"}
+
+
+def test_demo_runs_one_episode_per_level(capsys, tmp_path):
+    """What CI runs: `gondola-rt --sim` with no task or level (here on the faster camera layout)."""
+    pytest.importorskip("pybullet")
+    pytest.importorskip("gondola_rt._core")
+    from gondola_rt.sim.tasks import all_tasks
+
+    out = tmp_path / "demo.json"
+    assert main(["--sim", "--cams", "gembench4", "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "demo (no --task or --level given)" in err
+    doc = json.loads(out.read_text())
+    levels = sorted({t.level for t in all_tasks().values()})
+    assert doc["config"]["demo"] and sorted(doc["config"]["levels"].values()) == levels
+    assert doc["config"]["action_chunks"] == [1, 5]
+    assert len(doc["episodes"]) == 2 * len(levels) and all(e["status"] != "error" for e in doc["episodes"])
