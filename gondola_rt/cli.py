@@ -68,6 +68,21 @@ def _add_sim_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--jobs", type=_positive, metavar="N", help="run episodes in N worker processes (default: 1)")
 
 
+def _add_robot_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group(
+        "real cell (--robot)",
+        "The UR5 + RG6 + RealSense cell described by the cell file. Today: the preflight (--check).",
+    )
+    g.add_argument("--robot", metavar="ur5", help="drive the real cell with this arm (only 'ur5')")
+    g.add_argument("--host", metavar="IP", help="the robot controller's address (default: the cell file's)")
+    g.add_argument("--gripper-host", metavar="IP", help="the RG6 Compute Box's address (default: the cell file's)")
+    g.add_argument("--cell", default="d435x3", metavar="NAME|PATH",
+                   help="cell file: a built-in name (d435x3, gembench4) or a path (default: %(default)s)")
+    g.add_argument("--check", action="store_true",
+                   help="preflight: reach the robot, its dashboard state, the gripper and every camera; "
+                   "one line each with the fix")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="gondola-rt",
@@ -76,6 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
         "an episode raised an error, 2 for bad options, 130 when interrupted.",
     )
     _add_sim_options(p)
+    _add_robot_options(p)
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     demo = sub.add_parser(
         "fusion-demo",
@@ -105,6 +121,18 @@ def _sim(parser: argparse.ArgumentParser, args: argparse.Namespace, argv: Sequen
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.command is None and args.robot:
+        if args.sim:
+            parser.error("--robot and --sim are exclusive")
+        from gondola_rt import robot_run
+
+        try:
+            return robot_run.run(args)
+        except robot_run.RobotOptionError as e:
+            parser.error(str(e))
+    for opt in ("check", "host", "gripper_host"):
+        if getattr(args, opt):
+            parser.error(f"--{opt.replace('_', '-')} needs --robot")
     if args.command is None:
         # the sim options share the top level with the subcommands: they need --sim
         given = [o for o in SIM_OPTIONS if getattr(args, o, None) not in (None, False)]

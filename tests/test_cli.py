@@ -112,3 +112,30 @@ def test_demo_runs_one_episode_per_level(capsys, tmp_path):
     assert doc["config"]["demo"] and sorted(doc["config"]["levels"].values()) == levels
     assert doc["config"]["action_chunks"] == [1, 5]
     assert len(doc["episodes"]) == 2 * len(levels) and all(e["status"] != "error" for e in doc["episodes"])
+
+
+def test_robot_check_reports_every_part_and_fails(capsys):
+    # Loopback only: nothing listens on these ports, and no RealSense is attached.
+    rc = main(["--robot", "ur5", "--cams", "3", "--check", "--host", "127.0.0.1", "--gripper-host", "127.0.0.1"])
+    out = capsys.readouterr().out
+    assert rc == 1
+    for name in ("robot.rtde", "robot.dashboard", "gripper", "camera.front_left", "camera.overhead"):
+        assert f"FAIL  {name}" in out
+    assert out.strip().splitlines()[-1].startswith("preflight: ")
+
+
+def test_robot_run_without_planner_says_so(capsys):
+    assert main(["--robot", "ur5", "--host", "127.0.0.1"]) == 2
+    assert "ONNX Gondola planner, which is not available yet" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--robot", "ur5", "--cams", "7"], "has 3 cameras"),
+    (["--robot", "kuka"], "only 'ur5'"),
+    (["--check"], "--check needs --robot"),
+    (["--robot", "ur5", "--sim"], "exclusive"),
+])
+def test_robot_option_errors(capsys, argv, message):
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 2 and message in capsys.readouterr().err
