@@ -13,8 +13,9 @@ from typing import TYPE_CHECKING
 
 from gondola_rt.sim.tasks.base import PlanStep, Task, register
 from gondola_rt.sim.tasks.colors import SEEN_COLORS, UNSEEN_COLORS, object_phrase, rgba
-from gondola_rt.sim.tasks.novel_objects import add_star, add_toy_car, layout, sample_graspable
+from gondola_rt.sim.tasks.novel_objects import add_star, add_toy_car, layout
 from gondola_rt.sim.tasks.objects import (
+    GRASP_CLEARANCE,
     Placer,
     add_bowl,
     bottom_z,
@@ -80,7 +81,7 @@ class PickCylinder(_L2):
         colors = self.colors(3)
         self.color = colors[0]
         place = Placer(self.rng)
-        x, y = sample_graspable(place, CYLINDER_R + 0.01, what="cylinder")
+        x, y = place.sample(CYLINDER_R + 0.01, what="cylinder", clearance=GRASP_CLEARANCE)
         self.table = cell.cell.table_height
         cell.add_cylinder("cylinder", CYLINDER_R, CYLINDER_H, (x, y, self.table + CYLINDER_H / 2),
                           color=rgba(self.color), mass=0.08)
@@ -113,7 +114,7 @@ class PutStarInBowl(_L2):
         self.star_color, self.bowl_color = c[0], c[1]
         def spots(place: Placer) -> tuple:
             bowl = place.sample(self.INNER / 2 + 0.02, what="bowl")
-            return bowl, sample_graspable(place, 0.045, bowl, (0.21, 0.32), "star")
+            return bowl, place.sample_near(bowl, 0.045, (0.21, 0.32), "star", clearance=GRASP_CLEARANCE)
 
         place, (bowl_xy, star_xy) = layout(self.rng, spots)
         add_bowl(cell, "bowl", bowl_xy, rgba(self.bowl_color), inner=self.INNER, yaw=self.yaw())
@@ -161,7 +162,7 @@ class StackToyOnBlock(_L2):
         th = cell.cell.table_height
         def spots(place: Placer) -> tuple:
             block = place.sample(0.045, what="block")
-            return block, sample_graspable(place, 0.05, block, (0.2, 0.32), "toy car")
+            return block, place.sample_near(block, 0.05, (0.2, 0.32), "toy car", clearance=GRASP_CLEARANCE)
 
         place, (block_xy, toy_xy) = layout(self.rng, spots)
         cell.add_box("block", (BLOCK, BLOCK, BLOCK), (block_xy[0], block_xy[1], th + BLOCK / 2),

@@ -16,8 +16,9 @@ from typing import TYPE_CHECKING
 
 from gondola_rt.sim.tasks.base import PlanStep, Task, register
 from gondola_rt.sim.tasks.colors import SEEN_COLORS, object_phrase, rgba
-from gondola_rt.sim.tasks.novel_objects import PressOrder, layout, sample_graspable
+from gondola_rt.sim.tasks.novel_objects import PressOrder, layout
 from gondola_rt.sim.tasks.objects import (
+    GRASP_CLEARANCE,
     Placer,
     add_bowl,
     bottom_z,
@@ -81,7 +82,8 @@ class StackThreeBlocks(_L4):
         c = self.colors(4)
         self.color = dict(zip(self.ROLES, c))
         def spots(place: Placer) -> list:
-            return [place.sample(0.04, what="block")] + [sample_graspable(place, 0.035, what="block") for _ in range(2)]
+            grasped = [place.sample(0.035, what="block", clearance=GRASP_CLEARANCE) for _ in range(2)]
+            return [place.sample(0.04, what="block")] + grasped
 
         place, xys = layout(self.rng, spots)
         for role, xy in zip(self.ROLES, xys):
@@ -127,7 +129,8 @@ class PutTwoInBox(_L4):
         th = cell.cell.table_height
         def spots(place: Placer) -> list:
             box = place.sample(self.INNER / 2 + 0.02, x_range=(0.35, 0.65), what="box")
-            return [box] + [sample_graspable(place, 0.03, box, (0.22, 0.36), what) for what in self.ITEMS]
+            return [box] + [place.sample_near(box, 0.03, (0.22, 0.36), what, clearance=GRASP_CLEARANCE)
+                            for what in self.ITEMS]
 
         place, (box_xy, cube_xy, xy) = layout(self.rng, spots)
         add_bowl(cell, "box", box_xy, rgba(self.color["box"]), inner=self.INNER, height=self.HEIGHT, yaw=self.yaw())

@@ -35,32 +35,6 @@ def _shade(color: Color, k: float) -> tuple[float, float, float, float]:
 
 # --- placement ------------------------------------------------------------------------------------
 
-# The open RG6's pads reach this far from the TCP across the closing axis (80 mm to the inner face
-# plus the 14 mm pad): nothing may stand within it around an object the arm grasps, or the
-# descending fingers land on it.
-FINGER_REACH = 0.095
-
-
-def sample_graspable(place: Placer, radius: float, near: Sequence[float] | None = None,
-                     dist: tuple[float, float] | None = None, what: str = "object") -> tuple[float, float]:
-    """A free xy for an object the arm will grasp: the object (`radius`) inside the placer's
-    ranges, and the circle the open fingers sweep (`FINGER_REACH`) clear of everything placed;
-    that circle is reserved. With `near`/`dist`: at a distance in `dist` from `near`."""
-    xr, yr = place.x_range, place.y_range
-    for _ in range(place.tries):
-        if near is None:
-            xy = (float(place.rng.uniform(xr[0] + radius, xr[1] - radius)),
-                  float(place.rng.uniform(yr[0] + radius, yr[1] - radius)))
-        else:
-            a, d = float(place.rng.uniform(-math.pi, math.pi)), float(place.rng.uniform(*dist))  # type: ignore[misc]
-            xy = (float(near[0]) + d * math.cos(a), float(near[1]) + d * math.sin(a))
-            if not (xr[0] + radius <= xy[0] <= xr[1] - radius and yr[0] + radius <= xy[1] <= yr[1] - radius):
-                continue
-        if place.free(xy, max(radius, FINGER_REACH)):
-            place.reserve(xy, max(radius, FINGER_REACH))
-            return xy
-    raise PlacementError(f"no free spot for a graspable {what} after {place.tries} tries ({len(place.taken)} placed)")
-
 
 def layout(rng: Any, place_all: Callable[[Placer], Any], attempts: int = 50, **placer: Any) -> tuple[Placer, Any]:
     """Runs `place_all(placer)` on fresh placers (same rng, so seeded) until it finds room for
