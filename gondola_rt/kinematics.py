@@ -265,6 +265,49 @@ def ik(
     return sols[0] if len(sols) else None
 
 
+class LineIKError(ValueError):
+    """A straight TCP line that the arm cannot follow; the message says where and why."""
+
+
+def line_ik_path(
+    q0: ArrayLike,
+    base_from_start: NDArray[np.float64],
+    base_from_goal: NDArray[np.float64],
+    flange_from_tcp: NDArray[np.float64] = FLANGE_FROM_TCP,
+    *,
+    pos_step: float,
+    ang_step: float,
+    max_jump: float,
+    lower: ArrayLike = JOINT_LOWER,
+    upper: ArrayLike = JOINT_UPPER,
+) -> NDArray[np.float64]:
+    """Joints along the straight TCP line start → goal (orientation slerped), as moveL follows it:
+    one IK solution every `pos_step` metres / `ang_step` radians, each nearest the previous one.
+    Raises LineIKError where there is no solution or a joint jumps more than `max_jump` rad."""
+    p0, p1 = base_from_start[:3, 3], base_from_goal[:3, 3]
+    r0, r1 = quat_from_matrix(base_from_start), quat_from_matrix(base_from_goal)
+    dist = float(np.linalg.norm(p1 - p0))
+    n = max(2, int(math.ceil(max(dist / pos_step, quat_angle(r0, r1) / ang_step))))
+    path = [np.asarray(q0, dtype=np.float64)]
+    for i in range(1, n + 1):
+        s = i / n
+        t = np.eye(4)
+        t[:3, :3] = matrix_from_quat(quat_slerp(r0, r1, s))
+        t[:3, 3] = p0 + s * (p1 - p0)
+        q = ik(t, path[-1], flange_from_tcp, lower, upper)
+        if q is None:
+            where = "the target" if i == n else f"{100 * s:.0f}% along the line"
+            raise LineIKError(f"no IK solution at {where} (x={t[:3, 3].round(4).tolist()})")
+        jump = float(np.abs(q - path[-1]).max())
+        if jump > max_jump:
+            raise LineIKError(
+                f"the line passes a singularity or a configuration change {100 * s:.0f}% along it "
+                f"(joint jump {jump:.2f} rad)"
+            )
+        path.append(q)
+    return np.array(path)
+
+
 # --- rotations: xyzw quaternions, rotation vectors, matrices -------------------------------------
 
 

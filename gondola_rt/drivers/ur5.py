@@ -729,19 +729,11 @@ class UR5Arm:
     def _safe_stop(self, why: str) -> None:
         """Stop the arm and end the control script; never raises."""
         log.warning("UR5 %s: safe stop: %s", self.host, why)
+        self.stop()
         if self.dry_run:
-            self._send("stopL", self.stop_accel)
             self._send("stopScript")
-            return
-        if self._control is None or self._lost or self._worker.stuck:
-            if self._lost:
-                self._dashboard_stop()
-            return
-        try:
-            self._stop_motion()
-        except Exception as e:
-            log.warning("UR5 %s: stopL failed: %s", self.host, e)
-        self._end_script()
+        elif self._control is not None and not self._lost and not self._worker.stuck:
+            self._end_script()
 
     def stop(self) -> None:
         """Stop the arm where it is (stopL); the control script keeps running. Never raises."""

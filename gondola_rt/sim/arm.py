@@ -117,28 +117,13 @@ class SimArm:
         q0 = self.joints()
         start = kin.tcp_from_joints(q0, self.flange_from_tcp)
         goal = kin.matrix_from_pose(pose)
-        p0, p1 = start[:3, 3], goal[:3, 3]
-        r0, r1 = kin.quat_from_matrix(start), kin.quat_from_matrix(goal)
-        dist = float(np.linalg.norm(p1 - p0))
-        ang = kin.quat_angle(r0, r1)
-        n = max(2, int(math.ceil(max(dist / 0.005, ang / 0.02))))
-        path = [q0]
-        for i in range(1, n + 1):
-            s = i / n
-            t = np.eye(4)
-            t[:3, :3] = kin.matrix_from_quat(kin.quat_slerp(r0, r1, s))
-            t[:3, 3] = p0 + s * (p1 - p0)
-            q = kin.ik(t, path[-1], self.flange_from_tcp, self.lower, self.upper)
-            if q is None:
-                where = "the target" if i == n else f"{100 * s:.0f}% along the line"
-                return self._fail(f"no IK solution at {where} (x={t[:3, 3].round(3).tolist()})")
-            if np.abs(q - path[-1]).max() > 0.3:
-                return self._fail(
-                    f"the line passes a singularity or a configuration change {100 * s:.0f}% along it "
-                    f"(joint jump {np.abs(q - path[-1]).max():.2f} rad)"
-                )
-            path.append(q)
-        qpath = np.array(path)
+        try:
+            qpath = kin.line_ik_path(q0, start, goal, self.flange_from_tcp, pos_step=0.005, ang_step=0.02,
+                                     max_jump=0.3, lower=self.lower, upper=self.upper)
+        except kin.LineIKError as e:
+            return self._fail(str(e))
+        dist = float(np.linalg.norm(goal[:3, 3] - start[:3, 3]))
+        ang = kin.quat_angle(kin.quat_from_matrix(start), kin.quat_from_matrix(goal))
         # unit-path speed and acceleration: the tightest of TCP, rotation and joint-speed limits
         seg = np.abs(np.diff(qpath, axis=0)).sum(axis=0)  # joint travel per joint
         vs = [v / dist if dist > 1e-6 else math.inf, w / ang if ang > 1e-6 else math.inf]

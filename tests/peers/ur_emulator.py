@@ -286,27 +286,15 @@ class Motion:
 def plan_movel(q0: np.ndarray, tcp: np.ndarray, target_ur: Sequence[float], v: float, a: float, owner: str) -> Motion:
     start = kin.flange_from_joints(q0) @ tcp
     goal = kin.matrix_from_ur_pose(np.asarray(target_ur, dtype=np.float64))
-    p0, p1 = start[:3, 3], goal[:3, 3]
-    r0, r1 = kin.quat_from_matrix(start), kin.quat_from_matrix(goal)
-    dist = float(np.linalg.norm(p1 - p0))
-    ang = kin.quat_angle(r0, r1)
-    n = max(2, int(math.ceil(max(dist / 0.01, ang / 0.05))))
-    path = [q0]
-    for i in range(1, n + 1):
-        s = i / n
-        t = np.eye(4)
-        t[:3, :3] = kin.matrix_from_quat(kin.quat_slerp(r0, r1, s))
-        t[:3, 3] = p0 + s * (p1 - p0)
-        q = kin.ik(t, path[-1], tcp)
-        if q is None:
-            where = "the target" if i == n else f"{100 * s:.0f}% along the line"
-            raise ScriptError(f"movel: no inverse kinematics solution at {where} p{np.round(t[:3, 3], 4).tolist()}")
-        if np.abs(q - path[-1]).max() > 0.5:
-            raise ScriptError(f"movel: the line passes a singularity {100 * s:.0f}% along it")
-        path.append(q)
+    try:
+        path = kin.line_ik_path(q0, start, goal, tcp, pos_step=0.01, ang_step=0.05, max_jump=0.5)
+    except kin.LineIKError as e:
+        raise ScriptError(f"movel: {e}") from None
+    dist = float(np.linalg.norm(goal[:3, 3] - start[:3, 3]))
+    ang = kin.quat_angle(kin.quat_from_matrix(start), kin.quat_from_matrix(goal))
     w = 1.0  # rad/s: a rotation-dominated moveL is timed at this orientation speed (emulator choice)
     length = max(dist, ang * v / w, 1e-6)
-    return Motion("movel", np.array(path), length, v, a, list(map(float, target_ur)), owner)
+    return Motion("movel", path, length, v, a, list(map(float, target_ur)), owner)
 
 
 def plan_movej(q0: np.ndarray, q1: Sequence[float], v: float, a: float, owner: str) -> Motion:
