@@ -23,6 +23,7 @@ from gondola_rt.sim.tasks.objects import (
     bottom_z,
     held_by_gripper,
     inside_xy,
+    resting_in,
     resting_on,
     touches_robot,
     yaw_quat,
@@ -155,13 +156,7 @@ class PutCubeInBowl(_L1):
         ]
 
     def success(self, cell: "SimCell") -> bool:
-        center = cell.object_pose("cube")[:2]
-        return (
-            inside_xy(cell, center, "bowl")
-            and bottom_z(cell, "cube") < self.rim
-            and cell.in_contact("cube", "bowl")
-            and not touches_robot(cell, "cube")
-        )
+        return resting_in(cell, "cube", "bowl", self.rim)
 
 
 @register

@@ -20,7 +20,7 @@ from gondola_rt.sim.tasks.objects import (
     add_bowl,
     bottom_z,
     held_by_gripper,
-    inside_xy,
+    resting_in,
     resting_on,
     touches_robot,
     yaw_quat,
@@ -138,12 +138,7 @@ class PutStarInBowl(_L2):
         ]
 
     def success(self, cell: "SimCell") -> bool:
-        return (
-            inside_xy(cell, cell.object_pose("star")[:2], "bowl")
-            and bottom_z(cell, "star") < self.rim
-            and cell.in_contact("star", "bowl")
-            and not touches_robot(cell, "star")
-        )
+        return resting_in(cell, "star", "bowl", self.rim)
 
 
 @register

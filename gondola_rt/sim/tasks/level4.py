@@ -21,8 +21,7 @@ from gondola_rt.sim.tasks.objects import (
     GRASP_CLEARANCE,
     Placer,
     add_bowl,
-    bottom_z,
-    inside_xy,
+    resting_in,
     resting_on,
     touches_robot,
     yaw_quat,
@@ -154,13 +153,8 @@ class PutTwoInBox(_L4):
                 + _pick_and_place(p["cylinder"], ("cylinder",), p["box"], ("box",)))
 
     def in_box(self, cell: "SimCell", name: str) -> bool:
-        others = [n for n in ("box",) + self.ITEMS if n != name]
-        return (
-            inside_xy(cell, cell.object_pose(name)[:2], "box")
-            and bottom_z(cell, name) < self.rim
-            and any(cell.in_contact(name, o) for o in others)
-            and not touches_robot(cell, name)
-        )
+        others = [n for n in self.ITEMS if n != name]
+        return resting_in(cell, name, "box", self.rim, supports=others)
 
     def success(self, cell: "SimCell") -> bool:
         return all(self.in_box(cell, n) for n in self.ITEMS)

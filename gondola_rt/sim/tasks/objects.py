@@ -212,6 +212,17 @@ def bottom_z(cell: "SimCell", name: str) -> float:
     return float(cell.aabb(name)[0, 2])
 
 
+def resting_in(cell: "SimCell", item: str, container: str, rim: float, supports: Sequence[str] = ()) -> bool:
+    """`item` has been put into `container`: its centre is inside the footprint, its bottom below
+    `rim`, it touches the container (or one of `supports`), and the robot has let go of it."""
+    return (
+        inside_xy(cell, cell.object_pose(item)[:2], container)
+        and bottom_z(cell, item) < rim
+        and any(cell.in_contact(item, o) for o in (container, *supports))
+        and not touches_robot(cell, item)
+    )
+
+
 def inside_xy(cell: "SimCell", point_xy: Sequence[float], region: str, margin: float = 0.0) -> bool:
     """Whether a point lies inside a (yaw-rotated) square region object's footprint less `margin`,
     using the region's `inner` (bowl) or `size_xy` (target) metadata, else its AABB."""
