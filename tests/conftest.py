@@ -1,8 +1,7 @@
-"""Shared fixtures for the fusion tests: cached scenes, the Rust core (skip if not built), runners."""
+"""Shared fixtures for the fusion tests: cached scenes, the Rust core, runners."""
 
 from __future__ import annotations
 
-import functools
 import pathlib
 import sys
 
@@ -15,33 +14,15 @@ sys.path.insert(0, str(_HERE))  # fusion_reference
 sys.path.append(str(_HERE.parent))
 
 import fusion_reference as ref  # noqa: E402
-from gondola_rt.scenes import make_scene  # noqa: E402
-
-@functools.lru_cache(maxsize=None)
-def cached_scene(layout: str = "d435x3", seed: int = 0, holes: float = 0.02, noise_m: float = 0.0, mask_errors: bool = False):
-    return make_scene(layout, seed, holes=holes, noise_m=noise_m, mask_errors=mask_errors)
-
-
-def default_params(scene, **overrides) -> ref.FuseParams:
-    base = dict(workspace_min=scene.workspace_min, workspace_max=scene.workspace_max, table_height=scene.table_height)
-    base.update(overrides)
-    return ref.FuseParams(**base)
-
-
-_REF_CACHE: dict = {}
-
-
-def reference_fuse(scene, params: ref.FuseParams, seed: int = 0, with_robot: bool = True) -> dict:
-    key = (id(scene), params, seed, with_robot)
-    if key not in _REF_CACHE:
-        _REF_CACHE[key] = (scene, ref.fuse_scene(scene, params, seed, with_robot))  # keep scene alive: id stays unique
-    return _REF_CACHE[key][1]
+from fusion_cases import cached_scene, default_params, reference_fuse  # noqa: E402
 
 
 @pytest.fixture(scope="session")
 def core():
-    """The Rust extension; tests that need it skip until the lead has built and installed it."""
-    return pytest.importorskip("gondola_rt._core")
+    """The Rust extension (built by `pip install -e .`; a missing build is an error, not a skip)."""
+    import gondola_rt._core as core
+
+    return core
 
 
 @pytest.fixture(scope="session")

@@ -10,7 +10,7 @@ import dataclasses
 import fusion_reference as ref
 import numpy as np
 import pytest
-from conftest import cached_scene, default_params, reference_fuse
+from fusion_cases import cached_scene, default_params, reference_fuse
 
 LAYOUTS = ["d435x3", "gembench4"]
 NO_SAMPLING = 10**6

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import fusion_reference as ref
 import numpy as np
-from conftest import cached_scene, default_params, reference_fuse
+from fusion_cases import cached_scene, default_params, reference_fuse
 from hypothesis import Phase, given, settings
 from hypothesis import strategies as st
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import fusion_reference as ref
 import numpy as np
 import pytest
-from conftest import cached_scene
+from fusion_cases import cached_scene
 from hypothesis import Phase, given, settings
 from hypothesis import strategies as st
 

@@ -51,7 +51,7 @@ def test_urdf_tree_matches_dh_kinematics() -> None:
 
 
 def test_fk_matches_pybullet_link_states() -> None:
-    p = pytest.importorskip("pybullet")
+    import pybullet as p
     desc = parse_urdf(URDF)
     shapes = robot_shapes(desc)
     names = shapes.link_names + ("tcp",)

@@ -105,7 +105,7 @@ def test_bad_ground_truth_fails_at_construction():
 
 
 def test_with_the_simulator_masks():
-    pytest.importorskip("pybullet")
+    import pybullet  # noqa: F401  (a missing extra is a failure, not a skip)
     from gondola_rt.cell import load_cell
     from gondola_rt.sim.cameras import SimCameras
     from gondola_rt.sim.runner import episode_rng

@@ -156,7 +156,7 @@ def test_ok_iff_inside_box_and_above_table(xyz):
 
 
 def test_from_the_real_cell_file():
-    cell_mod = pytest.importorskip("gondola_rt.cell")
+    import gondola_rt.cell as cell_mod
     cell = cell_mod.load_cell("d435x3")
     env = SafetyEnvelope.from_cell(cell)
     lim = env.limits

@@ -10,7 +10,7 @@ import time
 import fusion_reference as ref
 import numpy as np
 import pytest
-from conftest import cached_scene, default_params, reference_fuse
+from fusion_cases import cached_scene, default_params, reference_fuse
 
 from gondola_rt import scenes
 from gondola_rt.scenes import make_scene, render_view, transform_scene

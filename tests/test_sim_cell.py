@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-pytest.importorskip("pybullet")
+import pybullet  # noqa: F401  (a missing extra is a failure, not a skip)
 
 from gondola_rt import kinematics as kin  # noqa: E402
 from gondola_rt.cell import load_cell  # noqa: E402

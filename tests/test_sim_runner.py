@@ -7,8 +7,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-pytest.importorskip("pybullet")
-pytest.importorskip("gondola_rt._core")
+import pybullet  # noqa: F401  (a missing extra is a failure, not a skip)
+import gondola_rt._core  # noqa: F401  (a missing extra is a failure, not a skip)
 
 from gondola_rt.loop import STAGES  # noqa: E402
 from gondola_rt.record import load_episode  # noqa: E402

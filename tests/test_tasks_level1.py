@@ -8,7 +8,7 @@ import re
 import numpy as np
 import pytest
 
-pytest.importorskip("pybullet")
+import pybullet  # noqa: F401  (a missing extra is a failure, not a skip)
 
 from gondola_rt.cell import load_cell  # noqa: E402
 from gondola_rt.plan_text import ACTIONS, format_plan, parse_plan  # noqa: E402

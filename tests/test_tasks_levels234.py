@@ -10,7 +10,7 @@ import string
 import numpy as np
 import pytest
 
-pytest.importorskip("pybullet")
+import pybullet  # noqa: F401  (a missing extra is a failure, not a skip)
 
 from gondola_rt.cell import load_cell  # noqa: E402
 from gondola_rt.plan_text import ACTIONS, format_plan, parse_plan  # noqa: E402
@@ -368,7 +368,7 @@ def build_names(cell: SimCell, seed: int) -> list[str]:
 @pytest.mark.parametrize("name", ["stack_toy_on_block+0", "open_swivel_lid+0", "push_buttons_in_order+0"])
 def test_fixed_seed_episode_succeeds_end_to_end(name):
     """Oracle planner + geometric policy in the closed loop (GemBench cameras, AC=5, seed 0)."""
-    pytest.importorskip("gondola_rt._core")
+    import gondola_rt._core  # noqa: F401  (a missing extra is a failure, not a skip)
     from gondola_rt.sim.runner import EpisodeSpec, SimContext
 
     out = SimContext("gembench4", fusion_threads=1).run(EpisodeSpec(name, 0, 5))
