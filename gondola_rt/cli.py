@@ -32,7 +32,7 @@ def _add_sim_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group(
         "simulation (--sim)",
         "Run task episodes in the pybullet stand-in of the cell: observe, plan (ground-truth plan and "
-        "masks), fuse (Rust core), act (geometric primitives) under the safety envelope, re-plan. Prints "
+        "masks, or the ONNX planner of --planner BUNDLE), fuse (Rust core), act (geometric primitives) under the safety envelope, re-plan. Prints "
         "progress, a per-task and per-level success table with the time per loop step by stage, and "
         "writes the results as JSON. Without --task or --level it runs a short demo: one episode of the "
         "first task of each level, at AC=1 and AC=5 unless --ac is given.",
@@ -47,11 +47,14 @@ def _add_sim_options(p: argparse.ArgumentParser) -> None:
                    help="episodes per task and action chunk, seeds S..S+N-1 (default: 1)")
     g.add_argument("--seed", type=int, default=SIM_DEFAULTS["seed"], metavar="S",
                    help="first scene seed (default: %(default)s)")
-    g.add_argument("--planner", default=SIM_DEFAULTS["planner"], metavar="oracle",
-                   help="the planner: 'oracle' = the task's ground-truth plan with the simulator's masks "
-                   "(the only one for now)")
-    g.add_argument("--policy", default=SIM_DEFAULTS["policy"], metavar="geometric",
-                   help="the motion policy: 'geometric' = primitives from the labelled cloud (the only one for now)")
+    g.add_argument("--planner", default=SIM_DEFAULTS["planner"], metavar="oracle|BUNDLE",
+                   help="the planner: 'oracle' = the task's ground-truth plan with the simulator's masks; or a "
+                   "model bundle directory written by export/to_onnx.py = the ONNX Gondola planner (execution "
+                   "provider: GONDOLA_EP=cpu|cuda|tensorrt, default the best available) (default: oracle)")
+    g.add_argument("--policy", default=SIM_DEFAULTS["policy"], metavar="geometric|BUNDLE",
+                   help="the motion policy: 'geometric' = primitives from the labelled cloud; or a model bundle "
+                   "directory with a policy graph = the learned 3D-LOTUS++ policy on ONNX (docs/policy.md; random "
+                   "weights only test the plumbing) (default: geometric)")
     g.add_argument("--ac", action="append", metavar="1|5",
                    help="action chunk: re-plan after 1 or after up to 5 key poses; '1,5' runs both (default: 1; the "
                    "demo runs both)")
@@ -71,16 +74,29 @@ def _add_sim_options(p: argparse.ArgumentParser) -> None:
 def _add_robot_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group(
         "real cell (--robot)",
-        "The UR5 + RG6 + RealSense cell described by the cell file. Today: the preflight (--check).",
+        "The UR5 + RG6 + RealSense cell described by the cell file: the preflight (--check); the live loop "
+        "(needs the Gondola planner: --planner BUNDLE, a model bundle written by export/to_onnx.py, and "
+        "--instruction), also as a --dry-run that logs every command instead of sending it; and --sim-cell, "
+        "a sim task with the arm and gripper driven through their real clients against the UR and RG6 "
+        "emulators (tests/peers). --ac, --max-steps, --record and --seed apply; --cams is a camera count.",
     )
     g.add_argument("--robot", metavar="ur5", help="drive the real cell with this arm (only 'ur5')")
     g.add_argument("--host", metavar="IP", help="the robot controller's address (default: the cell file's)")
     g.add_argument("--gripper-host", metavar="IP", help="the RG6 Compute Box's address (default: the cell file's)")
+    g.add_argument("--gripper-port", type=_positive, metavar="PORT",
+                   help="the Compute Box's Modbus TCP port (default: the cell file's, 502)")
     g.add_argument("--cell", default="d435x3", metavar="NAME|PATH",
                    help="cell file: a built-in name (d435x3, gembench4) or a path (default: %(default)s)")
     g.add_argument("--check", action="store_true",
                    help="preflight: reach the robot, its dashboard state, the gripper and every camera; "
                    "one line each with the fix")
+    g.add_argument("--instruction", metavar="TEXT", help="what the robot should do (the live loop)")
+    g.add_argument("--dry-run", action="store_true",
+                   help="run the loop on the live sensors and robot state; the arm and gripper commands are "
+                   "checked by the safety envelope and logged (with the poses), never sent")
+    g.add_argument("--sim-cell", action="store_true",
+                   help="the emulator run: --task NAME in the pybullet stand-in, the arm moved through ur_rtde "
+                   "(--host 127.0.0.1), the gripper through Modbus, the cameras and oracle planner from the sim")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -103,7 +119,54 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--threads", type=int, default=0, help="fusion threads, 0 = all cores (default: %(default)s)")
     demo.add_argument("--seed", type=int, default=0, help="scene and sampling seed (default: %(default)s)")
     demo.set_defaults(func=_fusion_demo)
+    _add_calibrate(sub)
     return p
+
+
+def _add_calibrate(sub: "argparse._SubParsersAction") -> None:
+    # dests are prefixed: the top level has --cell/--host/--dry-run too, and a subparser's defaults
+    # would overwrite them
+    cal = sub.add_parser(
+        "calibrate",
+        help="eye-to-hand calibration of the static cameras with a ChArUco board on the gripper",
+        description="Moves the UR5 through capture poses (inside the workspace, each showing the board on the "
+        "gripper to one camera), detects the ChArUco board in every static camera, solves world_from_camera per "
+        "camera with OpenCV's robot-world/hand-eye solver plus a joint refinement, prints the reprojection error "
+        "(px) and the cross-camera consistency (mm), and writes world_from_camera into the cell file. Exit status: "
+        "0 written, 1 failed (nothing written), 2 bad options, 130 interrupted.",
+    )
+    cal.add_argument("--cell", dest="cal_cell", default="d435x3", metavar="NAME|PATH",
+                     help="cell file (its world_from_camera is the prior that aims the poses; default: %(default)s)")
+    cal.add_argument("--host", dest="cal_host", metavar="IP", help="the robot controller (default: the cell file's)")
+    cal.add_argument("--cameras", dest="cal_cameras", metavar="A,B", help="calibrate these cameras (default: every static one)")
+    cal.add_argument("--poses", dest="cal_poses", type=_positive, default=24, metavar="N",
+                     help="capture poses, spread over the cameras (default: %(default)s)")
+    cal.add_argument("--board", dest="cal_board", default="7x5", metavar="COLSxROWS",
+                     help="ChArUco squares (default: %(default)s)")
+    cal.add_argument("--square-mm", dest="cal_square_mm", type=float, default=40.0, metavar="MM",
+                     help="square side as printed (default: %(default)s)")
+    cal.add_argument("--marker-mm", dest="cal_marker_mm", type=float, default=30.0, metavar="MM",
+                     help="marker side as printed (default: %(default)s)")
+    cal.add_argument("--dict", dest="cal_dict", default="DICT_5X5_100", metavar="NAME",
+                     help="cv2.aruco dictionary (default: %(default)s)")
+    cal.add_argument("--out", dest="cal_out", metavar="FILE", help="cell file to write (default: the --cell file)")
+    cal.add_argument("--dry-run", dest="cal_dry_run", action="store_true",
+                     help="plan the poses and log the moves; move nothing, write nothing")
+    cal.add_argument("--seed", dest="cal_seed", type=int, default=0, metavar="S", help="pose sampling seed (default: 0)")
+    cal.add_argument("--settle", dest="cal_settle", type=float, default=0.5, metavar="S",
+                     help="wait after each move before the capture (default: %(default)s s)")
+    cal.add_argument("--max-rms", dest="cal_max_rms", type=float, default=1.0, metavar="PX",
+                     help="do not write when a camera's reprojection RMS is above this (default: %(default)s px)")
+    cal.set_defaults(func=lambda args: _calibrate(cal, args))
+
+
+def _calibrate(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    from gondola_rt import calibrate_run
+
+    try:
+        return calibrate_run.run(args)
+    except calibrate_run.CalibrateOptionError as e:
+        parser.error(str(e))
 
 
 def _sim(parser: argparse.ArgumentParser, args: argparse.Namespace, argv: Sequence[str] | None) -> int:
@@ -130,7 +193,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return robot_run.run(args)
         except robot_run.RobotOptionError as e:
             parser.error(str(e))
-    for opt in ("check", "host", "gripper_host"):
+    for opt in ("check", "host", "gripper_host", "gripper_port", "instruction", "dry_run", "sim_cell"):
         if getattr(args, opt):
             parser.error(f"--{opt.replace('_', '-')} needs --robot")
     if args.command is None:

@@ -48,13 +48,37 @@ def _split(values: Sequence[str] | None) -> list[str]:
     return out
 
 
-def _model_option(name: str, value: str, builtin: str) -> str:
-    if value == builtin:
+def _policy_option(value: str) -> str:
+    """'geometric', or a model bundle directory holding the learned policy (checked here, with its files)."""
+    if value == "geometric":
         return value
-    what = "ONNX planner (a Gondola model bundle)" if name == "planner" else "learned ONNX policy (a model bundle)"
-    raise SimOptionError(
-        f"--{name} {value!r}: the {what} is not available yet; the only {name} for now is --{name} {builtin}"
-    )
+    if not Path(value).is_dir():
+        raise SimOptionError(f"--policy {value!r}: the learned ONNX policy is a model bundle directory with a policy "
+                             "graph (neither 'geometric' nor a directory; write one with python "
+                             "export/lotus/export_policy.py --policy CKPT --clip DIR --out BUNDLE)")
+    from gondola_rt.policy.lotus import PolicyBundle, PolicyBundleError
+
+    try:
+        PolicyBundle.read(value)
+    except PolicyBundleError as e:
+        raise SimOptionError(f"--policy {value!r}: {e}") from None
+    return str(Path(value))
+
+
+def _planner_option(value: str) -> str:
+    """'oracle', or a model bundle directory (its manifest is checked here; the files when it loads)."""
+    if value == "oracle":
+        return value
+    from gondola_rt.bundle import BundleError, read_manifest
+
+    if not Path(value).is_dir():
+        raise SimOptionError(f"--planner {value!r}: neither 'oracle' nor a model bundle directory (write one with "
+                             "python export/to_onnx.py --checkpoint DIR --out BUNDLE)")
+    try:
+        read_manifest(value)
+    except BundleError as e:
+        raise SimOptionError(f"--planner {value!r}: {e}") from None
+    return str(Path(value))
 
 
 def resolve(args: Any) -> SimRun:
@@ -63,8 +87,8 @@ def resolve(args: Any) -> SimRun:
     from gondola_rt.sim.tasks import all_tasks
 
     registry = all_tasks()
-    planner = _model_option("planner", args.planner, "oracle")
-    policy = _model_option("policy", args.policy, "geometric")
+    planner = _planner_option(args.planner)
+    policy = _policy_option(args.policy)
 
     names = _split(args.task)
     unknown = [n for n in names if n not in registry]
@@ -135,7 +159,9 @@ def _describe(run: SimRun) -> str:
     eps = f"{run.episodes} episode{'s' if run.episodes > 1 else ''}"
     acs = " and ".join(f"AC={a}" for a in run.action_chunks)
     head = "demo (no --task or --level given): " if run.demo else ""
-    s = (f"gondola-rt --sim {head}{eps} of {what}; oracle planner + geometric policy, {acs}, "
+    planner = "oracle planner" if run.planner == "oracle" else f"ONNX planner {run.planner}"
+    policy = "geometric policy" if run.policy == "geometric" else f"ONNX policy {run.policy}"
+    s = (f"gondola-rt --sim {head}{eps} of {what}; {planner} + {policy}, {acs}, "
          f"cameras {run.cams}, seeds {run.seed}..{run.seed + run.episodes - 1}, at most {run.max_steps} steps")
     if run.demo and missing:
         s += f" (no tasks registered at level {', '.join(map(str, missing))})"
@@ -157,7 +183,19 @@ def run(run: SimRun, argv: Sequence[str] | None = None) -> int:
 
     try:
         run_episodes(specs, run.cell_path, jobs=run.jobs, record_root=run.record, max_steps=run.max_steps,
-                     progress=progress)
+                     progress=progress, planner=run.planner, policy=run.policy)
+    except ValueError as e:  # BundleError / ProviderError: the planner's bundle cannot be used
+        from gondola_rt.bundle import BundleError
+        from gondola_rt.planner.providers import ProviderError
+        from gondola_rt.policy.lotus import PolicyBundleError
+
+        if isinstance(e, PolicyBundleError):
+            print(f"gondola-rt: error: --policy {run.policy}: {e}", file=sys.stderr)
+            return 2
+        if not isinstance(e, (BundleError, ProviderError)):
+            raise
+        print(f"gondola-rt: error: --planner {run.planner}: {e}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         interrupted = True
         print(f"interrupted after {len(outcomes)} of {len(specs)} episodes; writing what finished", file=sys.stderr)

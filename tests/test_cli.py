@@ -26,7 +26,10 @@ def test_help_describes_what_exists(capsys):
     for opt in ("--sim", "--task", "--level", "--episodes", "--seed", "--planner", "--policy", "--ac", "--cams",
                 "--record", "--out", "--jobs", "fusion-demo"):
         assert opt in out
-    assert "bundle" not in out.lower() and "onnx" not in out.lower()  # not available yet: not advertised
+    for opt in ("--robot", "--check", "--dry-run", "--sim-cell", "--instruction", "--gripper-port"):
+        assert opt in out
+    # the real cell's planner is named as what it is: a bundle from export/to_onnx.py
+    assert "--planner BUNDLE" in out and "export/to_onnx.py" in out
 
 
 def test_help_needs_no_pybullet():
@@ -47,7 +50,7 @@ def test_help_needs_no_pybullet():
         (["--sim", "--level", "5"], "--level '5': levels are 1, 2, 3, 4"),
         (["--sim", "--ac", "3"], "--ac '3': the action chunk is 1"),
         (["--sim", "--ac", "1,x"], "--ac 'x'"),
-        (["--sim", "--planner", "bundles/gondola-2b"], "--planner 'bundles/gondola-2b': the ONNX planner"),
+        (["--sim", "--planner", "bundles/gondola-2b"], "--planner 'bundles/gondola-2b': neither 'oracle' nor a model bundle directory"),
         (["--sim", "--policy", "policy.onnx"], "--policy 'policy.onnx': the learned ONNX policy"),
         (["--sim", "--cams", "d435x4"], "--cams 'd435x4': unknown cell 'd435x4'"),
         (["--sim", "--episodes", "0"], "argument --episodes: expected a positive integer, got 0"),
@@ -78,8 +81,8 @@ def test_list_tasks(capsys):
 
 
 def test_tiny_run_writes_valid_json(capsys, tmp_path):
-    pytest.importorskip("pybullet")
-    pytest.importorskip("gondola_rt._core")
+    import pybullet  # noqa: F401  (a missing extra is a failure, not a skip)
+    import gondola_rt._core  # noqa: F401  (a missing extra is a failure, not a skip)
     out = tmp_path / "r" / "results.json"
     rc = main(["--sim", "--task", "push_button+0", "--cams", "gembench4", "--ac", "1,5", "--seed", "3",
                "--out", str(out)])
@@ -99,8 +102,8 @@ def test_tiny_run_writes_valid_json(capsys, tmp_path):
 
 def test_demo_runs_one_episode_per_level(capsys, tmp_path):
     """What CI runs: `gondola-rt --sim` with no task or level (here on the faster camera layout)."""
-    pytest.importorskip("pybullet")
-    pytest.importorskip("gondola_rt._core")
+    import pybullet  # noqa: F401  (a missing extra is a failure, not a skip)
+    import gondola_rt._core  # noqa: F401  (a missing extra is a failure, not a skip)
     from gondola_rt.sim.tasks import all_tasks
 
     out = tmp_path / "demo.json"
@@ -124,9 +127,13 @@ def test_robot_check_reports_every_part_and_fails(capsys):
     assert out.strip().splitlines()[-1].startswith("preflight: ")
 
 
-def test_robot_run_without_planner_says_so(capsys):
-    assert main(["--robot", "ur5", "--host", "127.0.0.1"]) == 2
-    assert "ONNX Gondola planner, which is not available yet" in capsys.readouterr().out
+@pytest.mark.parametrize("extra", [[], ["--dry-run"], ["--instruction", "pick up the cube"]])
+def test_robot_run_without_a_bundle_refuses_before_touching_a_device(capsys, extra):
+    # 127.0.0.1 with nothing listening: a connection attempt would fail differently
+    assert main(["--robot", "ur5", "--host", "127.0.0.1", "--gripper-host", "127.0.0.1", *extra]) == 2
+    out = capsys.readouterr().out
+    assert "needs the Gondola planner from a model bundle: --planner BUNDLE" in out
+    assert "export/to_onnx.py" in out
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -134,6 +141,15 @@ def test_robot_run_without_planner_says_so(capsys):
     (["--robot", "kuka"], "only 'ur5'"),
     (["--check"], "--check needs --robot"),
     (["--robot", "ur5", "--sim"], "exclusive"),
+    (["--dry-run"], "--dry-run needs --robot"),
+    (["--sim-cell", "--task", "pick_cube+0"], "--sim-cell needs --robot"),
+    (["--robot", "ur5", "--host", "127.0.0.1", "--task", "pick_cube+0"], "--task with --robot needs --sim-cell"),
+    (["--robot", "ur5", "--host", "127.0.0.1", "--sim-cell"], "--sim-cell runs one task: give --task NAME"),
+    (["--robot", "ur5", "--sim-cell", "--task", "nope"], "--task 'nope': unknown task"),
+    (["--robot", "ur5", "--host", "127.0.0.1", "--planner", "/nonexistent/bundle"], "no such bundle directory"),
+    (["--robot", "ur5", "--host", "127.0.0.1", "--planner", "."], "--planner '.': "),  # not a bundle: no manifest
+    (["--robot", "ur5", "--host", "127.0.0.1", "--ac", "1,5"], "--ac with --robot takes one value"),
+    (["--robot", "ur5", "--host", "127.0.0.1", "--episodes", "3"], "--episodes is a --sim option"),
 ])
 def test_robot_option_errors(capsys, argv, message):
     with pytest.raises(SystemExit) as e:

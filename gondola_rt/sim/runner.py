@@ -1,5 +1,6 @@
 """Runs task episodes in the pybullet stand-in: the closed loop of `gondola_rt.loop` with the
-oracle planner and the geometric policy, and aggregates the results.
+oracle planner (or the ONNX planner of a model bundle) and the geometric policy, and aggregates
+the results.
 
 One episode = a fresh `SimCell` from the cell file (cameras, arm, gripper), the task built with a
 seeded rng, `run_episode` with the task's success check. The fusion (Rust core, robot self-filter
@@ -73,7 +74,7 @@ def episode_rng(task: str, seed: int) -> np.random.Generator:
 class SimContext:
     """What one worker keeps across episodes: the cell, the fusion and the envelope."""
 
-    def __init__(self, cell: str, fusion_threads: int = 0) -> None:
+    def __init__(self, cell: str, fusion_threads: int = 0, planner: str = "oracle", policy: str = "geometric") -> None:
         from gondola_rt.cell import load_cell
         from gondola_rt.fusion import Fusion, FusionParams
         from gondola_rt.robot_shapes import shapes_for_cell
@@ -90,6 +91,20 @@ class SimContext:
         shapes, _ = shapes_for_cell(self.cell)
         self.fusion = Fusion(self.fusion_params, shapes.robot_model())
         self.envelope = SafetyEnvelope.from_cell(self.cell)
+        # 'oracle' (built per episode from the task), or a bundle whose sessions are created once here
+        self.onnx_planner = None
+        if planner != "oracle":
+            from gondola_rt.planner.onnx_planner import OnnxPlanner
+
+            self.onnx_planner = OnnxPlanner(planner, num_threads=fusion_threads or None)
+            print(f"planner {planner}: {self.onnx_planner.provider_report()}", file=sys.stderr, flush=True)
+        # 'geometric' (built per episode), or the learned policy of a bundle, loaded once here
+        self.lotus_policy = None
+        if policy != "geometric":
+            from gondola_rt.policy.lotus import LotusPolicy
+
+            self.lotus_policy = LotusPolicy(policy, table_height=self.cell.table_height,
+                                            num_threads=fusion_threads or None)
 
     def run(self, spec: EpisodeSpec, *, record_root: str | None = None, max_steps: int = 25) -> EpisodeOutcome:
         """One episode; never raises except on KeyboardInterrupt / SystemExit."""
@@ -133,8 +148,8 @@ class SimContext:
             sim.settle(0.3)
             instruction = task.instruction()
             out.instruction = instruction
-            planner = OraclePlanner.for_task(task, cameras)
-            policy = GeometricPolicy(table_height=self.cell.table_height)
+            planner = self.onnx_planner or OraclePlanner.for_task(task, cameras)
+            policy = self.lotus_policy or GeometricPolicy(table_height=self.cell.table_height)
             out.setup_ms = (time.perf_counter() - t0) * 1e3
             if rec_dir is not None:
                 recorder = EpisodeRecorder(rec_dir)
@@ -149,7 +164,8 @@ class SimContext:
                 success_fn=lambda: bool(task.success(sim)), recorder=recorder,
             )
             out.success, out.status, out.reason = res.success, res.status, res.reason
-            if res.status == "safe_stop" and "did not complete the move" in res.reason and arm.last_error:
+            if res.status == "safe_stop" and "did not complete the move" in res.reason and arm.last_error \
+                    and arm.last_error not in res.reason:
                 out.reason += f" ({arm.last_error})"
             out.num_steps, out.failed_steps = res.num_steps, res.failed_steps
             out.history = [p.history_text() for p in res.history]
@@ -165,9 +181,9 @@ class SimContext:
 _WORKER: SimContext | None = None
 
 
-def _worker_init(cell: str, fusion_threads: int) -> None:
+def _worker_init(cell: str, fusion_threads: int, planner: str = "oracle", policy: str = "geometric") -> None:
     global _WORKER
-    _WORKER = SimContext(cell, fusion_threads)
+    _WORKER = SimContext(cell, fusion_threads, planner, policy)
 
 
 def _worker_run(spec: EpisodeSpec, record_root: str | None, max_steps: int) -> EpisodeOutcome:
@@ -188,13 +204,15 @@ def run_episodes(
     record_root: str | None = None,
     max_steps: int = 25,
     progress: Callable[[int, int, EpisodeOutcome], None] | None = None,
+    planner: str = "oracle",
+    policy: str = "geometric",
 ) -> list[EpisodeOutcome]:
     """Runs the episodes (in `jobs` worker processes when > 1); `progress(done, total, outcome)`
     as each finishes. Returns the outcomes in the order of `specs`."""
     total = len(specs)
     results: dict[int, EpisodeOutcome] = {}
     if jobs <= 1:
-        ctx = SimContext(cell)
+        ctx = SimContext(cell, planner=planner, policy=policy)
         for i, spec in enumerate(specs):
             results[i] = ctx.run(spec, record_root=record_root, max_steps=max_steps)
             if progress:
@@ -206,7 +224,7 @@ def run_episodes(
 
     threads = max(1, (os.cpu_count() or 1) // jobs)
     with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn"), initializer=_worker_init,
-                             initargs=(cell, threads)) as pool:
+                             initargs=(cell, threads, planner, policy)) as pool:
         futs = {pool.submit(_worker_run, s, record_root, max_steps): i for i, s in enumerate(specs)}
         try:
             for fut in as_completed(futs):

@@ -1,0 +1,1 @@
+"""The export side of gondola-rt: torch definitions, checkpoint I/O, ONNX export (may import torch)."""

@@ -1,0 +1,499 @@
+"""The six planner graphs of the bundle (docs/bundle.md): one wrapper module and one export per graph.
+
+Every graph is exported with the TorchScript exporter (`dynamo=False`): it is the fast path that was
+measured to work for the Qwen2 decoder with a flat KV cache and for SAM2 (shared/reference/
+onnx_export_facts.md, sections 1 and 4). I/O names and dynamic axes are fixed here, once, and the
+shapes written into each saved graph are the contract's, so the manifest can read them back.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import shutil
+import tempfile
+import warnings
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import onnx
+import torch
+from torch import nn
+
+GRAPH_NAMES: tuple[str, ...] = ("vision", "embed_tokens", "llm", "seg_proj", "sam2_encoder", "sam2_decoder")
+
+# A graph whose weights pass this many bytes is saved with external data (protobuf stops at 2 GiB);
+# the LLM always is, as docs/bundle.md lists it with its `.data` file.
+EXTERNAL_DATA_BYTES = 1 << 30
+ALWAYS_EXTERNAL = frozenset({"llm"})
+
+Dim = int | str  # an int, or the name of a dynamic axis
+
+
+@dataclass(frozen=True)
+class ModelDims:
+    """The sizes the graphs and the manifest need, read once from the planner."""
+
+    vision_image_size: int
+    num_image_tokens: int
+    hidden_size: int
+    num_layers: int
+    num_kv_heads: int
+    head_dim: int
+    vocab_size: int
+    sam2_image_size: int
+    sam2_hidden_dim: int
+
+    @property
+    def sam2_embed_size(self) -> int:
+        return self.sam2_image_size // 16
+
+    @property
+    def sam2_mask_size(self) -> int:
+        return 4 * self.sam2_embed_size
+
+
+@dataclass(frozen=True)
+class TensorSpec:
+    name: str
+    shape: tuple[Dim, ...]
+    dtype: str = "float32"
+
+
+@dataclass(frozen=True)
+class GraphSpec:
+    name: str
+    inputs: tuple[TensorSpec, ...]
+    outputs: tuple[TensorSpec, ...]
+
+    @property
+    def input_names(self) -> list[str]:
+        return [t.name for t in self.inputs]
+
+    @property
+    def output_names(self) -> list[str]:
+        return [t.name for t in self.outputs]
+
+    def dynamic_axes(self) -> dict[str, dict[int, str]]:
+        return {
+            t.name: {i: d for i, d in enumerate(t.shape) if isinstance(d, str)}
+            for t in (*self.inputs, *self.outputs)
+            if any(isinstance(d, str) for d in t.shape)
+        }
+
+
+def model_dims(planner: nn.Module) -> ModelDims:
+    """Sizes from the planner's config (`GondolaConfig`) and, where a module fixes them, its modules."""
+    cfg = planner.config
+    llm_cfg = planner.language_model.config
+    heads = int(llm_cfg.num_attention_heads)
+    head_dim = getattr(llm_cfg, "head_dim", None) or int(llm_cfg.hidden_size) // heads
+    seg_out = [m for m in planner.text_hidden_fcs.modules() if isinstance(m, nn.Linear)][-1]
+    dims = ModelDims(
+        vision_image_size=int(cfg.image_size),
+        num_image_tokens=int(planner.num_image_tokens),
+        hidden_size=int(llm_cfg.hidden_size),
+        num_layers=int(llm_cfg.num_hidden_layers),
+        num_kv_heads=int(llm_cfg.num_key_value_heads),
+        head_dim=int(head_dim),
+        vocab_size=int(planner.language_model.get_output_embeddings().weight.shape[0]),
+        sam2_image_size=int(cfg.sam2_config.image_size),
+        sam2_hidden_dim=int(cfg.sam2_config.hidden_dim),
+    )
+    if seg_out.out_features != dims.sam2_hidden_dim:
+        raise ValueError(f"text_hidden_fcs ends in {seg_out.out_features} features, SAM2's hidden_dim is "
+                         f"{dims.sam2_hidden_dim}: the [SEG] prompt would not fit the mask decoder")
+    if dims.sam2_image_size % 16:
+        raise ValueError(f"sam2 image_size {dims.sam2_image_size} is not a multiple of 16 (the embedding stride)")
+    return dims
+
+
+def graph_spec(name: str, d: ModelDims) -> GraphSpec:
+    """The I/O of one graph exactly as the table of docs/bundle.md writes it."""
+    f = TensorSpec
+    c, e, h = d.sam2_hidden_dim, d.sam2_embed_size, d.hidden_size
+    sam_feats = lambda n: (  # noqa: E731
+        f("image_embed", (n, c, e, e)),
+        f("feat_s0", (n, c // 8, 4 * e, 4 * e)),
+        f("feat_s1", (n, c // 4, 2 * e, 2 * e)),
+    )
+    if name == "vision":
+        return GraphSpec(name, (f("pixel_values", ("N", 3, d.vision_image_size, d.vision_image_size)),),
+                         (f("image_features", ("N", d.num_image_tokens, h)),))
+    if name == "embed_tokens":
+        return GraphSpec(name, (f("input_ids", ("B", "S"), "int64"),), (f("inputs_embeds", ("B", "S", h)),))
+    if name == "llm":
+        kv = lambda prefix, length: tuple(  # noqa: E731
+            f(f"{prefix}.{i}.{part}", ("B", d.num_kv_heads, length, d.head_dim))
+            for i in range(d.num_layers) for part in ("key", "value")
+        )
+        return GraphSpec(
+            name,
+            (f("inputs_embeds", ("B", "S", h)), f("attention_mask", ("B", "P+S"), "int64"),
+             f("position_ids", ("B", "S"), "int64"), *kv("past_key_values", "P")),
+            (f("logits", ("B", 1, d.vocab_size)), f("hidden_states", ("B", "S", h)), *kv("present", "P+S")),
+        )
+    if name == "seg_proj":
+        return GraphSpec(name, (f("hidden_states", ("N", h)),), (f("prompt_embeds", ("N", c)),))
+    if name == "sam2_encoder":
+        return GraphSpec(name, (f("image", ("N", 3, d.sam2_image_size, d.sam2_image_size)),), sam_feats("N"))
+    if name == "sam2_decoder":
+        return GraphSpec(name, (*sam_feats("B"), f("prompt_embeds", ("B", 1, c))),
+                         (f("low_res_masks", ("B", 3, d.sam2_mask_size, d.sam2_mask_size)), f("iou_predictions", ("B", 3))))
+    raise KeyError(f"unknown graph {name!r}; the bundle's graphs are {GRAPH_NAMES}")
+
+
+# ---------------------------------------------------------------------------------------------
+# Wrappers: flat tensors in, flat tensors out, nothing but the planner's own methods inside.
+
+
+class VisionGraph(nn.Module):
+    def __init__(self, planner: nn.Module):
+        super().__init__()
+        self.planner = planner
+
+    def forward(self, pixel_values: torch.Tensor) -> torch.Tensor:
+        return self.planner.extract_feature(pixel_values)
+
+
+class EmbedTokensGraph(nn.Module):
+    def __init__(self, planner: nn.Module):
+        super().__init__()
+        self.planner = planner
+
+    def forward(self, input_ids: torch.Tensor) -> torch.Tensor:
+        return self.planner.embed_tokens(input_ids)
+
+
+# ---------------------------------------------------------------------------------------------
+# Grouped-query attention without repeating the KV cache, for the `llm` export.
+#
+# transformers' sdpa and eager attention expand K and V from kv_heads to num_heads (`repeat_kv`)
+# before the two matmuls; in the exported graph that is an Expand that copies the whole cache
+# num_heads/kv_heads (7x for Qwen2.5-0.5B) on every decode step, and the matmuls then read 7x the
+# bytes (measured: 9 % of an int4 decode step at 1000 positions). Folding the query heads of a
+# group into the row axis gives the same products on the cache as it is:
+#   q [B,Hq,S,D] -> [B,Hkv,rep*S,D];  softmax(q k^T * scale + mask) v  -> [B,Hkv,rep*S,D] -> [B,Hq,S,D]
+# Query head h = g*rep + r uses KV head g, as repeat_kv orders them. The mask is eager's additive
+# [B,1,S,T] (causal + padding), broadcast over the group. Used only while the graph is traced;
+# the torch model the parity checks compare against keeps its own attention.
+
+GQA_ATTENTION = "gondola_gqa_fold"
+
+
+def gqa_fold_attention(module, query, key, value, attention_mask, scaling, dropout=0.0, **kwargs):
+    b, hq, s, d = query.shape
+    hkv, t = key.shape[1], key.shape[2]
+    rep = hq // hkv
+    q = query.reshape(b, hkv, rep * s, d)
+    w = torch.matmul(q, key.transpose(2, 3)) * scaling
+    if attention_mask is not None:
+        w = (w.reshape(b, hkv, rep, s, t) + attention_mask[:, :, None, :, :t]).reshape(b, hkv, rep * s, t)
+    w = torch.softmax(w, dim=-1, dtype=torch.float32).to(query.dtype)
+    out = torch.matmul(w, value).reshape(b, hq, s, d)
+    return out.transpose(1, 2).contiguous(), None
+
+
+def _register_gqa_attention() -> None:
+    from transformers import AttentionInterface
+    from transformers.masking_utils import AttentionMaskInterface, eager_mask
+
+    AttentionInterface.register(GQA_ATTENTION, gqa_fold_attention)
+    AttentionMaskInterface.register(GQA_ATTENTION, eager_mask)
+
+
+@contextmanager
+def folded_gqa(lm: nn.Module):
+    """Trace `lm` (a Qwen2ForCausalLM) with `gqa_fold_attention`; its own attention is restored after."""
+    _register_gqa_attention()
+    config = lm.config
+    saved = config._attn_implementation
+    config._attn_implementation = GQA_ATTENTION
+    try:
+        yield
+    finally:
+        config._attn_implementation = saved
+
+
+# ---------------------------------------------------------------------------------------------
+# Image encoders: onnxruntime's fused attention, and SAM2's constant position embedding.
+#
+# InternViT and Hiera attention trace to MatMul -> Softmax -> MatMul with the [N,heads,S,S] scores
+# written out and read back (47 % of the int8 vision graph, 32 % of the int8 SAM2 encoder at one
+# thread). Exported instead as one com.microsoft MultiHeadAttention over q/k/v [N,S,heads*D], which
+# onnxruntime's CPU provider runs as a single kernel. Hiera also re-interpolates its position
+# embedding (bicubic, 7x7 -> 256x256 at 1024 px) on every forward: a constant at the bundle's fixed
+# image size, 19 % of the encoder as a Resize node; exported as that constant. Both apply only
+# while the graph is traced; the torch model keeps its own code for the parity checks.
+
+
+class _FusedAttention(torch.autograd.Function):
+    """softmax(q k^T * scale) v over q [N,S,heads*D], k/v [N,L,heads*D] -> [N,S,heads*D]."""
+
+    @staticmethod
+    def forward(ctx, q, k, v, num_heads: int, scale: float):
+        n, s, c = q.shape
+        split = lambda t: t.reshape(n, t.shape[1], num_heads, c // num_heads).transpose(1, 2)  # noqa: E731
+        w = torch.softmax((split(q) * scale) @ split(k).transpose(-2, -1), dim=-1)
+        return (w @ split(v)).transpose(1, 2).reshape(n, s, c)
+
+    @staticmethod
+    def symbolic(g, q, k, v, num_heads: int, scale: float):
+        return g.op("com.microsoft::MultiHeadAttention", q, k, v, num_heads_i=num_heads, scale_f=scale)
+
+
+def _intern_attention_forward(self, x: torch.Tensor) -> torch.Tensor:
+    """InternAttention.forward (export/gondola/intern_vit.py) with the fused attention."""
+    b, n, c = x.shape
+    qkv = self.qkv(x).reshape(b, n, 3, self.num_heads, c // self.num_heads).permute(2, 0, 3, 1, 4)
+    q, k, v = qkv.unbind(0)
+    if self.qk_normalization:
+        bh, hh, nh, dh = q.shape
+        q = self.q_norm(q.transpose(1, 2).flatten(-2, -1)).view(bh, nh, hh, dh).transpose(1, 2)
+        k = self.k_norm(k.transpose(1, 2).flatten(-2, -1)).view(bh, nh, hh, dh).transpose(1, 2)
+    flat = lambda t: t.transpose(1, 2).reshape(b, n, c)  # noqa: E731
+    x = _FusedAttention.apply(flat(q), flat(k), flat(v), self.num_heads, float(self.scale))
+    return self.proj(x)
+
+
+def _hiera_attention_forward(self, x: torch.Tensor) -> torch.Tensor:
+    """sam2's MultiScaleAttention.forward with the fused attention (its sdpa uses scale 1/sqrt(D))."""
+    from sam2.modeling.backbones.hieradet import do_pool
+
+    B, H, W, _ = x.shape
+    qkv = self.qkv(x).reshape(B, H * W, 3, self.num_heads, -1)
+    q, k, v = torch.unbind(qkv, 2)
+    if self.q_pool:
+        q = do_pool(q.reshape(B, H, W, -1), self.q_pool)
+        H, W = q.shape[1:3]
+        q = q.reshape(B, H * W, self.num_heads, -1)
+    d = q.shape[-1]
+    x = _FusedAttention.apply(q.flatten(2), k.flatten(2), v.flatten(2), self.num_heads, float(d) ** -0.5)
+    return self.proj(x.reshape(B, H, W, -1))
+
+
+@contextmanager
+def _patched(cls, name: str, value):
+    saved = cls.__dict__[name]
+    setattr(cls, name, value)
+    try:
+        yield
+    finally:
+        setattr(cls, name, saved)
+
+
+@contextmanager
+def image_encoder_export(graph: str, planner: nn.Module, dims: "ModelDims"):
+    """What the `vision` and `sam2_encoder` graphs are traced with (see above); nothing for others."""
+    with contextlib.ExitStack() as stack:
+        if graph == "vision":
+            from export.gondola.intern_vit import InternAttention
+
+            stack.enter_context(_patched(InternAttention, "forward", _intern_attention_forward))
+        elif graph == "sam2_encoder":
+            from sam2.modeling.backbones.hieradet import MultiScaleAttention
+
+            stack.enter_context(_patched(MultiScaleAttention, "forward", _hiera_attention_forward))
+            trunk = planner.sam2_model.image_encoder.trunk
+            stride = trunk.patch_embed.proj.stride
+            hw = (dims.sam2_image_size // stride[0], dims.sam2_image_size // stride[1])
+            with torch.no_grad():
+                fixed = trunk._get_pos_embed(hw).detach().clone()
+            original = trunk._get_pos_embed
+
+            def pos_embed(size):
+                return fixed if tuple(int(v) for v in size) == hw else original(size)
+            trunk._get_pos_embed = pos_embed  # an instance attribute: dropped again below
+            stack.callback(lambda: trunk.__dict__.pop("_get_pos_embed", None))
+        yield
+
+
+class LLMGraph(nn.Module):
+    """Qwen2 decoder over a flat KV cache: rebuilds a DynamicCache, returns the last position's logits,
+    post-norm hidden states (every position) and presents. lm_head runs on the last row only: it is
+    the only row greedy decoding reads, and over a ~1300-token prefill the full [1,S,V] logits would
+    be ~0.8 GB and ~400 GFLOP at Sa2VA-1B size (torch's generate keeps only that row too)."""
+
+    def __init__(self, planner: nn.Module):
+        super().__init__()
+        self.lm = planner.language_model
+        self.num_layers = int(self.lm.config.num_hidden_layers)
+
+    def forward(self, inputs_embeds, attention_mask, position_ids, *past):
+        from transformers import DynamicCache
+
+        cache = DynamicCache(ddp_cache_data=[(past[2 * i], past[2 * i + 1]) for i in range(self.num_layers)])
+        out = self.lm.model(inputs_embeds=inputs_embeds, attention_mask=attention_mask, position_ids=position_ids,
+                            cache=cache, use_cache=True)
+        hidden = out.last_hidden_state
+        logits = self.lm.lm_head(hidden[:, -1:, :])
+        presents = [t for layer in out.cache.layers for t in (layer.keys, layer.values)]
+        return (logits, hidden, *presents)
+
+
+class SegProjGraph(nn.Module):
+    def __init__(self, planner: nn.Module):
+        super().__init__()
+        self.planner = planner
+
+    def forward(self, hidden_states: torch.Tensor) -> torch.Tensor:
+        return self.planner.text_hidden_fcs(hidden_states)
+
+
+class Sam2EncoderGraph(nn.Module):
+    def __init__(self, planner: nn.Module):
+        super().__init__()
+        self.planner = planner
+
+    def forward(self, image: torch.Tensor):
+        return tuple(self.planner.sam2_encode(image))
+
+
+class Sam2DecoderGraph(nn.Module):
+    def __init__(self, planner: nn.Module):
+        super().__init__()
+        self.planner = planner
+
+    def forward(self, image_embed, feat_s0, feat_s1, prompt_embeds):
+        return tuple(self.planner.sam2_decode(image_embed, feat_s0, feat_s1, prompt_embeds))
+
+
+WRAPPERS: dict[str, Callable[[nn.Module], nn.Module]] = {
+    "vision": VisionGraph,
+    "embed_tokens": EmbedTokensGraph,
+    "llm": LLMGraph,
+    "seg_proj": SegProjGraph,
+    "sam2_encoder": Sam2EncoderGraph,
+    "sam2_decoder": Sam2DecoderGraph,
+}
+
+
+def example_inputs(name: str, d: ModelDims, seed: int = 0) -> tuple[torch.Tensor, ...]:
+    """Trace inputs: batch 2 everywhere; the LLM gets S=3 over P=4 (S=1 would bake in sdpa's
+    single-query GQA branch and break prefill, see onnx_export_facts.md section 1)."""
+    g = torch.Generator().manual_seed(seed)
+    rand = lambda *shape: torch.randn(*shape, generator=g)  # noqa: E731
+    if name == "vision":
+        return (rand(2, 3, d.vision_image_size, d.vision_image_size),)
+    if name == "embed_tokens":
+        return (torch.randint(0, d.vocab_size, (2, 3), generator=g),)
+    if name == "llm":
+        b, s, p = 2, 3, 4
+        past = [rand(b, d.num_kv_heads, p, d.head_dim) for _ in range(2 * d.num_layers)]
+        mask = torch.ones(b, p + s, dtype=torch.int64)
+        pos = torch.arange(p, p + s, dtype=torch.int64).unsqueeze(0).expand(b, s).contiguous()
+        return (rand(b, s, d.hidden_size), mask, pos, *past)
+    if name == "seg_proj":
+        return (rand(2, d.hidden_size),)
+    if name == "sam2_encoder":
+        return (rand(2, 3, d.sam2_image_size, d.sam2_image_size),)
+    if name == "sam2_decoder":
+        c, e = d.sam2_hidden_dim, d.sam2_embed_size
+        return (rand(2, c, e, e), rand(2, c // 8, 4 * e, 4 * e), rand(2, c // 4, 2 * e, 2 * e), rand(2, 1, c))
+    raise KeyError(f"unknown graph {name!r}; the bundle's graphs are {GRAPH_NAMES}")
+
+
+# ---------------------------------------------------------------------------------------------
+# Saving
+
+
+def _set_shape(value: onnx.ValueInfoProto, shape: tuple[Dim, ...]) -> None:
+    dims = value.type.tensor_type.shape
+    del dims.dim[:]
+    for d in shape:
+        dim = dims.dim.add()
+        if isinstance(d, str):
+            dim.dim_param = d
+        else:
+            dim.dim_value = int(d)
+
+
+def stamp_io(model: onnx.ModelProto, spec: GraphSpec) -> None:
+    """Write the contract's shapes onto the graph I/O (the exporter names some axes itself)."""
+    for values, specs, kind in ((model.graph.input, spec.inputs, "input"), (model.graph.output, spec.outputs, "output")):
+        names = [v.name for v in values]
+        if names != [t.name for t in specs]:
+            raise RuntimeError(f"{spec.name}: exported {kind}s are {names}, the bundle contract wants {[t.name for t in specs]}")
+        for v, t in zip(values, specs):
+            _set_shape(v, t.shape)
+
+
+def weight_bytes(model: onnx.ModelProto) -> int:
+    """Bytes of initialisers, whether inline or in external data."""
+    total = 0
+    for init in model.graph.initializer:
+        n = 1
+        for d in init.dims:
+            n *= d
+        total += n * onnx.helper.tensor_dtype_to_np_dtype(init.data_type).itemsize
+    return total
+
+
+def save_graph(model: onnx.ModelProto, path: Path, external: bool | None = None) -> list[Path]:
+    """Save one graph; returns every file written (the .onnx first, then its external data, if any)."""
+    path = Path(path)
+    data = path.with_name(path.name + ".data")
+    for stale in (path, data):
+        stale.unlink(missing_ok=True)
+    if external is None:
+        external = path.stem in ALWAYS_EXTERNAL or weight_bytes(model) > EXTERNAL_DATA_BYTES
+    if external:
+        onnx.save_model(model, str(path), save_as_external_data=True, all_tensors_to_one_file=True,
+                        location=data.name, size_threshold=1024)
+        return [path, data] if data.exists() else [path]
+    onnx.save_model(model, str(path))
+    return [path]
+
+
+@dataclass(frozen=True)
+class ExportedGraph:
+    name: str
+    path: Path
+    files: tuple[Path, ...]
+    spec: GraphSpec
+    seconds: float
+
+    @property
+    def size_bytes(self) -> int:
+        return sum(f.stat().st_size for f in self.files)
+
+
+def export_graph(name: str, planner: nn.Module, out_dir: Path, *, dims: ModelDims | None = None,
+                 opset: int = 18, fused_attention: bool = True) -> ExportedGraph:
+    """torch -> `out_dir/<name>.onnx` (fp32), with the contract's I/O names, dynamic axes and shapes.
+
+    `fused_attention=False` traces the modules' own attention (sdpa with the KV repeat for the LLM,
+    MatMul/Softmax/MatMul and the per-forward position-embedding Resize for the image encoders):
+    the same numbers, slower graphs; bench/planner_levers.py measures the difference."""
+    import time
+
+    t0 = time.perf_counter()
+    dims = dims or model_dims(planner)
+    spec = graph_spec(name, dims)
+    wrapper = WRAPPERS[name](planner).eval()
+    args = example_inputs(name, dims)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    # The exporter scatters >2 GB weights over one file per tensor next to its output: let it do so in
+    # a scratch folder, then save once with a single external-data file.
+    scratch = Path(tempfile.mkdtemp(prefix=f"{name}-", dir=out_dir))
+    try:
+        raw = scratch / f"{name}.onnx"
+        if not fused_attention:
+            attention = contextlib.nullcontext()
+        elif name == "llm":
+            attention = folded_gqa(wrapper.lm)
+        else:
+            attention = image_encoder_export(name, planner, dims)
+        with torch.no_grad(), warnings.catch_warnings(), attention:
+            warnings.simplefilter("ignore")  # TracerWarnings about Python control flow on shapes
+            torch.onnx.export(wrapper, args, str(raw), input_names=spec.input_names, output_names=spec.output_names,
+                              dynamic_axes=spec.dynamic_axes(), opset_version=opset, dynamo=False,
+                              do_constant_folding=True)
+        model = onnx.load(str(raw), load_external_data=True)
+        stamp_io(model, spec)
+        files = save_graph(model, out_dir / f"{name}.onnx")
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+    return ExportedGraph(name, files[0], tuple(files), spec, time.perf_counter() - t0)

@@ -1,0 +1,154 @@
+"""Per-graph precision of a bundle, and the quantisers that produce it from the fp32 graphs.
+
+Recipes as measured in shared/reference/onnx_export_facts.md (section 3 and 4):
+- int4: MatMulNBits, 4 bits, block 32, symmetric, accuracy_level 4 (int8 activations, 1.5x faster).
+- int8: dynamic QInt8 on MatMul only (Conv stays fp32: better mask IoU and faster on the SAM2 encoder).
+- fp16: onnxruntime's float16 converter with fp32 I/O, for GPU targets.
+Each quantised graph is checked to hold the quantised op; none is an error, never a silent fp32 file.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import onnx
+
+from export.onnx_graphs import EXTERNAL_DATA_BYTES, GRAPH_NAMES, save_graph, weight_bytes
+
+QUANTS: tuple[str, ...] = ("fp32", "fp16", "int8", "int4")
+
+_INT8_OUTSIDE_LLM = {"vision": "int8", "sam2_encoder": "int8"}
+PLAN: dict[str, dict[str, str]] = {
+    "fp32": {g: "fp32" for g in GRAPH_NAMES},
+    "fp16": {g: "fp16" for g in GRAPH_NAMES},
+    "int8": {g: "fp32" for g in GRAPH_NAMES} | _INT8_OUTSIDE_LLM | {"llm": "int8"},
+    "int4": {g: "fp32" for g in GRAPH_NAMES} | _INT8_OUTSIDE_LLM | {"llm": "int4"},
+}
+
+# The op whose presence proves a precision was applied.
+PROOF_OP = {"int8": "MatMulInteger", "int4": "MatMulNBits"}
+
+INT4_BLOCK_SIZE = 32
+INT4_ACCURACY_LEVEL = 4
+
+
+class QuantizationError(RuntimeError):
+    """A quantiser ran but did not produce the quantised graph it should have."""
+
+
+def precision_plan(quant: str) -> dict[str, str]:
+    if quant not in PLAN:
+        raise ValueError(f"--quant must be one of {QUANTS}, got {quant!r}")
+    return dict(PLAN[quant])
+
+
+def op_counts(model: onnx.ModelProto) -> dict[str, int]:
+    counts: dict[str, int] = {}
+    for node in model.graph.node:
+        counts[node.op_type] = counts.get(node.op_type, 0) + 1
+    return counts
+
+
+def count_fp16_initializers(model: onnx.ModelProto) -> int:
+    return sum(1 for t in model.graph.initializer if t.data_type == onnx.TensorProto.FLOAT16)
+
+
+@dataclass(frozen=True)
+class QuantizedGraph:
+    name: str
+    precision: str
+    path: Path
+    files: tuple[Path, ...]
+    ops: dict[str, int]
+    seconds: float
+
+    @property
+    def size_bytes(self) -> int:
+        return sum(f.stat().st_size for f in self.files)
+
+    def summary(self) -> str:
+        if self.precision in PROOF_OP:
+            op = PROOF_OP[self.precision]
+            return f"{self.ops.get(op, 0)} {op}, {self.ops.get('MatMul', 0)} MatMul left"
+        return self.precision
+
+
+def _verify(name: str, precision: str, model: onnx.ModelProto) -> dict[str, int]:
+    ops = op_counts(model)
+    if precision in PROOF_OP:
+        op = PROOF_OP[precision]
+        if ops.get(op, 0) == 0:
+            raise QuantizationError(
+                f"{name}: {precision} quantisation produced no {op} node ({ops.get('MatMul', 0)} MatMul left, "
+                f"ops: {sorted(ops)}); refusing to ship it as {precision}")
+    elif precision == "fp16" and count_fp16_initializers(model) == 0:
+        raise QuantizationError(f"{name}: fp16 conversion left no float16 initialiser")
+    return ops
+
+
+def _int8(src: Path, work: Path) -> onnx.ModelProto:
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    dst = work / "int8.onnx"
+    # DefaultTensorType: ONNX shape inference cannot type the outputs of com.microsoft ops (the fused
+    # MultiHeadAttention of the image encoders), which the quantiser otherwise requires.
+    quantize_dynamic(str(src), str(dst), op_types_to_quantize=["MatMul"], weight_type=QuantType.QInt8,
+                     use_external_data_format=True, extra_options={"DefaultTensorType": onnx.TensorProto.FLOAT})
+    return onnx.load(str(dst), load_external_data=True)
+
+
+def _int4(src: Path) -> onnx.ModelProto:
+    from onnxruntime.quantization.matmul_nbits_quantizer import MatMulNBitsQuantizer
+
+    q = MatMulNBitsQuantizer(onnx.load(str(src), load_external_data=True), bits=4, block_size=INT4_BLOCK_SIZE,
+                             is_symmetric=True, accuracy_level=INT4_ACCURACY_LEVEL, op_types_to_quantize=("MatMul",))
+    q.process()
+    return q.model.model
+
+
+def _fp16(src: Path) -> onnx.ModelProto:
+    from onnxruntime.transformers.float16 import convert_float_to_float16
+
+    model = onnx.load(str(src), load_external_data=True)
+    # Shape inference serialises the model in memory, which stops at 2 GiB.
+    big = weight_bytes(model) > EXTERNAL_DATA_BYTES
+    return convert_float_to_float16(model, keep_io_types=True, disable_shape_infer=big)
+
+
+def quantize_graph(name: str, src: Path, out_dir: Path, precision: str) -> QuantizedGraph:
+    """Write `out_dir/<name>.onnx` (+ data) at `precision` from the fp32 graph `src`."""
+    import time
+
+    t0 = time.perf_counter()
+    src, out_dir = Path(src), Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    dst = out_dir / f"{name}.onnx"
+    if precision == "fp32":  # the exported graph as it is: copy its files (names keep the data location valid)
+        files = [Path(shutil.copyfile(src, dst))]
+        data = src.with_name(src.name + ".data")
+        if data.exists():
+            files.append(Path(shutil.copyfile(data, dst.with_name(dst.name + ".data"))))
+        ops = _verify(name, precision, onnx.load(str(dst), load_external_data=False))
+        return QuantizedGraph(name, precision, dst, tuple(files), ops, time.perf_counter() - t0)
+    work = Path(tempfile.mkdtemp(prefix=f"{name}-{precision}-", dir=out_dir))
+    quiet = logging.getLogger().level
+    logging.getLogger().setLevel(logging.ERROR)  # the quantisers log every node at INFO/WARNING
+    try:
+        if precision == "int8":
+            model = _int8(src, work)
+        elif precision == "int4":
+            model = _int4(src)
+        elif precision == "fp16":
+            model = _fp16(src)
+        else:
+            raise ValueError(f"{name}: unknown precision {precision!r}; expected one of {QUANTS}")
+        ops = _verify(name, precision, model)
+        files = save_graph(model, dst)
+    finally:
+        logging.getLogger().setLevel(quiet)
+        shutil.rmtree(work, ignore_errors=True)
+    return QuantizedGraph(name, precision, dst, tuple(files), ops, time.perf_counter() - t0)

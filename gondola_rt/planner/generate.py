@@ -1,0 +1,107 @@
+"""Greedy decoding on the `llm` graph with the KV cache kept inside ONNX Runtime.
+
+Prefill: the prompt embeddings, position_ids 0..S-1, an empty past [1,kv,0,hd]. Then one token
+per step: the previous step's `present.*` OrtValues are bound as this step's `past_key_values.*`
+(IO binding; the prompt is never fed again), so on a GPU provider the cache never leaves the
+device. Only `logits` (the last position's, [1,1,V]) and `hidden_states` ([1,S,H]) are bound to CPU.
+`step` is that one call, public for teacher-forced use (benchmarks feed a fixed token sequence).
+
+Hidden states follow Sa2VA (`predict_forward`): its hidden states cover the inputs
+``sequences[:-1]``, so a token's hidden state is the one computed when it is the *input*; the
+last generated token (the stop token, or whatever came at max_new_tokens) gets none.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+
+@dataclass
+class Generation:
+    token_ids: list[int]  # generated tokens, the stop token included when one came
+    stopped: bool  # ended on a stop token (else max_new_tokens)
+    # hidden state (H,) of every generated token that was fed back as input, by its index in token_ids
+    hidden_of: dict[int, NDArray[np.float32]] = field(default_factory=dict)
+    prefill_ms: float = 0.0
+    decode_ms: float = 0.0
+
+    def hidden_states_of(self, token_id: int) -> list[NDArray[np.float32]]:
+        """Hidden states of the fed-back occurrences of `token_id`, in generation order."""
+        return [self.hidden_of[i] for i in sorted(self.hidden_of) if self.token_ids[i] == token_id]
+
+
+class GreedyDecoder:
+    """Drives one `llm` session (and `embed_tokens` for the generated tokens)."""
+
+    def __init__(self, llm: Any, embed_tokens: Any, *, num_layers: int, num_kv_heads: int, head_dim: int,
+                 device: str = "cpu") -> None:
+        self.llm, self.embed = llm, embed_tokens
+        self.past_names = [f"past_key_values.{i}.{k}" for i in range(num_layers) for k in ("key", "value")]
+        self.present_names = [f"present.{i}.{k}" for i in range(num_layers) for k in ("key", "value")]
+        self.empty_past = np.zeros((1, num_kv_heads, 0, head_dim), np.float32)
+        self.device = device
+
+    def empty_cache(self) -> list[Any]:
+        """The past of a prefill: [1,kv,0,hd] per layer and kind."""
+        return [self.empty_past] * len(self.past_names)
+
+    def step(self, io: Any, embeds: NDArray[np.float32], start: int, past: Sequence[Any]) -> tuple[
+            NDArray[np.float32], NDArray[np.float32], list[Any]]:
+        """One `llm` run on `io` (`self.llm.io_binding()`): `embeds` [1,S,H] at positions start..start+S-1
+        over `past` (numpy arrays or the previous step's presents) -> last-position logits [1,1,V],
+        hidden states [1,S,H], presents (OrtValues on `device`)."""
+        s = embeds.shape[1]
+        io.clear_binding_inputs()
+        io.clear_binding_outputs()
+        keep = [np.ascontiguousarray(embeds, np.float32), np.ones((1, start + s), np.int64),
+                np.arange(start, start + s, dtype=np.int64)[None]]
+        io.bind_cpu_input("inputs_embeds", keep[0])
+        io.bind_cpu_input("attention_mask", keep[1])
+        io.bind_cpu_input("position_ids", keep[2])
+        for name, v in zip(self.past_names, past):
+            if isinstance(v, np.ndarray):
+                io.bind_cpu_input(name, v)
+            else:
+                io.bind_ortvalue_input(name, v)
+        io.bind_output("logits", "cpu")
+        io.bind_output("hidden_states", "cpu")
+        for name in self.present_names:
+            io.bind_output(name, self.device)
+        self.llm.run_with_iobinding(io)
+        outs = io.get_outputs()
+        logits = outs[0].numpy()
+        hidden = outs[1].numpy()
+        return logits, hidden, list(outs[2:])
+
+    def embed_ids(self, ids: NDArray[np.int64]) -> NDArray[np.float32]:
+        return self.embed.run(["inputs_embeds"], {"input_ids": np.asarray(ids, np.int64).reshape(1, -1)})[0]
+
+    def generate(self, prompt_embeds: NDArray[np.float32], *, stop_ids: Sequence[int], max_new_tokens: int,
+                 keep_hidden_of: Sequence[int] = ()) -> Generation:
+        """Greedy tokens after `prompt_embeds` [1,S,H]; hidden states kept for `keep_hidden_of` ids."""
+        if prompt_embeds.ndim != 3 or prompt_embeds.shape[0] != 1:
+            raise ValueError(f"prompt embeddings must be [1,S,H], got {prompt_embeds.shape}")
+        stop, keep_ids = set(int(i) for i in stop_ids), set(int(i) for i in keep_hidden_of)
+        io = self.llm.io_binding()
+        t0 = time.perf_counter()
+        logits, _, past = self.step(io, prompt_embeds, 0, self.empty_cache())
+        pos = prompt_embeds.shape[1]
+        tok = int(np.argmax(logits[0, -1]))
+        gen = Generation([tok], tok in stop)
+        t1 = time.perf_counter()
+        gen.prefill_ms = (t1 - t0) * 1e3
+        while not gen.stopped and len(gen.token_ids) < max_new_tokens:
+            logits, hidden, past = self.step(io, self.embed_ids(np.array([tok])), pos, past)
+            if tok in keep_ids:
+                gen.hidden_of[len(gen.token_ids) - 1] = hidden[0, -1].copy()
+            pos += 1
+            tok = int(np.argmax(logits[0, -1]))
+            gen.token_ids.append(tok)
+            gen.stopped = tok in stop
+        gen.decode_ms = (time.perf_counter() - t1) * 1e3
+        return gen

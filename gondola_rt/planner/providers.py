@@ -1,0 +1,107 @@
+"""Which ONNX Runtime execution providers the sessions get, and what each session really got.
+
+Default: TensorRT, then CUDA, where this onnxruntime build has them, always ending with CPU.
+`GONDOLA_EP` (or the `providers` argument, which wins) names them instead, comma-separated, by
+full name (`CUDAExecutionProvider`) or short name (`tensorrt`, `trt`, `cuda`, `cpu`); a provider
+this build does not have is an error. ONNX Runtime falls back to CPU silently when a provider
+fails to start, so an explicitly requested provider that a session did not get is an error too.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from typing import Mapping, Sequence
+
+ENV_VAR = "GONDOLA_EP"
+CPU = "CPUExecutionProvider"
+PREFERRED = ("TensorrtExecutionProvider", "CUDAExecutionProvider", CPU)
+ALIASES = {
+    "tensorrt": "TensorrtExecutionProvider",
+    "trt": "TensorrtExecutionProvider",
+    "cuda": "CUDAExecutionProvider",
+    "cpu": CPU,
+}
+
+
+class ProviderError(ValueError):
+    """A requested execution provider that this onnxruntime build does not have, or did not give."""
+
+
+@dataclass(frozen=True)
+class ProviderChoice:
+    providers: tuple[str, ...]  # in priority order, as passed to InferenceSession
+    explicit: bool  # named by the caller or GONDOLA_EP (then every session must get providers[0])
+    source: str  # "argument", "GONDOLA_EP" or "default"
+
+
+@dataclass(frozen=True)
+class ProviderReport:
+    """What was asked for and, per graph, what `session.get_providers()` says it got."""
+
+    requested: tuple[str, ...]
+    source: str
+    sessions: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
+
+    def __str__(self) -> str:
+        per = ", ".join(f"{g}: {s[0] if s else '?'}" for g, s in self.sessions.items())
+        return f"execution providers ({self.source}: {', '.join(self.requested)}): {per}"
+
+
+def _normalise(name: str) -> str:
+    n = name.strip()
+    return ALIASES.get(n.lower(), n)
+
+
+def choose_providers(
+    requested: str | Sequence[str] | None = None,
+    *,
+    available: Sequence[str] | None = None,
+    env: Mapping[str, str] | None = None,
+) -> ProviderChoice:
+    """The provider list for new sessions (see the module docstring)."""
+    if available is None:
+        import onnxruntime as ort
+
+        available = ort.get_available_providers()
+    env = os.environ if env is None else env
+    source = "argument"
+    if requested is None and env.get(ENV_VAR, "").strip():
+        requested, source = env[ENV_VAR], ENV_VAR
+    if requested is None:
+        chosen = [p for p in PREFERRED if p in available]
+        if CPU not in chosen:
+            chosen.append(CPU)
+        return ProviderChoice(tuple(chosen), False, "default")
+    names = requested.split(",") if isinstance(requested, str) else list(requested)
+    chosen = []
+    for raw in names:
+        if not raw.strip():
+            continue
+        p = _normalise(raw)
+        if p not in available:
+            raise ProviderError(
+                f"execution provider {raw.strip()!r} (from {source}) is not available in this onnxruntime build; "
+                f"available: {', '.join(available)}"
+            )
+        if p not in chosen:
+            chosen.append(p)
+    if not chosen:
+        raise ProviderError(f"no execution provider named in {source} ({requested!r})")
+    if CPU not in chosen:  # the fallback for nodes the first provider does not support
+        chosen.append(CPU)
+    return ProviderChoice(tuple(chosen), True, source)
+
+
+def check_session_providers(choice: ProviderChoice, graph: str, got: Sequence[str]) -> None:
+    """An explicitly requested first provider must be the session's first provider."""
+    if choice.explicit and (not got or got[0] != choice.providers[0]):
+        raise ProviderError(
+            f"graph {graph!r}: requested {choice.providers[0]} (from {choice.source}) but the session got "
+            f"{', '.join(got) or 'none'} (the provider failed to start; see onnxruntime's log)"
+        )
+
+
+def device_of(providers: Sequence[str]) -> str:
+    """Where a session's outputs live by default: 'cuda' for the GPU providers, else 'cpu'."""
+    return "cuda" if providers and providers[0] in ("TensorrtExecutionProvider", "CUDAExecutionProvider") else "cpu"
