@@ -1,6 +1,6 @@
 """Type stubs for the Rust extension `gondola_rt._core` (built from `rust_core/`)."""
 
-from typing import Optional
+from typing import Optional, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -123,3 +123,22 @@ def policy_features(
     xyz: NDArray[np.float32], table_height: float
 ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
     """Step 8: features (N,4) = [xyz - centroid, z - table_height], centroid (3,)."""
+
+def ptv3_indices(
+    coord: NDArray[np.float32],
+    orders: Sequence[int],
+    patch_size: Sequence[int],
+    grid_size: float = 0.01,
+    stem_kernel: int = 5,
+    kernel: int = 3,
+    debug: bool = False,
+) -> dict[str, NDArray[np.int64]]:
+    """The PTv3 index tensors of the motion policy graph (docs/policy.md §2), int64, keyed by the
+    graph's input names: stem_nbr (N,stem_kernel³), vox_members (V,M), conv{s} (N_s,kernel³),
+    attn{s} (P_s,K_s), attn_inv{s} (N_s,), pool{s} (N_s,M_s) and unpool{s} (N_{s-1},) for s >= 1.
+
+    coord (N,3) float32 = the centred xyz; orders: one of 0 z, 1 z-trans, 2 hilbert,
+    3 hilbert-trans per stage; patch_size: the attention patch size per stage (its length is the
+    number of stages). debug=True adds grid{s} (N_s,3), codes{s} (4,N_s), order{s} (N_s,) and
+    depth{s} (int). Releases the GIL. ValueError/TypeError name the bad argument.
+    """

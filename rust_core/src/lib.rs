@@ -1,4 +1,5 @@
-//! gondola_core: multi-view RGB-D fusion and point labelling for gondola-rt.
+//! gondola_core: multi-view RGB-D fusion and point labelling for gondola-rt, and the PTv3 index
+//! tensors of the motion policy graph (`ptv3_index`, docs/policy.md).
 //!
 //! Pure Rust; the PyO3 bindings (`gondola_rt._core`) live in `python.rs` behind the `python`
 //! feature. Semantics are specified in `docs/fusion.md` and mirrored by the numpy reference in
@@ -8,6 +9,7 @@ pub mod dbscan;
 pub mod error;
 pub mod geometry;
 pub mod pipeline;
+pub mod ptv3_index;
 pub mod robot;
 pub mod sample;
 pub mod views;

@@ -1,0 +1,363 @@
+"""The learned 3D-LOTUS++ motion policy on ONNX Runtime (docs/policy.md §3). No torch.
+
+`LotusPolicy(bundle)` loads the bundle's `policy` graph and the action vocabulary's CLIP token
+embeddings, checks their sha256 first, and implements `Policy.predict(action, cloud) -> KeyPoses`:
+the cloud's points (at most `max_points`, a seeded sample otherwise), centred with the height
+feature; the PTv3 index tensors from the Rust core (`_core.ptv3_indices`) with the serialisation
+orders drawn from a seeded generator; one ORT run; the decoding of 3D-LOTUS++'s
+`RobotPipeline.predict` (per-axis argmax, Euler bins, sigmoid, centroid, z clamp).
+
+`release` is not a network action in 3D-LOTUS++ (its pipeline sends the current pose with the gripper
+open): here it is the last executed pose with open = stop = 1, or, before any pose ran, the
+`GeometricPolicy` release from the gripper points. The loop's feedback hooks tell the policy which
+poses ran.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from gondola_rt.interfaces import KeyPoses
+from gondola_rt.policy import GroundingError
+from gondola_rt.policy.geometric import GeometricPolicy
+
+GRAPH = "policy"
+ORDER_NAMES = ("z", "z-trans", "hilbert", "hilbert-trans")
+OUTPUT_NAMES = ("pos_logits", "rot_logits", "open_logit", "stop_logit")
+OBJECT, TARGET = 2, 3
+# labels an action needs (strict grounding); the network itself runs on any label mix
+NEEDS: dict[str, tuple[int, ...]] = {
+    "grasp": (OBJECT,), "push down": (OBJECT,), "push forward": (OBJECT, TARGET), "move grasped object": (TARGET,),
+}
+LABEL_NAMES = {OBJECT: "object (label 2)", TARGET: "target location (label 3)"}
+
+
+class PolicyBundleError(ValueError):
+    """The bundle has no usable policy; the message names the file or manifest field."""
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    """The manifest's `policy` section: what the index computation and the decoding need."""
+
+    num_stages: int
+    patch_size: tuple[int, ...]
+    grid_size: float
+    stem_kernel: int
+    kernel: int
+    max_points: int
+    pos_bins: int
+    pos_bin_size: float
+    euler_resolution: int
+    max_traj_len: int
+
+    @classmethod
+    def from_manifest(cls, d: Mapping[str, Any], where: str) -> "PolicySpec":
+        try:
+            spec = cls(num_stages=int(d["num_stages"]), patch_size=tuple(int(v) for v in d["patch_size"]),
+                       grid_size=float(d["grid_size"]), stem_kernel=int(d["stem_kernel"]), kernel=int(d["kernel"]),
+                       max_points=int(d["max_points"]), pos_bins=int(d["pos_bins"]),
+                       pos_bin_size=float(d["pos_bin_size"]), euler_resolution=int(d["euler_resolution"]),
+                       max_traj_len=int(d["max_traj_len"]))
+        except KeyError as e:
+            raise PolicyBundleError(f"{where}: policy.{e.args[0]}: missing") from None
+        except (TypeError, ValueError) as e:
+            raise PolicyBundleError(f"{where}: policy: {e}") from None
+        if len(spec.patch_size) != spec.num_stages:
+            raise PolicyBundleError(f"{where}: policy.patch_size has {len(spec.patch_size)} entries for "
+                                    f"{spec.num_stages} stages")
+        if list(d.get("orders", ORDER_NAMES)) != list(ORDER_NAMES):
+            raise PolicyBundleError(f"{where}: policy.orders must be {list(ORDER_NAMES)}, got {d.get('orders')}")
+        return spec
+
+    def index_names(self) -> list[str]:
+        names = ["stem_nbr", "vox_members"]
+        for s in range(self.num_stages):
+            names += [f"conv{s}", f"attn{s}", f"attn_inv{s}"] + ([f"pool{s}", f"unpool{s}"] if s else [])
+        return names
+
+
+# ---------------------------------------------------------------------------------------------
+# decoding
+
+
+def euler_xyz_to_quat(deg: NDArray) -> NDArray[np.float64]:
+    """Extrinsic x-y-z Euler angles in degrees (..., 3) -> quaternion xyzw (R = Rz Ry Rx), as
+    scipy's `Rotation.from_euler("xyz", deg, degrees=True).as_quat()`."""
+    half = np.deg2rad(np.asarray(deg, np.float64)) / 2
+    cx, cy, cz = np.cos(half[..., 0]), np.cos(half[..., 1]), np.cos(half[..., 2])
+    sx, sy, sz = np.sin(half[..., 0]), np.sin(half[..., 1]), np.sin(half[..., 2])
+    q = np.stack([sx * cy * cz - cx * sy * sz, cx * sy * cz + sx * cy * sz,
+                  cx * cy * sz - sx * sy * cz, cx * cy * cz + sx * sy * sz], axis=-1)
+    return q  # the product qz·qy·qx itself, no sign canonicalisation (as scipy's as_quat())
+
+
+def decode(outputs: Sequence[NDArray], coord: NDArray[np.float32], centroid: NDArray, table_height: float,
+           spec: PolicySpec) -> dict[str, NDArray]:
+    """Graph outputs -> {'pos_index' (T,3) flat point·bin argmax, 'euler_index' (T,3), 'poses' (T,9) float32}."""
+    pos, rot, open_l, stop_l = (np.asarray(o) for o in outputs)
+    t, _, n, nb = pos.shape
+    idx = pos.reshape(t, 3, n * nb).argmax(axis=2)  # first maximum, as np.argmax of the softmax
+    point, b = idx // nb, idx % nb
+    xyz = coord.astype(np.float64)[point, np.arange(3)[None, :]] + (b - spec.pos_bins) * spec.pos_bin_size
+    xyz += np.asarray(centroid, np.float64)
+    xyz[:, 2] = np.maximum(xyz[:, 2], table_height + 0.005)
+    euler_idx = rot.argmax(axis=1)
+    quat = euler_xyz_to_quat(euler_idx * spec.euler_resolution - 180.0)
+    with np.errstate(over="ignore"):
+        opened = 1.0 / (1.0 + np.exp(-open_l.astype(np.float64)))
+        stop = 1.0 / (1.0 + np.exp(-stop_l.astype(np.float64)))
+    poses = np.concatenate([xyz, quat, opened[:, None], stop[:, None]], axis=1).astype(np.float32)
+    return {"pos_index": idx, "euler_index": euler_idx, "poses": poses}
+
+
+# ---------------------------------------------------------------------------------------------
+# the bundle's policy part
+
+
+def _sha256(path: Path) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(1 << 20):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _checked(root: Path, entry: Mapping[str, Any], field_path: str) -> Path:
+    try:
+        name, sha = str(entry["file"]), str(entry["sha256"])
+    except (KeyError, TypeError):
+        raise PolicyBundleError(f"{root / 'manifest.json'}: {field_path}: needs 'file' and 'sha256'") from None
+    path = root / name
+    if Path(name).is_absolute() or ".." in Path(name).parts:
+        raise PolicyBundleError(f"{root / 'manifest.json'}: {field_path}.file {name!r} must be a file inside the bundle")
+    if not path.is_file():
+        raise PolicyBundleError(f"{path}: missing (listed in manifest.json {field_path})")
+    got = _sha256(path)
+    if got != sha:
+        raise PolicyBundleError(f"{path}: sha256 {got} does not match manifest.json {field_path}.sha256 {sha}")
+    return path
+
+
+@dataclass
+class PolicyBundle:
+    path: Path
+    spec: PolicySpec
+    graph_file: Path
+    text: dict[str, NDArray[np.float32]]  # action name -> (L, D) CLIP token embeddings
+    text_dim: int
+
+    @classmethod
+    def read(cls, path: str | Path) -> "PolicyBundle":
+        root = Path(path)
+        mpath = root / "manifest.json"
+        if not mpath.is_file():
+            raise PolicyBundleError(f"{root}: not a model bundle (no manifest.json)")
+        try:
+            m = json.loads(mpath.read_text(encoding="utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise PolicyBundleError(f"{mpath}: not valid JSON ({e})") from None
+        if not isinstance(m, dict) or m.get("format") != "gondola-bundle":
+            raise PolicyBundleError(f"{mpath}: format is not 'gondola-bundle'")
+        graph = (m.get("graphs") or {}).get(GRAPH)
+        section = m.get("policy")
+        if graph is None or section is None:
+            raise PolicyBundleError(f"{mpath}: no policy in this bundle (graphs.policy and policy are missing; "
+                                    "export one with export/lotus/export_policy.py --policy CKPT)")
+        spec = PolicySpec.from_manifest(section, str(mpath))
+        graph_file = _checked(root, graph, "graphs.policy")
+        for k, extra in enumerate(graph.get("external_data") or []):
+            _checked(root, extra, f"graphs.policy.external_data[{k}]")
+        text_d = section.get("text") or {}
+        text_file = _checked(root, text_d, "policy.text")
+        try:
+            embeds = np.load(text_file, allow_pickle=False)
+        except ValueError as e:
+            raise PolicyBundleError(f"{text_file}: not a numpy array file ({e})") from None
+        if embeds.dtype != np.float32 or embeds.ndim != 2:
+            raise PolicyBundleError(f"{text_file}: expected a float32 (ΣL, D) array, got {embeds.dtype} {embeds.shape}")
+        text: dict[str, NDArray[np.float32]] = {}
+        for k, a in enumerate(text_d.get("actions") or []):
+            try:
+                name, off, length = str(a["name"]), int(a["offset"]), int(a["length"])
+            except (KeyError, TypeError, ValueError):
+                raise PolicyBundleError(f"{mpath}: policy.text.actions[{k}]: needs name, offset, length") from None
+            if length < 1 or off < 0 or off + length > len(embeds):
+                raise PolicyBundleError(f"{mpath}: policy.text.actions[{k}] ({name!r}): rows {off}..{off + length} "
+                                        f"outside the {len(embeds)} rows of {text_file.name}")
+            text[name] = np.ascontiguousarray(embeds[off : off + length])
+        if not text:
+            raise PolicyBundleError(f"{mpath}: policy.text.actions: empty")
+        return cls(root, spec, graph_file, text, int(embeds.shape[1]))
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def _get(cloud: Any, name: str) -> Any:
+    return cloud.get(name) if isinstance(cloud, dict) else getattr(cloud, name, None)
+
+
+@dataclass(frozen=True)
+class PolicyInput:
+    feat: NDArray[np.float32]  # (N, 4)
+    label: NDArray[np.int64]  # (N,)
+    centroid: NDArray[np.float32]  # (3,)
+    table_height: float
+    sampled: bool  # the cloud had more than max_points points
+
+
+class LotusPolicy:
+    """`Policy` over the bundle's `policy` graph. `orders`: the serialisation order per stage
+    (0 z, 1 z-trans, 2 hilbert, 3 hilbert-trans), or None to draw them i.i.d. uniform per call from
+    `numpy.random.default_rng(seed)` as the original's randperms do."""
+
+    def __init__(self, bundle: str | Path, *, table_height: float = 0.0, seed: int = 0,
+                 orders: Sequence[int] | None = None, strict_grounding: bool = True, num_threads: int | None = None,
+                 providers: Sequence[str] | None = None, fallback: GeometricPolicy | None = None) -> None:
+        import onnxruntime as ort
+
+        self.bundle = PolicyBundle.read(bundle)
+        self.spec = self.bundle.spec
+        self.table_height = float(table_height)
+        self.seed = int(seed)
+        self.strict_grounding = strict_grounding
+        if orders is not None:
+            orders = [int(o) for o in orders]
+            if len(orders) != self.spec.num_stages or not all(0 <= o < 4 for o in orders):
+                raise ValueError(f"orders: expected {self.spec.num_stages} values in 0..3, got {orders}")
+        self.orders = orders
+        so = ort.SessionOptions()
+        so.log_severity_level = 3
+        if num_threads:
+            so.intra_op_num_threads = int(num_threads)
+            so.inter_op_num_threads = 1
+        try:
+            self.session = ort.InferenceSession(str(self.bundle.graph_file), sess_options=so,
+                                                providers=list(providers or ["CPUExecutionProvider"]))
+        except Exception as e:
+            raise PolicyBundleError(f"{self.bundle.graph_file}: onnxruntime cannot load it: {e}") from None
+        want = ["feat", "label", "txt_embeds"] + self.spec.index_names()
+        got = [i.name for i in self.session.get_inputs()]
+        if got != want:
+            raise PolicyBundleError(f"{self.bundle.graph_file}: graph inputs {got} differ from the contract {want}")
+        outs = [o.name for o in self.session.get_outputs()]
+        if outs != list(OUTPUT_NAMES):
+            raise PolicyBundleError(f"{self.bundle.graph_file}: graph outputs {outs} differ from {list(OUTPUT_NAMES)}")
+        self.fallback = fallback or GeometricPolicy(table_height=table_height)  # release before any executed pose
+        self.last_timings_ms: dict[str, float] = {}
+        self.last_decoded: dict[str, NDArray] = {}
+        self.reset()
+
+    @property
+    def actions(self) -> tuple[str, ...]:
+        return tuple(self.bundle.text) + ("release",)
+
+    # -- PolicyFeedback ---------------------------------------------------------------------------
+    def reset(self) -> None:
+        self._rng = np.random.default_rng(self.seed)
+        self._last_pose: NDArray[np.float64] | None = None  # last executed [x y z qx qy qz qw]
+        self._last_poses: NDArray[np.float32] | None = None  # the last prediction
+        self._from_fallback = False
+        self.fallback.reset()
+
+    def on_plan(self, plan_text: str) -> None:
+        self.fallback.on_plan(plan_text)
+
+    def on_executed(self, num_executed: int, completed: bool) -> None:
+        if num_executed > 0 and self._last_poses is not None:
+            self._last_pose = self._last_poses[min(num_executed, len(self._last_poses)) - 1, :7].astype(np.float64)
+        if self._from_fallback:
+            self.fallback.on_executed(num_executed, completed)
+
+    # -- Policy -----------------------------------------------------------------------------------
+    def prepare(self, cloud: Any) -> PolicyInput:
+        """The network's input from the fused cloud (3D-LOTUS++'s prepare_motion_planner_input)."""
+        from gondola_rt import _core
+
+        xyz, label = _get(cloud, "xyz"), _get(cloud, "label")
+        if xyz is None or label is None:
+            raise GroundingError(f"cloud {type(cloud).__name__} has no xyz/label arrays")
+        xyz = np.asarray(xyz)
+        label = np.asarray(label).reshape(-1)
+        if xyz.ndim != 2 or xyz.shape[1] != 3:
+            raise ValueError(f"cloud.xyz: expected (N,3), got shape {xyz.shape}")
+        if len(label) != len(xyz):
+            raise ValueError(f"cloud.label: {len(label)} labels for {len(xyz)} points")
+        if len(xyz) == 0:
+            raise GroundingError("the fused cloud is empty: no points for the motion policy")
+        xyz = np.ascontiguousarray(xyz, np.float32)
+        if not np.isfinite(xyz).all():
+            bad = int(np.argwhere(~np.isfinite(xyz))[0, 0])
+            raise ValueError(f"cloud.xyz: non-finite coordinates (first at point {bad}: {xyz[bad].tolist()})")
+        if label.size and (label.min() < 0 or label.max() > 3):
+            raise ValueError(f"cloud.label: values must be 0..3 (obstacle, robot, object, target), got "
+                             f"{sorted(set(np.unique(label).tolist()) - {0, 1, 2, 3})}")
+        table = self.table_height
+        feats = _get(cloud, "features")
+        if feats is not None:
+            f = np.asarray(feats)
+            if f.shape == (len(xyz), 4):
+                if not np.isfinite(f).all():
+                    raise ValueError("cloud.features: non-finite values")
+                table = float(np.median(xyz[:, 2].astype(np.float64) - f[:, 3]))  # features[:, 3] = z - table
+        sampled = len(xyz) > self.spec.max_points
+        if sampled:
+            keep = _core.sample_indices(len(xyz), self.spec.max_points, self.seed).astype(np.int64)
+            xyz, label = np.ascontiguousarray(xyz[keep]), label[keep]
+        feat, centroid = _core.policy_features(xyz, table)
+        return PolicyInput(feat, label.astype(np.int64), centroid, table, sampled)
+
+    def predict(self, action: str, cloud: Any) -> KeyPoses:
+        if action == "release":
+            if self._last_pose is not None:
+                poses = np.concatenate([self._last_pose, [1.0, 1.0]])[None, :].astype(np.float32)
+                self._from_fallback = False
+            else:
+                poses = self.fallback.predict(action, cloud).poses
+                self._from_fallback = True
+            self._last_poses = poses
+            return KeyPoses(poses.copy())
+        text = self.bundle.text.get(action)
+        if text is None:
+            raise ValueError(f"unknown action {action!r} for the learned policy (known: {', '.join(self.actions)})")
+        self._from_fallback = False
+        from gondola_rt import _core
+
+        t0 = time.perf_counter()
+        inp = self.prepare(cloud)
+        if self.strict_grounding:
+            for lab in NEEDS.get(action, ()):
+                if not (inp.label == lab).any():
+                    counts = {int(k): int(v) for k, v in zip(*np.unique(inp.label, return_counts=True))}
+                    raise GroundingError(f"{action!r} needs {LABEL_NAMES[lab]} points but the cloud has none "
+                                         f"(label counts {counts})")
+        orders = self.orders if self.orders is not None else self._rng.integers(0, 4, self.spec.num_stages).tolist()
+        t1 = time.perf_counter()
+        coord = np.ascontiguousarray(inp.feat[:, :3])
+        idx = _core.ptv3_indices(coord, orders, list(self.spec.patch_size), grid_size=self.spec.grid_size,
+                                 stem_kernel=self.spec.stem_kernel, kernel=self.spec.kernel)
+        t2 = time.perf_counter()
+        feeds = {"feat": inp.feat, "label": inp.label, "txt_embeds": text}
+        feeds.update({k: idx[k] for k in self.spec.index_names()})
+        outputs = self.session.run(list(OUTPUT_NAMES), feeds)
+        t3 = time.perf_counter()
+        dec = decode(outputs, coord, inp.centroid, inp.table_height, self.spec)
+        t4 = time.perf_counter()
+        self.last_decoded = dec | {"orders": np.asarray(orders)}
+        self.last_timings_ms = {"prepare": (t1 - t0) * 1e3, "indices": (t2 - t1) * 1e3, "graph": (t3 - t2) * 1e3,
+                                "decode": (t4 - t3) * 1e3, "total": (t4 - t0) * 1e3}
+        self._last_poses = dec["poses"]
+        return KeyPoses(dec["poses"])
+
+
+__all__ = ["LotusPolicy", "PolicyBundle", "PolicyBundleError", "PolicySpec", "decode", "euler_xyz_to_quat"]
