@@ -249,7 +249,8 @@ def run_episode(
                         log.warning("step %d: %s", index, st.failure)
                         break
                     if not arm.move_to(pose[:7].copy(), speed, accel):
-                        st.failure = f"pose {i}: the arm did not complete the move"
+                        why = getattr(arm, "last_error", None)  # e.g. the driver's stop and safety status
+                        st.failure = f"pose {i}: the arm did not complete the move" + (f" ({why})" if why else "")
                         arm_fault = True
                         break
                     want_open = bool(pose[7] >= 0.5)

@@ -147,6 +147,9 @@ class RG6Gripper:
     (a move shorter than one poll, or a grip on an object already held). `raise_on_fault=False`
     makes `open()`/`close_grip()` return False on a fault instead of raising (`last_error` says why).
     `client_factory(host, port, timeout_s)` replaces the pymodbus client (tests).
+    `dry_run=True` reads the live state but logs each move's register write (`dry_run_log`)
+    instead of sending it (no write leaves the process; `open()`/`close_grip()` report the
+    gripper as it is).
     """
 
     def __init__(
@@ -164,6 +167,7 @@ class RG6Gripper:
         raise_on_fault: bool = True,
         connect: bool = True,
         client_factory: Callable[[str, int, float], Any] | None = None,
+        dry_run: bool = False,
     ) -> None:
         if timeout_s <= 0 or poll_s <= 0 or start_window_s < 0:
             raise ValueError("timeout_s and poll_s must be > 0, start_window_s >= 0")
@@ -184,6 +188,8 @@ class RG6Gripper:
         self.last_error: str | None = None
         self.last_result: GripResult | None = None
         self.writes = 0  # Modbus write requests sent (a move is exactly one)
+        self.dry_run = bool(dry_run)
+        self.dry_run_log: list[str] = []
         self._client_factory = client_factory
         self._client: Any = None
         self._kw = "device_id"
@@ -343,6 +349,9 @@ class RG6Gripper:
 
     def stop(self) -> None:
         """Stop the fingers where they are (control = 8)."""
+        if self.dry_run:
+            self.dry_run_log.append(f"write_registers({REG_CONTROL}, [{CTRL_STOP}])  # stop")
+            return
         self.write_registers(REG_CONTROL, [CTRL_STOP])
 
     def move(self, width: float, force: float | None = None) -> GripResult:
@@ -354,6 +363,15 @@ class RG6Gripper:
         regs = self.command_registers(width, force)
         t0 = time.monotonic()
         st = self.status()
+        if self.dry_run:
+            text = f"write_registers({REG_TARGET_FORCE}, {regs})  # {regs[1] / 10:.1f} mm at {regs[0] / 10:.1f} N"
+            self.dry_run_log.append(text)
+            log.info("RG6 dry run: would send %s", text)
+            w = self.width()
+            res = GripResult(ok=True, width=w, grip_detected=st.grip_detected, status=st, elapsed_s=0.0,
+                             message=f"dry run: width {w * 1000:.1f} mm (would command {regs[1] / 10:.1f} mm)")
+            self.last_result, self.last_error = res, None
+            return res
         if st.busy:  # a command sent now would be ignored: wait for the previous move to end
             st = self._wait(lambda s: not s.busy, t0 + self.busy_timeout_s)
             if st.busy:

@@ -36,7 +36,9 @@ What it does, in order:
 * **Ctrl-C / exceptions**: as a context manager, any exception stops the arm (`stopL`), ends the
   script (`stopScript`) and disconnects; `close()` does the same on a normal exit.
 * **dry_run=True**: connects read-only (live state from `RTDEReceiveInterface`), checks every target
-  exactly as above, and logs the commands it would send (`dry_run_log`) instead of moving.
+  exactly as above, and logs the commands it would send (`dry_run_log`) instead of moving. As
+  the arm stays where it is, the step limit is checked from the last target it would have sent
+  (from the live TCP for the first one), as it would be if the moves had run.
 
 Every ur_rtde call runs on one worker thread (`RTDEControlInterface` is not thread-safe) and is
 bounded by `call_timeout`: a call that does not return marks the driver faulted instead of hanging.
@@ -349,6 +351,8 @@ class UR5Arm:
         self.last_status: URStatus | None = None
         self.fault: str | None = None  # set by a stop/loss; cleared by recover()
         self.dry_run_log: list[str] = []
+        self._dry_pose: NDArray[np.float64] | None = None  # dry run: the last target it would have sent
+        self.command_counts: dict[str, int] = {}  # control commands sent (logged, in dry run) by name
 
         self._control: Any = None
         self._receive: Any = None
@@ -450,6 +454,7 @@ class UR5Arm:
 
     def _send(self, name: str, *args: Any, timeout: float | None = None) -> Any:
         """A control command: logged instead of sent in dry-run mode."""
+        self.command_counts[name] = self.command_counts.get(name, 0) + 1
         if self.dry_run:
             text = f"{name}({', '.join(_fmt_arg(a) for a in args)})"
             self.dry_run_log.append(text)
@@ -563,7 +568,7 @@ class UR5Arm:
         v = self.limits.tcp_speed if speed is None else float(speed)
         a = self.limits.tcp_accel if accel is None else float(accel)
         try:
-            current = self.tcp_pose()
+            current = self._dry_pose if self.dry_run and self._dry_pose is not None else self.tcp_pose()
         except Exception as e:  # no state: refuse rather than skip the step check
             return Verdict(False, f"cannot read the current TCP pose: {e}", "state")
         return self.envelope.check(pose, current, speed=v, accel=a)
@@ -595,6 +600,7 @@ class UR5Arm:
         target = [*map(float, p[:3]), *map(float, kin.rotvec_from_quat(p[3:7]))]
         if self.dry_run:
             self._send("moveL", target, v, a, True)
+            self._dry_pose = p[:7].copy()
             return True
         if self.fault is not None:
             return self._fail(f"not moving: the arm is faulted ({self.fault}); call recover()")

@@ -94,6 +94,12 @@ class SimArm:
     def _hold(self, q: ArrayLike) -> None:
         self._command(np.asarray(q, dtype=np.float64), np.zeros(6))
 
+    def command_joints(self, q: ArrayLike, qd: ArrayLike | None = None) -> None:
+        """Set the joint motor targets (and feed-forward velocities) without stepping: for a
+        driver outside this class that streams joints, e.g. `gondola_rt.sim.follow.TwinArm`."""
+        q = np.asarray(q, dtype=np.float64)
+        self._command(q, np.zeros(6) if qd is None else np.asarray(qd, dtype=np.float64))
+
     def _command(self, q: NDArray[np.float64], qd: NDArray[np.float64]) -> None:
         self.p.setJointMotorControlArray(
             self.sim.robot, self.sim.arm_joints, self.p.POSITION_CONTROL, targetPositions=q.tolist(),

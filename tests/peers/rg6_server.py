@@ -353,3 +353,29 @@ class RG6Server:
         if self._thread is not None:
             self._thread.join(timeout=3.0)
         self._server = self._loop = None
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the emulator by hand (loopback only) until Ctrl-C, e.g. for `gondola-rt --robot ur5 --sim-cell`."""
+    import argparse
+
+    ap = argparse.ArgumentParser(description="OnRobot RG6 Compute Box Modbus emulator on 127.0.0.1")
+    ap.add_argument("--port", type=int, default=5020, help="Modbus TCP port (502 needs root; default: %(default)s)")
+    ap.add_argument("--unit", type=int, default=65, help="Modbus unit id (default: %(default)s)")
+    ap.add_argument("--object-width-mm", type=float, default=None,
+                    help="an object of this width between the fingers: a closing move stops there with grip detected")
+    a = ap.parse_args(argv)
+    with RG6Server(a.port, unit=a.unit, object_width_mm=a.object_width_mm) as srv:
+        print(f"RG6-EMULATOR READY {srv.host}:{srv.port} unit {a.unit}", flush=True)
+        try:
+            while True:
+                time.sleep(1.0)
+        except KeyboardInterrupt:
+            pass
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())
