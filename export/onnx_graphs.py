@@ -419,10 +419,11 @@ def stamp_io(model: onnx.ModelProto, spec: GraphSpec) -> None:
             _set_shape(v, t.shape)
 
 
-def weight_bytes(model: onnx.ModelProto) -> int:
-    """Bytes of initialisers, whether inline or in external data."""
+def weight_bytes(model: onnx.ModelProto | onnx.GraphProto) -> int:
+    """Bytes of a graph's own initialisers (not its subgraphs'), whether inline or in external data."""
+    graph = model.graph if isinstance(model, onnx.ModelProto) else model
     total = 0
-    for init in model.graph.initializer:
+    for init in graph.initializer:
         n = 1
         for d in init.dims:
             n *= d

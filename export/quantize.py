@@ -1,7 +1,10 @@
 """Per-graph precision of a bundle, and the quantisers that produce it from the fp32 graphs.
 
-Recipes as measured in shared/reference/onnx_export_facts.md (section 3 and 4):
+Recipes as measured in shared/reference/onnx_export_facts.md (section 3 and 4) and bench/planner_levers.py:
 - int4: MatMulNBits, 4 bits, block 32, symmetric, accuracy_level 4 (int8 activations, 1.5x faster).
+  The `llm` graph holds it for decode only: an If on the sequence length runs the int8 graph for
+  any call with more than one position (prefill), where MatMulNBits is no faster than fp32 (see
+  `prefill_switch`).
 - int8: dynamic QInt8 on MatMul only (Conv stays fp32: better mask IoU and faster on the SAM2 encoder).
 - fp16: onnxruntime's float16 converter with fp32 I/O, for GPU targets.
 Each quantised graph is checked to hold the quantised op; none is an error, never a silent fp32 file.
@@ -46,10 +49,16 @@ def precision_plan(quant: str) -> dict[str, str]:
     return dict(PLAN[quant])
 
 
-def op_counts(model: onnx.ModelProto) -> dict[str, int]:
+def op_counts(model: onnx.ModelProto | onnx.GraphProto) -> dict[str, int]:
+    """Node counts by op type, the nodes of subgraphs (If branches) included."""
+    graph = model.graph if isinstance(model, onnx.ModelProto) else model
     counts: dict[str, int] = {}
-    for node in model.graph.node:
+    for node in graph.node:
         counts[node.op_type] = counts.get(node.op_type, 0) + 1
+        for attr in node.attribute:
+            for sub in ([attr.g] if attr.type == onnx.AttributeProto.GRAPH else list(attr.graphs)):
+                for op, n in op_counts(sub).items():
+                    counts[op] = counts.get(op, 0) + n
     return counts
 
 
@@ -71,6 +80,9 @@ class QuantizedGraph:
         return sum(f.stat().st_size for f in self.files)
 
     def summary(self) -> str:
+        if self.ops.get("If") and self.precision == "int4":
+            return (f"{self.ops.get('MatMulNBits', 0)} MatMulNBits for decode, {self.ops.get('MatMulInteger', 0)} "
+                    f"MatMulInteger for prefill")
         if self.precision in PROOF_OP:
             op = PROOF_OP[self.precision]
             return f"{self.ops.get(op, 0)} {op}, {self.ops.get('MatMul', 0)} MatMul left"
@@ -110,6 +122,58 @@ def _int4(src: Path) -> onnx.ModelProto:
     return q.model.model
 
 
+PREFILL_BRANCH, DECODE_BRANCH = "prefill", "decode"
+
+
+def _branch(model: onnx.ModelProto, prefix: str, outer: set[str]) -> onnx.GraphProto:
+    """`model`'s graph as an If branch: no inputs (it reads the outer graph's by name), every other
+    name prefixed so the two branches and the outer graph stay in single static assignment."""
+    g = onnx.GraphProto()
+    g.CopyFrom(model.graph)
+    rename = lambda n: n if (not n or n in outer) else f"{prefix}/{n}"  # noqa: E731
+    for node in g.node:
+        node.name = rename(node.name or f"{node.op_type}_{id(node)}")
+        node.input[:] = [rename(n) for n in node.input]
+        node.output[:] = [rename(n) for n in node.output]
+    for t in g.initializer:
+        t.name = rename(t.name)
+    for v in (*g.output, *g.value_info):
+        v.name = rename(v.name)
+    del g.input[:]
+    g.name = prefix
+    return g
+
+
+def prefill_switch(prefill: onnx.ModelProto, decode: onnx.ModelProto) -> onnx.ModelProto:
+    """One graph with `decode`'s I/O that runs `prefill` when the call feeds more than one position
+    (inputs_embeds [B,S,H] with S > 1) and `decode` otherwise (an If on S).
+
+    Why: onnxruntime 1.32's MatMulNBits is fast for one row (int4 decode) but no faster than fp32
+    for a 900-token prefill, where MatMulInteger (int8) is ~5x faster (docs/benchmarks.md, "Planner")."""
+    from onnx import TensorProto, helper
+
+    names = [v.name for v in decode.graph.input]
+    if names != [v.name for v in prefill.graph.input] or \
+            [v.name for v in decode.graph.output] != [v.name for v in prefill.graph.output]:
+        raise QuantizationError("prefill and decode graphs must share their inputs and outputs")
+    outer = set(names)
+    nodes = [
+        helper.make_node("Shape", ["inputs_embeds"], ["switch/seq_len"], start=1, end=2),
+        helper.make_node("Greater", ["switch/seq_len", "switch/one"], ["switch/many"]),
+        helper.make_node("Squeeze", ["switch/many"], ["switch/is_prefill"]),
+        helper.make_node("If", ["switch/is_prefill"], [v.name for v in decode.graph.output], name="switch/if",
+                         then_branch=_branch(prefill, PREFILL_BRANCH, outer),
+                         else_branch=_branch(decode, DECODE_BRANCH, outer)),
+    ]
+    one = helper.make_tensor("switch/one", TensorProto.INT64, [1], [1])
+    graph = helper.make_graph(nodes, decode.graph.name, list(decode.graph.input), list(decode.graph.output), [one])
+    opsets = {o.domain: o.version for o in (*prefill.opset_import, *decode.opset_import)}
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid(d, v) for d, v in opsets.items()],
+                              producer_name="gondola-rt export/quantize.py")
+    model.ir_version = max(prefill.ir_version, decode.ir_version)
+    return model
+
+
 def _fp16(src: Path) -> onnx.ModelProto:
     from onnxruntime.transformers.float16 import convert_float_to_float16
 
@@ -140,6 +204,8 @@ def quantize_graph(name: str, src: Path, out_dir: Path, precision: str) -> Quant
     try:
         if precision == "int8":
             model = _int8(src, work)
+        elif precision == "int4" and name == "llm":
+            model = prefill_switch(_int8(src, work), _int4(src))
         elif precision == "int4":
             model = _int4(src)
         elif precision == "fp16":

@@ -11,7 +11,7 @@ import pytest
 from onnx import TensorProto, helper
 
 from export import parity
-from export.onnx_graphs import GRAPH_NAMES
+from export.onnx_graphs import GRAPH_NAMES, weight_bytes
 from export.quantize import PLAN, QuantizationError, op_counts, precision_plan, quantize_graph
 from gondola_rt.bundle import load_bundle
 
@@ -39,14 +39,54 @@ def test_llm_quantisation_replaces_every_weight_matmul(precision, op, tiny_expor
     fp32_ops = op_counts(onnx.load(str(src), load_external_data=False))
     q = quantize_graph("llm", src, tmp_path, precision)
     layers = json.loads((src.parent / "manifest.json").read_text())["llm"]["num_layers"]
-    assert q.ops.get(op, 0) == 7 * layers + 1  # q,k,v,o,gate,up,down per layer + lm_head
-    assert q.ops.get("MatMul", 0) == fp32_ops["MatMul"] - q.ops[op]  # QK^T and AV stay: activations only
+    weights = 7 * layers + 1  # q,k,v,o,gate,up,down per layer + lm_head
+    activations = fp32_ops["MatMul"] - weights  # QK^T and AV stay fp32: activations only
     assert [f.name for f in q.files] == ["llm.onnx", "llm.onnx.data"]
-    assert q.size_bytes < sum(f.stat().st_size for f in src.parent.glob("llm.onnx*"))
-    if precision == "int4":
-        node = next(n for n in onnx.load(str(q.path), load_external_data=False).graph.node if n.op_type == op)
-        attrs = {a.name: helper.get_attribute_value(a) for a in node.attribute}
-        assert (attrs["bits"], attrs["block_size"], attrs["accuracy_level"]) == (4, 32, 4)
+    model = onnx.load(str(q.path), load_external_data=False)
+    fp32_bytes = weight_bytes(onnx.load(str(src), load_external_data=False))
+    if precision == "int8":
+        assert q.ops.get(op, 0) == weights and q.ops.get("MatMul", 0) == activations
+        assert q.size_bytes < sum(f.stat().st_size for f in src.parent.glob("llm.onnx*"))
+        return
+    # int4: an If on the sequence length; the prefill branch is the int8 graph, decode the int4 one
+    switch = [n for n in model.graph.node if n.op_type == "If"]
+    assert len(switch) == 1 and q.ops.get("If") == 1
+    branches = {a.name: a.g for a in switch[0].attribute}
+    pre, dec = op_counts(branches["then_branch"]), op_counts(branches["else_branch"])
+    assert pre.get("MatMulInteger", 0) == weights and pre.get("MatMulNBits", 0) == 0
+    assert dec.get("MatMulNBits", 0) == weights and dec.get("MatMulInteger", 0) == 0
+    assert pre.get("MatMul", 0) == dec.get("MatMul", 0) == activations
+    assert weight_bytes(branches["else_branch"]) < fp32_bytes / 4  # what a decode step reads
+    node = next(n for n in branches["else_branch"].node if n.op_type == op)
+    attrs = {a.name: helper.get_attribute_value(a) for a in node.attribute}
+    assert (attrs["bits"], attrs["block_size"], attrs["accuracy_level"]) == (4, 32, 4)
+
+
+def test_int4_llm_runs_int8_for_prefill_and_int4_for_decode(tiny_export, tmp_path):
+    src = _fp32_graph(tiny_export, "llm")
+    m = json.loads((src.parent / "manifest.json").read_text())["llm"]
+    paths = {p: quantize_graph("llm", src, tmp_path / p, p).path for p in ("int8", "int4")}
+    from export.quantize import _int4
+
+    onnx.save(_int4(src), str(tmp_path / "plain-int4.onnx"))
+    sess = {k: ort.InferenceSession(str(p)) for k, p in (*paths.items(), ("plain", tmp_path / "plain-int4.onnx"))}
+    rng = np.random.default_rng(0)
+
+    def run(s, seq, past_len):
+        past = {f"past_key_values.{i}.{k}": rng.standard_normal((1, m["num_kv_heads"], past_len, m["head_dim"]))
+                .astype(np.float32) for i in range(m["num_layers"]) for k in ("key", "value")}
+        feeds = {"inputs_embeds": rng.standard_normal((1, seq, m["hidden_size"])).astype(np.float32),
+                 "attention_mask": np.ones((1, past_len + seq), np.int64),
+                 "position_ids": np.arange(past_len, past_len + seq)[None], **past}
+        return s.run(["logits", "hidden_states"], feeds)
+
+    for seq, twin in ((5, "int8"), (1, "plain")):  # same seed: the same feeds to both
+        rng = np.random.default_rng(seq)
+        got = run(sess["int4"], seq, 3)
+        rng = np.random.default_rng(seq)
+        want = run(sess[twin], seq, 3)
+        for g, w in zip(got, want):  # int8 and int4 differ by ~1e-2 relative: this tells the branches apart
+            np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-6)
 
 
 def test_quantising_a_graph_without_matmul_fails_loudly(tmp_path):

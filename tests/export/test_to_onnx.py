@@ -264,10 +264,9 @@ def test_export_patches_are_undone(tiny_checkpoint):
 
 
 def _ops(path: Path) -> dict[str, int]:
-    counts: dict[str, int] = {}
-    for node in onnx.load(str(path), load_external_data=False).graph.node:
-        counts[node.op_type] = counts.get(node.op_type, 0) + 1
-    return counts
+    from export.quantize import op_counts  # If branches included
+
+    return op_counts(onnx.load(str(path), load_external_data=False))
 
 
 @pytest.mark.parametrize("quant", ["int8", "int4"])
