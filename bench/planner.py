@@ -353,6 +353,8 @@ def agreement(out: StepOut, ref: StepOut) -> dict:
 
 def worker(args) -> dict:
     """All engines at one thread count, interleaved round by round, in this (fresh) process."""
+    from gondola_rt.bundle import read_manifest
+
     threads = args.threads[0]
     info = {"threads": threads, "load_start": load_str()}
     bundles = json.loads(Path(args.bundles).read_text())
@@ -367,15 +369,11 @@ def worker(args) -> dict:
             torch.set_num_threads(threads)
             info["torch_threads"] = torch.get_num_threads()
             info["torch"] = torch.__version__
-            from gondola_rt.bundle import read_manifest
-
             engines[name] = TorchEngine(Path(bundles["checkpoint"]), read_manifest(bundles["fp32"]))
         else:
             engines[name] = OrtEngine(name, Path(bundles[name]), threads)
     info["load_seconds"] = time.perf_counter() - t0
     import onnxruntime as ort
-
-    from gondola_rt.bundle import read_manifest
 
     info["onnxruntime"] = ort.__version__
     inp = make_inputs(Path(bundles["fp32"]), args.tokens)
