@@ -64,15 +64,21 @@ def stats(xs) -> dict:
     return {"median": float(np.median(xs)), "p90": float(np.percentile(xs, 90)), "n": int(xs.size)}
 
 
-def bandwidth_gbs(gib: float = 1.0, tries: int = 5) -> float:
-    """Best numpy copyto bandwidth over `gib` GiB, counting bytes read + bytes written."""
+def bandwidth_gbs(gib: float = 1.0, tries: int = 5, threads: int = 1) -> float:
+    """Best numpy copyto bandwidth over `gib` GiB, counting bytes read + bytes written; with
+    `threads` > 1 each thread copies its own slice at the same time (numpy releases the GIL)."""
+    from concurrent.futures import ThreadPoolExecutor
+
     src = np.ones(int(gib * 2**30) // 8)
     dst = np.zeros_like(src)
+    cuts = np.linspace(0, src.size, threads + 1).astype(int)
+    parts = [(dst[a:b], src[a:b]) for a, b in zip(cuts, cuts[1:])]
     best = float("inf")
-    for _ in range(tries):
-        t0 = now()
-        np.copyto(dst, src)
-        best = min(best, now() - t0)
+    with ThreadPoolExecutor(threads) as pool:
+        for _ in range(tries):
+            t0 = now()
+            list(pool.map(lambda ds: np.copyto(*ds), parts))
+            best = min(best, now() - t0)
     return 2 * src.nbytes / best / 1e9
 
 
@@ -196,7 +202,8 @@ class OrtEngine:
         t0 = now()
         embeds = p.prompt_embeds(inp.ids, feats)
         io = dec.llm.io_binding()
-        logits, _, past = dec.step(io, embeds, 0, dec.empty_cache())
+        cache = dec.new_cache(len(inp.ids) + len(inp.forced))
+        logits, _ = dec.step(io, embeds, 0, cache)
         preds = [int(np.argmax(logits[0, -1]))]
         t["prefill"] = ms(t0)
         first = logits[0, -1].copy()
@@ -204,13 +211,13 @@ class OrtEngine:
         t0 = now()
         for tok in inp.forced:
             t1 = now()
-            logits, hidden, past = dec.step(io, dec.embed_ids(np.array([tok])), pos, past)
+            logits, hidden = dec.step(io, dec.embed_ids(np.array([tok])), pos, cache)
             preds.append(int(np.argmax(logits[0, -1])))
             hidden_rows.append(hidden[0, -1].copy())
             pos += 1
             tok_ms.append(ms(t1))
         t["decode"] = ms(t0)
-        del past
+        del cache
         seg = np.stack(hidden_rows[-PHRASES:])
         t0 = now()
         sam = p.encode_views(inp.rgb)
@@ -359,7 +366,8 @@ def worker(args) -> dict:
     info = {"threads": threads, "load_start": load_str()}
     bundles = json.loads(Path(args.bundles).read_text())
     names = args.engines
-    bw = [bandwidth_gbs()]
+    # the machine's bandwidth: the best of one copying thread and as many as the engines use
+    bw = [bandwidth_gbs(threads=t) for t in sorted({1, threads})]
     engines = {}
     t0 = now()
     for name in names:
@@ -403,7 +411,7 @@ def worker(args) -> dict:
         prep.append(preprocess_ms())
     weights = {n: int(e.weight_bytes) for n, e in engines.items()}
     engines.clear()  # the closing bandwidth run needs 2 GiB
-    bw.append(bandwidth_gbs())
+    bw += [bandwidth_gbs(threads=t) for t in sorted({1, threads})]
     res_engines = {}
     for n in names:
         timed = runs[n][1:]
@@ -539,7 +547,8 @@ def report(machine: dict, results: list[dict], load_start: str, load_end: str) -
     lines += [
         f"KV cache read per decode token at the end of the step: {r0['kv_bytes_per_token'] / 1e6:.1f} MB (not in the bound). "
         "Bound = the engine's `llm` weight bytes (lm_head included) ÷ the bandwidth (numpy copyto of 1 GiB, read + write, "
-        "best of 5, measured in the same process before and after the rounds).",
+        "best of 5 with one copying thread and with as many as the engines use, measured in the same process before "
+        "and after the rounds).",
     ]
     return "\n".join(lines) + "\n"
 

@@ -181,26 +181,70 @@ def llm_variants(work: Path, fp32: Path, threads: int) -> dict:
     return sessions, files
 
 
+CONCAT = ("int4 b32 acc4, sdpa attention (KV repeated per head)", "int4 b32 acc4, GQA fed a fresh present each step")
+
+
+def concat_step(sess, io, names, embeds, start, past):
+    """One `llm` call that carries the presents forward as new buffers (format-1 style, no sharing):
+    the only way to run the sdpa graph, and the GQA graph's copying mode."""
+    past_names, present_names = names
+    s = embeds.shape[1]
+    io.clear_binding_inputs()
+    io.clear_binding_outputs()
+    keep = [embeds, np.ones((1, start + s), np.int64), np.arange(start, start + s, dtype=np.int64)[None]]
+    for n, v in zip(("inputs_embeds", "attention_mask", "position_ids"), keep):
+        io.bind_cpu_input(n, v)
+    for n, v in zip(past_names, past):
+        io.bind_cpu_input(n, v) if isinstance(v, np.ndarray) else io.bind_ortvalue_input(n, v)
+    io.bind_output("logits", "cpu")
+    for n in present_names:
+        io.bind_output(n, "cpu")
+    sess.run_with_iobinding(io)
+    outs = io.get_outputs()
+    return outs[0].numpy(), list(outs[1:])
+
+
 def bench_llm(work: Path, fp32: Path, threads: int, tokens: int, context: int) -> dict:
-    from gondola_rt.planner.generate import GreedyDecoder
+    import onnxruntime as ort
+
+    from gondola_rt.planner.generate import GreedyDecoder, KVCache
 
     manifest = json.loads((work / "bundles" / "fp32" / "manifest.json").read_text())["llm"]
     sessions, files = llm_variants(work, fp32, threads)
+    bundle_int4 = work / "bundles" / "int4" / "llm.onnx"
+    sessions["int4 bundle llm (If: int8 prefill, int4 decode)"] = session(bundle_int4, threads)
+    files["int4 bundle llm (If: int8 prefill, int4 decode)"] = bundle_int4
+    sessions[CONCAT[1]] = session(files["int4 b32 acc4 (bundle int4)"], threads)
+    files[CONCAT[1]] = files["int4 b32 acc4 (bundle int4)"]
     rng = np.random.default_rng(0)
     L, kv, hd, H = manifest["num_layers"], manifest["num_kv_heads"], manifest["head_dim"], manifest["hidden_size"]
     past0 = [rng.standard_normal((1, kv, context, hd)).astype(np.float32) for _ in range(2 * L)]
     embeds = [rng.standard_normal((1, 1, H)).astype(np.float32) * 0.5 for _ in range(tokens + 3)]
+    capacity = context + len(embeds)
     state = {}
     for k, s in sessions.items():
         dec = GreedyDecoder(s, None, num_layers=L, num_kv_heads=kv, head_dim=hd)
-        state[k] = {"dec": dec, "io": s.io_binding(), "past": past0, "ms": [], "logits": []}
+        st = {"dec": dec, "io": s.io_binding(), "ms": [], "logits": []}
+        if k in CONCAT:
+            st["past"] = past0
+        else:  # the runtime's way: one capacity buffer per layer and kind, the random context in front
+            arrays = [np.zeros((1, kv, capacity, hd), np.float32) for _ in past0]
+            for a, p0 in zip(arrays, past0):
+                a[:, :, :context] = p0
+            st["arrays"] = arrays
+            st["cache"] = KVCache([ort.OrtValue.ortvalue_from_numpy(a) for a in arrays], capacity)
+        state[k] = st
     names = list(sessions)
     for i, e in enumerate(embeds):
         order = names[i % len(names):] + names[: i % len(names)]
         for k in order:
             st = state[k]
             t0 = time.perf_counter()
-            logits, _, st["past"] = st["dec"].step(st["io"], e, context + i, st["past"])
+            if k in CONCAT:
+                logits, st["past"] = concat_step(sessions[k], st["io"], (st["dec"].past_names, st["dec"].present_names),
+                                                 e, context + i, st["past"])
+            else:
+                logits, _ = st["dec"].step(st["io"], e, context + i, st["cache"])
             st["ms"].append((time.perf_counter() - t0) * 1e3)
             st["logits"].append(logits[0, -1].copy())
     ref = state["fp32"]["logits"]
@@ -208,7 +252,7 @@ def bench_llm(work: Path, fp32: Path, threads: int, tokens: int, context: int) -
     # prefill of `context` positions: the kernels differ by far more with many rows than with one
     prefill = {"fp32": files["fp32"], "int8 MatMulInteger (bundle int8)": files["int8 MatMulInteger (bundle int8)"],
                "int4 b32 acc4 (bundle int4)": files["int4 b32 acc4 (bundle int4)"],
-               "int4 bundle llm (If: int8 prefill, int4 decode)": work / "bundles" / "int4" / "llm.onnx"}
+               "int4 bundle llm (If: int8 prefill, int4 decode)": bundle_int4}
     big = rng.standard_normal((1, context, H)).astype(np.float32) * 0.5
     pre_ms = {k: [] for k in prefill}
     pre_sess = {k: sessions.get(k) or session(p, threads) for k, p in prefill.items()}
@@ -216,7 +260,7 @@ def bench_llm(work: Path, fp32: Path, threads: int, tokens: int, context: int) -
         for k, s in pre_sess.items():
             dec = GreedyDecoder(s, None, num_layers=L, num_kv_heads=kv, head_dim=hd)
             t0 = time.perf_counter()
-            dec.step(s.io_binding(), big, 0, dec.empty_cache())
+            dec.step(s.io_binding(), big, 0, dec.new_cache(context))
             pre_ms[k].append((time.perf_counter() - t0) * 1e3)
     out["prefill"] = {k: {"ms": v[-1], "cold_ms": v[0]} for k, v in pre_ms.items()}
     for k in names:

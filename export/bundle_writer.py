@@ -20,7 +20,7 @@ import onnx
 from export.onnx_graphs import GRAPH_NAMES, ModelDims
 
 FORMAT = "gondola-bundle"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 MANIFEST = "manifest.json"
 TOKENIZER = "tokenizer.json"
 PARITY = "parity.json"

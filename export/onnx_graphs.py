@@ -131,8 +131,8 @@ def graph_spec(name: str, d: ModelDims) -> GraphSpec:
         return GraphSpec(
             name,
             (f("inputs_embeds", ("B", "S", h)), f("attention_mask", ("B", "P+S"), "int64"),
-             f("position_ids", ("B", "S"), "int64"), *kv("past_key_values", "P")),
-            (f("logits", ("B", 1, d.vocab_size)), f("hidden_states", ("B", "S", h)), *kv("present", "P+S")),
+             f("position_ids", ("B", "S"), "int64"), *kv("past_key_values", "L")),
+            (f("logits", ("B", 1, d.vocab_size)), f("hidden_states", ("B", "S", h)), *kv("present", "max(L,P+S)")),
         )
     if name == "seg_proj":
         return GraphSpec(name, (f("hidden_states", ("N", h)),), (f("prompt_embeds", ("N", c)),))
@@ -167,53 +167,60 @@ class EmbedTokensGraph(nn.Module):
 
 
 # ---------------------------------------------------------------------------------------------
-# Grouped-query attention without repeating the KV cache, for the `llm` export.
+# The `llm` graph's attention: onnxruntime's GroupQueryAttention, the KV cache updated in place.
 #
-# transformers' sdpa and eager attention expand K and V from kv_heads to num_heads (`repeat_kv`)
-# before the two matmuls; in the exported graph that is an Expand that copies the whole cache
-# num_heads/kv_heads (7x for Qwen2.5-0.5B) on every decode step, and the matmuls then read 7x the
-# bytes (measured: 9 % of an int4 decode step at 1000 positions). Folding the query heads of a
-# group into the row axis gives the same products on the cache as it is:
-#   q [B,Hq,S,D] -> [B,Hkv,rep*S,D];  softmax(q k^T * scale + mask) v  -> [B,Hkv,rep*S,D] -> [B,Hq,S,D]
-# Query head h = g*rep + r uses KV head g, as repeat_kv orders them. The mask is eager's additive
-# [B,1,S,T] (causal + padding), broadcast over the group. Used only while the graph is traced;
-# the torch model the parity checks compare against keeps its own attention.
-
-GQA_ATTENTION = "gondola_gqa_fold"
+# transformers' attention traces, per layer, to a Concat of the past and the new K/V (the whole
+# cache copied on every decode step), ~14 small nodes of rotary embedding, and the mask arithmetic.
+# com.microsoft GroupQueryAttention does the rotary embedding (from cos/sin tables), the cache
+# append and causal grouped-query attention in one kernel, without repeating K/V per query head;
+# when the caller binds one buffer as both past and present it writes the new rows into it in
+# place (docs/bundle.md, "llm"). The torch model the parity checks compare against keeps its own
+# attention; `LLMGraph` only rewires the same modules for the trace.
 
 
-def gqa_fold_attention(module, query, key, value, attention_mask, scaling, dropout=0.0, **kwargs):
-    b, hq, s, d = query.shape
-    hkv, t = key.shape[1], key.shape[2]
-    rep = hq // hkv
-    q = query.reshape(b, hkv, rep * s, d)
-    w = torch.matmul(q, key.transpose(2, 3)) * scaling
-    if attention_mask is not None:
-        w = (w.reshape(b, hkv, rep, s, t) + attention_mask[:, :, None, :, :t]).reshape(b, hkv, rep * s, t)
-    w = torch.softmax(w, dim=-1, dtype=torch.float32).to(query.dtype)
-    out = torch.matmul(w, value).reshape(b, hq, s, d)
-    return out.transpose(1, 2).contiguous(), None
+def rotary_tables(lm: nn.Module) -> tuple[torch.Tensor, torch.Tensor]:
+    """cos/sin [max_position_embeddings, head_dim/2] exactly as Qwen2RotaryEmbedding computes them
+    (positions x inv_freq in float32, times attention_scaling); only the default RoPE is exported."""
+    rope = lm.model.rotary_emb
+    if getattr(rope, "rope_type", "default") != "default":
+        raise ValueError(f"llm: rope_type {rope.rope_type!r} (config.json llm_config.rope_parameters) is not "
+                         "exportable: the llm graph's GroupQueryAttention takes fixed cos/sin tables (default RoPE only)")
+    positions = torch.arange(int(lm.config.max_position_embeddings), dtype=torch.float32)
+    freqs = positions[:, None] * rope.inv_freq.float()[None, :]
+    return freqs.cos() * rope.attention_scaling, freqs.sin() * rope.attention_scaling
 
 
-def _register_gqa_attention() -> None:
-    from transformers import AttentionInterface
-    from transformers.masking_utils import AttentionMaskInterface, eager_mask
+class _GroupQueryAttention(torch.autograd.Function):
+    """q [B,S,Hq*D], k/v [B,S,Hkv*D] (before RoPE), past [B,Hkv,P,D] -> out [B,S,Hq*D], present
+    [B,Hkv,P+S,D]; seqlens_k [B] = total length - 1 (int32), total a 0-d int32. The torch forward
+    (used while tracing) is the concatenating reference of what the op computes."""
 
-    AttentionInterface.register(GQA_ATTENTION, gqa_fold_attention)
-    AttentionMaskInterface.register(GQA_ATTENTION, eager_mask)
+    @staticmethod
+    def forward(ctx, q, k, v, past_k, past_v, seqlens_k, total, cos, sin, position_ids,
+                num_heads: int, kv_heads: int, scale: float):
+        b, s, _ = q.shape
+        d = past_k.shape[-1]
+        heads = lambda t, n: t.reshape(b, s, n, d).transpose(1, 2)  # noqa: E731
+        c, sn = cos[position_ids][:, None], sin[position_ids][:, None]  # [B,1,S,D/2]
 
+        def rope(t):
+            t1, t2 = t[..., : d // 2], t[..., d // 2:]
+            return torch.cat((t1 * c - t2 * sn, t2 * c + t1 * sn), dim=-1)
+        qh, kh, vh = rope(heads(q, num_heads)), rope(heads(k, kv_heads)), heads(v, kv_heads)
+        present_k, present_v = torch.cat((past_k, kh), 2), torch.cat((past_v, vh), 2)
+        t, rep = present_k.shape[2], num_heads // kv_heads
+        w = qh.reshape(b, kv_heads, rep * s, d) @ present_k.transpose(2, 3) * scale
+        causal = torch.arange(t)[None, :] > (torch.arange(s) + (t - s))[:, None]  # [S,T]
+        w = w.reshape(b, kv_heads, rep, s, t).masked_fill(causal, float("-inf")).reshape(b, kv_heads, rep * s, t)
+        out = (torch.softmax(w, dim=-1) @ present_v).reshape(b, num_heads, s, d)
+        return out.transpose(1, 2).reshape(b, s, num_heads * d), present_k, present_v
 
-@contextmanager
-def folded_gqa(lm: nn.Module):
-    """Trace `lm` (a Qwen2ForCausalLM) with `gqa_fold_attention`; its own attention is restored after."""
-    _register_gqa_attention()
-    config = lm.config
-    saved = config._attn_implementation
-    config._attn_implementation = GQA_ATTENTION
-    try:
-        yield
-    finally:
-        config._attn_implementation = saved
+    @staticmethod
+    def symbolic(g, q, k, v, past_k, past_v, seqlens_k, total, cos, sin, position_ids,
+                 num_heads: int, kv_heads: int, scale: float):
+        return g.op("com.microsoft::GroupQueryAttention", q, k, v, past_k, past_v, seqlens_k, total, cos, sin,
+                    position_ids, num_heads_i=num_heads, kv_num_heads_i=kv_heads, scale_f=scale, do_rotary_i=1,
+                    rotary_interleaved_i=0, outputs=3)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -310,10 +317,49 @@ def image_encoder_export(graph: str, planner: nn.Module, dims: "ModelDims"):
 
 
 class LLMGraph(nn.Module):
-    """Qwen2 decoder over a flat KV cache: rebuilds a DynamicCache, returns the last position's logits,
-    post-norm hidden states (every position) and presents. lm_head runs on the last row only: it is
-    the only row greedy decoding reads, and over a ~1300-token prefill the full [1,S,V] logits would
-    be ~0.8 GB and ~400 GFLOP at Sa2VA-1B size (torch's generate keeps only that row too)."""
+    """The bundle's `llm`: Qwen2's decoder layers with GroupQueryAttention over a flat KV cache
+    (see above); returns the last position's logits, the post-norm hidden states of every position
+    and the presents. lm_head runs on the last row only: it is the only row greedy decoding reads,
+    and over a ~1300-token prefill the full [1,S,V] logits would be ~0.8 GB and ~400 GFLOP at
+    Sa2VA-1B size (torch's generate keeps only that row too)."""
+
+    def __init__(self, planner: nn.Module):
+        super().__init__()
+        self.lm = planner.language_model
+        cfg = self.lm.config
+        if any(t != "full_attention" for t in getattr(cfg, "layer_types", None) or ()):
+            raise ValueError("llm: sliding-window layers (config.json llm_config.use_sliding_window / layer_types) "
+                             "are not exportable; the llm graph's attention is full causal attention")
+        self.heads, self.kv_heads = int(cfg.num_attention_heads), int(cfg.num_key_value_heads)
+        head_dim = int(self.lm.model.layers[0].self_attn.head_dim)
+        if head_dim % 16:
+            raise ValueError(f"llm: head_dim {head_dim} (config.json llm_config hidden_size / num_attention_heads) is not "
+                             "a multiple of 16, which onnxruntime's GroupQueryAttention requires for its rotary embedding")
+        cos, sin = rotary_tables(self.lm)
+        self.register_buffer("cos", cos, persistent=False)
+        self.register_buffer("sin", sin, persistent=False)
+
+    def forward(self, inputs_embeds, attention_mask, position_ids, *past):
+        seqlens_k = (attention_mask.sum(1) - 1).to(torch.int32)
+        total = torch._shape_as_tensor(attention_mask)[1].to(torch.int32)
+        h, presents = inputs_embeds, []
+        for i, layer in enumerate(self.lm.model.layers):
+            a = layer.self_attn
+            x = layer.input_layernorm(h)
+            out, pk, pv = _GroupQueryAttention.apply(
+                a.q_proj(x), a.k_proj(x), a.v_proj(x), past[2 * i], past[2 * i + 1], seqlens_k, total,
+                self.cos, self.sin, position_ids, self.heads, self.kv_heads, float(a.scaling))
+            h = h + a.o_proj(out)
+            h = h + layer.mlp(layer.post_attention_layernorm(h))
+            presents += [pk, pv]
+        hidden = self.lm.model.norm(h)
+        return (self.lm.lm_head(hidden[:, -1:, :]), hidden, *presents)
+
+
+class LLMGraphConcat(nn.Module):
+    """The `llm` traced with transformers' own attention (sdpa, the KV cache concatenated and
+    repeated per query head): the baseline bench/planner_levers.py measures LLMGraph against. Its
+    presents are always past + new, so it cannot share one buffer between past and present."""
 
     def __init__(self, planner: nn.Module):
         super().__init__()
@@ -327,9 +373,8 @@ class LLMGraph(nn.Module):
         out = self.lm.model(inputs_embeds=inputs_embeds, attention_mask=attention_mask, position_ids=position_ids,
                             cache=cache, use_cache=True)
         hidden = out.last_hidden_state
-        logits = self.lm.lm_head(hidden[:, -1:, :])
         presents = [t for layer in out.cache.layers for t in (layer.keys, layer.values)]
-        return (logits, hidden, *presents)
+        return (self.lm.lm_head(hidden[:, -1:, :]), hidden, *presents)
 
 
 class SegProjGraph(nn.Module):
@@ -464,9 +509,10 @@ def export_graph(name: str, planner: nn.Module, out_dir: Path, *, dims: ModelDim
                  opset: int = 18, fused_attention: bool = True) -> ExportedGraph:
     """torch -> `out_dir/<name>.onnx` (fp32), with the contract's I/O names, dynamic axes and shapes.
 
-    `fused_attention=False` traces the modules' own attention (sdpa with the KV repeat for the LLM,
-    MatMul/Softmax/MatMul and the per-forward position-embedding Resize for the image encoders):
-    the same numbers, slower graphs; bench/planner_levers.py measures the difference."""
+    `fused_attention=False` traces the modules' own attention (sdpa with the KV repeat and a concatenated
+    cache for the LLM, MatMul/Softmax/MatMul and the per-forward position-embedding Resize for the image
+    encoders): the same numbers, slower graphs, and an `llm` whose presents cannot share the past's buffer;
+    bench/planner_levers.py measures the difference."""
     import time
 
     t0 = time.perf_counter()
@@ -483,8 +529,8 @@ def export_graph(name: str, planner: nn.Module, out_dir: Path, *, dims: ModelDim
         raw = scratch / f"{name}.onnx"
         if not fused_attention:
             attention = contextlib.nullcontext()
-        elif name == "llm":
-            attention = folded_gqa(wrapper.lm)
+            if name == "llm":
+                wrapper = LLMGraphConcat(planner).eval()
         else:
             attention = image_encoder_export(name, planner, dims)
         with torch.no_grad(), warnings.catch_warnings(), attention:

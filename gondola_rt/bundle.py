@@ -22,7 +22,7 @@ from gondola_rt.planner.providers import ProviderChoice, ProviderReport, check_s
 
 MANIFEST = "manifest.json"
 FORMAT = "gondola-bundle"
-SUPPORTED_VERSIONS = (1,)
+SUPPORTED_VERSIONS = (2,)
 PRECISIONS = ("fp32", "fp16", "int8", "int4")
 PLANNER_GRAPHS = ("vision", "embed_tokens", "llm", "seg_proj", "sam2_encoder", "sam2_decoder")
 REQUIRED_SPECIAL_TOKENS = ("[SEG]", "<p>", "</p>", "<img>", "</img>", "<IMG_CONTEXT>")
@@ -301,8 +301,10 @@ def parse_manifest(data: Any) -> Manifest:
     if "format_version" not in d:
         raise _err("format_version", "missing")
     if version not in SUPPORTED_VERSIONS or not _is_int(version):
+        why = (" (format 1's llm concatenates its KV cache; format 2's updates it in place, docs/bundle.md)"
+               if version == 1 and _is_int(version) else "")
         raise _err("format_version", f"this gondola-rt reads format_version {', '.join(map(str, SUPPORTED_VERSIONS))}, "
-                   f"the bundle has {version!r} (re-export it with a matching export/to_onnx.py)")
+                   f"the bundle has {version!r}{why} (re-export it with a matching export/to_onnx.py)")
 
     graphs_raw = _get(d, "graphs", "", _obj)
     for g in PLANNER_GRAPHS:

@@ -4,12 +4,13 @@ docs/bundle.md I/O contract, and its arithmetic is simple enough to mirror in nu
 - tokenizer: a byte-level BPE trained here, with Sa2VA's special tokens and qwen stop tokens;
 - vision: pixel_values reshaped to [N, T, 3*I*I/T] @ W;
 - embed_tokens: Gather from a [V,H] table;
-- llm: per layer present.k/v = concat(past, (embeds @ Wk/Wv) as [B,kv,S,hd]); hidden_states =
-  embeds + pos_table[position_ids] + mean over time of the last layer's present values (so a wrong
-  past shows in the hidden state); logits [B,1,V] (the last position only, as the contract) =
-  script[last position id] when the cache length, the mask length and position_ids agree, else a
-  one-hot on the `bad` token (so a wrong past shows in the text). `script[p]` is the next token
-  after position p: the test scripts the generated text;
+- llm: per layer a com.microsoft GroupQueryAttention (as the exported graph, docs/bundle.md) over
+  k/v = embeds @ Wk/Wv with a zero query, so its output at position t is the mean of the values at
+  positions 0..t read from the cache it appends to in place; hidden_states = embeds +
+  pos_table[position_ids] + the last layer's output (so a wrong or stale cache shows in the hidden
+  state); logits [B,1,V] (the last position only, as the contract) = script[last position id] when
+  the mask length and position_ids agree, else a one-hot on the `bad` token. `script[p]` is the
+  next token after position p: the test scripts the generated text;
 - seg_proj: hidden @ Ws;
 - sam2_encoder: average pools of the image, 1x1 convs;
 - sam2_decoder: base = prompt[:, :, :2] @ feat_s0 (as [B,2,M*M]) + mean(prompt @ image_embed) +
@@ -46,10 +47,10 @@ I64 = TensorProto.INT64
 
 @dataclass
 class Dims:
-    H: int = 8  # llm hidden
+    H: int = 16  # llm hidden
     L: int = 2  # layers
     kv: int = 2
-    hd: int = 4  # kv * hd == H (the hidden state adds the mean present value)
+    hd: int = 8  # kv * hd == H (the hidden state adds the attention output); GQA wants a multiple of 8
     I: int = 8  # vision image size
     T: int = 4  # image tokens per view
     J: int = 64  # sam2 image size
@@ -96,7 +97,7 @@ def _save(model: onnx.ModelProto, path: Path) -> None:
 
 def _model(nodes, name, inputs, outputs, inits) -> onnx.ModelProto:
     g = helper.make_graph(nodes, name, inputs, outputs, [numpy_helper.from_array(v, k) for k, v in inits.items()])
-    m = helper.make_model(g, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="synthetic_bundle")
+    m = helper.make_model(g, opset_imports=[helper.make_opsetid("", OPSET), helper.make_opsetid("com.microsoft", 1)], producer_name="synthetic_bundle")
     m.ir_version = 8
     return m
 
@@ -168,38 +169,38 @@ def embed_graph(d: Dims, w: Weights) -> onnx.ModelProto:
 
 def llm_graph(d: Dims, w: Weights) -> onnx.ModelProto:
     V = w.script.shape[1]
-    n, inits = [], {"kvshape": _i64(0, 0, d.kv, d.hd), "hshape": _i64(0, 1, d.H), "one": _i64(1),
-                    "pos": w.pos, "script": w.script, "bad": w.bad, "last_start": _i64(-1), "last_end": _i64(1 << 62),
-                    "seq_axis": _i64(1)}
-    ins = [_vi("inputs_embeds", F32, ["B", "S", d.H]), _vi("attention_mask", I64, ["B", "T"]),
+    n, inits = [], {"one": _i64(1), "zero": np.zeros((), np.float32), "pos": w.pos, "script": w.script, "bad": w.bad,
+                    "last_start": _i64(-1), "last_end": _i64(1 << 62), "seq_axis": _i64(1)}
+    ins = [_vi("inputs_embeds", F32, ["B", "S", d.H]), _vi("attention_mask", I64, ["B", "P+S"]),
            _vi("position_ids", I64, ["B", "S"])]
     outs = [_vi("logits", F32, ["B", 1, V]), _vi("hidden_states", F32, ["B", "S", d.H])]
+    n += [helper.make_node("ReduceSum", ["attention_mask", "one"], ["mask_sum"], keepdims=0),
+          helper.make_node("Sub", ["mask_sum", "one"], ["seqlens_k64"]),
+          helper.make_node("Cast", ["seqlens_k64"], ["seqlens_k"], to=TensorProto.INT32),
+          helper.make_node("Shape", ["attention_mask"], ["mask_len"], start=1, end=2),
+          helper.make_node("Squeeze", ["mask_len"], ["total64"]),
+          helper.make_node("Cast", ["total64"], ["total"], to=TensorProto.INT32)]
     for i in range(d.L):
-        for kind, W in (("key", w.wk[i]), ("value", w.wv[i])):
-            ins.append(_vi(f"past_key_values.{i}.{kind}", F32, ["B", d.kv, "P", d.hd]))
-            outs.append(_vi(f"present.{i}.{kind}", F32, ["B", d.kv, "T", d.hd]))
-            inits[f"W{kind}{i}"] = W
-            n += [helper.make_node("MatMul", ["inputs_embeds", f"W{kind}{i}"], [f"{kind}{i}_mm"]),
-                  helper.make_node("Reshape", [f"{kind}{i}_mm", "kvshape"], [f"{kind}{i}_r"]),
-                  helper.make_node("Transpose", [f"{kind}{i}_r"], [f"{kind}{i}_t"], perm=[0, 2, 1, 3]),
-                  helper.make_node("Concat", [f"past_key_values.{i}.{kind}", f"{kind}{i}_t"], [f"present.{i}.{kind}"],
-                                   axis=2)]
-    last_v = f"present.{d.L - 1}.value"
+        inits[f"Wkey{i}"], inits[f"Wvalue{i}"] = w.wk[i], w.wv[i]
+        for kind in ("key", "value"):
+            ins.append(_vi(f"past_key_values.{i}.{kind}", F32, ["B", d.kv, "L", d.hd]))
+            outs.append(_vi(f"present.{i}.{kind}", F32, ["B", d.kv, "max(L,P+S)", d.hd]))
+            n.append(helper.make_node("MatMul", ["inputs_embeds", f"W{kind}{i}"], [f"{kind}{i}"]))
+        n += [helper.make_node("Mul", [f"key{i}", "zero"], [f"query{i}"]),
+              helper.make_node("GroupQueryAttention",
+                               [f"query{i}", f"key{i}", f"value{i}", f"past_key_values.{i}.key",
+                                f"past_key_values.{i}.value", "seqlens_k", "total"],
+                               [f"attn{i}", f"present.{i}.key", f"present.{i}.value"], domain="com.microsoft",
+                               num_heads=d.kv, kv_num_heads=d.kv)]
     n += [
         helper.make_node("Gather", ["pos", "position_ids"], ["pos_e"], axis=0),
-        helper.make_node("ReduceMean", [last_v], ["vmean"], axes=[2], keepdims=0),
-        helper.make_node("Reshape", ["vmean", "hshape"], ["vmean_h"]),
         helper.make_node("Add", ["inputs_embeds", "pos_e"], ["h1"]),
-        helper.make_node("Add", ["h1", "vmean_h"], ["hidden_states"]),
-        # consistency: cache length == mask length == last position + 1
-        helper.make_node("Shape", ["present.0.key"], ["cache_len"], start=2, end=3),
-        helper.make_node("Shape", ["attention_mask"], ["mask_len"], start=1, end=2),
+        helper.make_node("Add", ["h1", f"attn{d.L - 1}"], ["hidden_states"]),
+        # consistency: mask length == last position + 1
         helper.make_node("ReduceMax", ["position_ids"], ["last_pos"], keepdims=0),
         helper.make_node("Reshape", ["last_pos", "one"], ["last_pos1"]),
         helper.make_node("Add", ["last_pos1", "one"], ["want_len"]),
-        helper.make_node("Equal", ["cache_len", "want_len"], ["ok1"]),
-        helper.make_node("Equal", ["cache_len", "mask_len"], ["ok2"]),
-        helper.make_node("And", ["ok1", "ok2"], ["ok"]),
+        helper.make_node("Equal", ["mask_len", "want_len"], ["ok"]),
         helper.make_node("Slice", ["position_ids", "last_start", "last_end", "seq_axis"], ["last_ids"]),
         helper.make_node("Gather", ["script", "last_ids"], ["scripted"], axis=0),
         helper.make_node("Where", ["ok", "scripted", "bad"], ["logits"]),
@@ -358,7 +359,7 @@ def build(root: Path, *, dims: Dims | None = None, seed: int = 0,
                         "external_data": [], "inputs": ins, "outputs": outs}
     (root / "parity.json").write_text("{}\n")
     manifest = {
-        "format": "gondola-bundle", "format_version": 1, "created_by": "tests/synthetic_bundle.py",
+        "format": "gondola-bundle", "format_version": 2, "created_by": "tests/synthetic_bundle.py",
         "source": {"checkpoint": "synthetic", "config_sha256": "0" * 64}, "quant": "fp32", "graphs": graphs,
         "tokenizer": {"file": "tokenizer.json", "sha256": _sha(root / "tokenizer.json")},
         "special_tokens": {k: special[k] for k in ("[SEG]", "<p>", "</p>", "<img>", "</img>", "<IMG_CONTEXT>")},

@@ -59,12 +59,13 @@ def test_wrong_format(bundle):
     assert "manifest.json: format: expected 'gondola-bundle', got 'onnx-thing'" in msg
 
 
-@pytest.mark.parametrize("version", [2, 0, "1", None])
+@pytest.mark.parametrize("version", [1, 3, 0, "2", None])
 def test_unsupported_version_names_found_and_supported(bundle, version):
     bundle.manifest["format_version"] = version
     bundle.write_manifest()
     msg = _load_err(bundle.root)
-    assert "format_version" in msg and "reads format_version 1" in msg and f"has {version!r}" in msg
+    assert "format_version" in msg and "reads format_version 2" in msg and f"has {version!r}" in msg
+    assert ("updates it in place" in msg) == (version == 1)  # format 1: the concatenating llm
 
 
 @pytest.mark.parametrize(
@@ -139,7 +140,7 @@ def test_manifest_fixing_a_dynamic_axis_is_refused(bundle):
 
 
 def test_full_sequence_logits_are_refused(bundle):
-    # format_version 1 before the last-position contract declared logits [B,S,V]
+    # bundles before the last-position contract declared logits [B,S,V]
     out = bundle.manifest["graphs"]["llm"]["outputs"][0]
     assert out["name"] == "logits" and out["shape"][1] == 1
     out["shape"][1] = "S"

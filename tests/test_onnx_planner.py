@@ -154,8 +154,12 @@ class _RecordingBinding:
         return self.real.bind_cpu_input(name, arr)
 
     def bind_ortvalue_input(self, name, v):
-        self.log.append(("ort", name, tuple(v.shape())))
+        self.log.append(("ort", name, tuple(v.shape()), v.data_ptr()))
         return self.real.bind_ortvalue_input(name, v)
+
+    def bind_ortvalue_output(self, name, v):
+        self.log.append(("ort out", name, tuple(v.shape()), v.data_ptr()))
+        return self.real.bind_ortvalue_output(name, v)
 
     def __getattr__(self, name):
         return getattr(self.real, name)
@@ -176,25 +180,32 @@ class _RecordingSession:
         return getattr(self.real, name)
 
 
-def test_kv_cache_stays_in_ort_and_the_prompt_is_fed_once(synth):
+def test_kv_cache_stays_in_ort_is_updated_in_place_and_the_prompt_is_fed_once(synth):
     gen = synth.script(INSTR, "", 3, "Grasp the <p> red cube </p>[SEG].")
     planner = _planner(synth)
     log: list = []
     planner.decoder.llm = _RecordingSession(planner.decoder.llm, log)
-    planner.plan(INSTR, [], _obs(3))
+    plan = planner.plan(INSTR, [], _obs(3))
     runs = [i for i, e in enumerate(log) if e[0] == "run"]
     assert len(runs) == len(gen)  # prefill + one step per generated token but the last
     S, L, d = planner.last_stats.prompt_tokens, synth.dims.L, synth.dims
-    first = log[: runs[0]]
-    assert ("cpu", "inputs_embeds", (1, S, d.H)) in first
-    assert ("cpu", "past_key_values.0.key", (1, d.kv, 0, d.hd)) in first
-    for n, (a, b) in enumerate(zip(runs, runs[1:]), 1):
+    capacity = S + planner.max_new_tokens
+    buffers = None
+    for n, (a, b) in enumerate(zip([-1] + runs, runs)):
         step = log[a + 1: b]
-        assert ("cpu", "inputs_embeds", (1, 1, d.H)) in step
-        assert ("cpu", "position_ids", (1, 1)) in step
+        assert ("cpu", "inputs_embeds", (1, S if n == 0 else 1, d.H)) in step  # the prompt once, then one token
+        assert ("cpu", "position_ids", (1, S if n == 0 else 1)) in step
         assert ("cpu", "attention_mask", (1, S + n)) in step
-        past = [e for e in step if e[0] == "ort"]
-        assert len(past) == 2 * L and all(e[2] == (1, d.kv, S + n - 1, d.hd) for e in past)
+        past = {e[1]: e[3] for e in step if e[0] == "ort"}
+        present = {e[1].replace("present", "past_key_values"): e[3] for e in step if e[0] == "ort out"}
+        shapes = {e[2] for e in step if e[0] in ("ort", "ort out")}
+        # one [1,kv,capacity,hd] buffer per layer and kind, bound as both past and present, the same every step
+        assert len(past) == 2 * L and past == present and shapes == {(1, d.kv, capacity, d.hd)}
+        assert len(set(past.values())) == 2 * L
+        buffers = buffers or past
+        assert past == buffers
+    # the hidden states read the cache: a stale or re-fed cache would change the [SEG] prompt's mask
+    assert plan.object_masks is not None
 
 
 def test_seg_generated_last_gets_no_hidden_state(synth):

@@ -1,10 +1,12 @@
-"""Greedy decoding on the `llm` graph with the KV cache kept inside ONNX Runtime.
+"""Greedy decoding on the `llm` graph with the KV cache kept inside ONNX Runtime, updated in place.
 
-Prefill: the prompt embeddings, position_ids 0..S-1, an empty past [1,kv,0,hd]. Then one token
-per step: the previous step's `present.*` OrtValues are bound as this step's `past_key_values.*`
-(IO binding; the prompt is never fed again), so on a GPU provider the cache never leaves the
-device. Only `logits` (the last position's, [1,1,V]) and `hidden_states` ([1,S,H]) are bound to CPU.
-`step` is that one call, public for teacher-forced use (benchmarks feed a fixed token sequence).
+The cache is one buffer per layer and kind, [1,kv,capacity,hd], allocated once per generation on
+the provider's device (`KVCache`). Every `llm` call binds the same buffer as `past_key_values.*`
+and as `present.*`: the graph's GroupQueryAttention then appends the new rows at positions
+start..start+S-1 in place (docs/bundle.md, "llm"), so no step copies the cache and the prompt is
+never fed again. Only `logits` (the last position's, [1,1,V]) and `hidden_states` ([1,S,H]) come
+back to the CPU. `step` is that one call, public for teacher-forced use (benchmarks feed a fixed
+token sequence).
 
 Hidden states follow Sa2VA (`predict_forward`): its hidden states cover the inputs
 ``sequences[:-1]``, so a token's hidden state is the one computed when it is the *input*; the
@@ -35,6 +37,16 @@ class Generation:
         return [self.hidden_of[i] for i in sorted(self.hidden_of) if self.token_ids[i] == token_id]
 
 
+@dataclass
+class KVCache:
+    """The `llm`'s past = present buffers: `buffers[2*i]` / `[2*i+1]` are layer i's key / value,
+    each an OrtValue [1,kv,capacity,hd]. Rows at or beyond the valid length hold garbage: the
+    graph reads only the first start+S rows (its attention_mask's length)."""
+
+    buffers: list[Any]
+    capacity: int
+
+
 class GreedyDecoder:
     """Drives one `llm` session (and `embed_tokens` for the generated tokens)."""
 
@@ -43,19 +55,27 @@ class GreedyDecoder:
         self.llm, self.embed = llm, embed_tokens
         self.past_names = [f"past_key_values.{i}.{k}" for i in range(num_layers) for k in ("key", "value")]
         self.present_names = [f"present.{i}.{k}" for i in range(num_layers) for k in ("key", "value")]
-        self.empty_past = np.zeros((1, num_kv_heads, 0, head_dim), np.float32)
+        self.num_kv_heads, self.head_dim = num_kv_heads, head_dim
         self.device = device
 
-    def empty_cache(self) -> list[Any]:
-        """The past of a prefill: [1,kv,0,hd] per layer and kind."""
-        return [self.empty_past] * len(self.past_names)
+    def new_cache(self, capacity: int) -> KVCache:
+        """Uninitialised buffers for `capacity` positions on the decoder's device."""
+        import onnxruntime as ort
 
-    def step(self, io: Any, embeds: NDArray[np.float32], start: int, past: Sequence[Any]) -> tuple[
-            NDArray[np.float32], NDArray[np.float32], list[Any]]:
-        """One `llm` run on `io` (`self.llm.io_binding()`): `embeds` [1,S,H] at positions start..start+S-1
-        over `past` (numpy arrays or the previous step's presents) -> last-position logits [1,1,V],
-        hidden states [1,S,H], presents (OrtValues on `device`)."""
+        if capacity < 1:
+            raise ValueError(f"KV cache capacity must be >= 1, got {capacity}")
+        shape = [1, self.num_kv_heads, int(capacity), self.head_dim]
+        return KVCache([ort.OrtValue.ortvalue_from_shape_and_type(shape, np.float32, self.device, 0)
+                        for _ in self.past_names], int(capacity))
+
+    def step(self, io: Any, embeds: NDArray[np.float32], start: int, cache: KVCache) -> tuple[
+            NDArray[np.float32], NDArray[np.float32]]:
+        """One `llm` run on `io` (`self.llm.io_binding()`): `embeds` [1,S,H] at positions start..start+S-1,
+        attending to the cache's first `start` rows and writing its rows start..start+S-1 ->
+        last-position logits [1,1,V], hidden states [1,S,H]."""
         s = embeds.shape[1]
+        if start + s > cache.capacity:
+            raise ValueError(f"KV cache of {cache.capacity} positions cannot take positions {start}..{start + s - 1}")
         io.clear_binding_inputs()
         io.clear_binding_outputs()
         keep = [np.ascontiguousarray(embeds, np.float32), np.ones((1, start + s), np.int64),
@@ -63,20 +83,14 @@ class GreedyDecoder:
         io.bind_cpu_input("inputs_embeds", keep[0])
         io.bind_cpu_input("attention_mask", keep[1])
         io.bind_cpu_input("position_ids", keep[2])
-        for name, v in zip(self.past_names, past):
-            if isinstance(v, np.ndarray):
-                io.bind_cpu_input(name, v)
-            else:
-                io.bind_ortvalue_input(name, v)
-        io.bind_output("logits", "cpu")
+        io.bind_output("logits", "cpu")  # get_outputs() follows the binding order
         io.bind_output("hidden_states", "cpu")
-        for name in self.present_names:
-            io.bind_output(name, self.device)
+        for past, present, buf in zip(self.past_names, self.present_names, cache.buffers):
+            io.bind_ortvalue_input(past, buf)
+            io.bind_ortvalue_output(present, buf)
         self.llm.run_with_iobinding(io)
         outs = io.get_outputs()
-        logits = outs[0].numpy()
-        hidden = outs[1].numpy()
-        return logits, hidden, list(outs[2:])
+        return outs[0].numpy(), outs[1].numpy()
 
     def embed_ids(self, ids: NDArray[np.int64]) -> NDArray[np.float32]:
         return self.embed.run(["inputs_embeds"], {"input_ids": np.asarray(ids, np.int64).reshape(1, -1)})[0]
@@ -89,14 +103,15 @@ class GreedyDecoder:
         stop, keep_ids = set(int(i) for i in stop_ids), set(int(i) for i in keep_hidden_of)
         io = self.llm.io_binding()
         t0 = time.perf_counter()
-        logits, _, past = self.step(io, prompt_embeds, 0, self.empty_cache())
         pos = prompt_embeds.shape[1]
+        cache = self.new_cache(pos + max(int(max_new_tokens), 1))
+        logits, _ = self.step(io, prompt_embeds, 0, cache)
         tok = int(np.argmax(logits[0, -1]))
         gen = Generation([tok], tok in stop)
         t1 = time.perf_counter()
         gen.prefill_ms = (t1 - t0) * 1e3
         while not gen.stopped and len(gen.token_ids) < max_new_tokens:
-            logits, hidden, past = self.step(io, self.embed_ids(np.array([tok])), pos, past)
+            logits, hidden = self.step(io, self.embed_ids(np.array([tok])), pos, cache)
             if tok in keep_ids:
                 gen.hidden_of[len(gen.token_ids) - 1] = hidden[0, -1].copy()
             pos += 1

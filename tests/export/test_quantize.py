@@ -143,3 +143,34 @@ def test_mask_iou_metric():
     a[0, :, :2, :2] = 1
     b[0, :, :2, :1] = 1
     assert parity.mask_iou(a, b) == pytest.approx(0.5)
+
+
+@pytest.mark.parametrize("quant", ["fp32", "int8", "int4"])
+def test_in_place_kv_cache_decodes_as_a_concatenated_one(quant, tiny_bundle):
+    """GreedyDecoder binds one capacity buffer as past and present (GroupQueryAttention appends in
+    place; for int4 through the If); feeding exact-length numpy pasts and carrying the presents
+    forward must give the same logits and hidden states."""
+    from gondola_rt.planner.generate import GreedyDecoder
+
+    b = load_bundle(tiny_bundle("tiny-a", quant), num_threads=1)
+    m, llm = b.manifest.llm, b.session("llm")
+    dec = GreedyDecoder(llm, b.session("embed_tokens"), num_layers=m.num_layers, num_kv_heads=m.num_kv_heads,
+                        head_dim=m.head_dim)
+    rng = np.random.default_rng(0)
+    chunks = [rng.standard_normal((1, s, m.hidden_size)).astype(np.float32) for s in (6, 1, 1, 3, 1)]
+    cache, io = dec.new_cache(20), llm.io_binding()
+    past = {n: np.zeros((1, m.num_kv_heads, 0, m.head_dim), np.float32) for n in dec.past_names}
+    start = 0
+    for e in chunks:
+        got = dec.step(io, e, start, cache)
+        s = e.shape[1]
+        outs = llm.run(None, {"inputs_embeds": e, "attention_mask": np.ones((1, start + s), np.int64),
+                              "position_ids": np.arange(start, start + s)[None], **past})
+        for g, w, what in zip(got, outs[:2], ("logits", "hidden_states")):
+            np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-5, err_msg=f"{what} at positions {start}..")
+        past = dict(zip(dec.past_names, outs[2:]))
+        start += s
+    kept = cache.buffers[0].numpy()[:, :, :start]
+    np.testing.assert_array_equal(kept, past["past_key_values.0.key"])
+    with pytest.raises(ValueError, match="KV cache of 20 positions cannot take positions 12..20"):
+        dec.step(io, rng.standard_normal((1, 9, m.hidden_size)).astype(np.float32), start, cache)

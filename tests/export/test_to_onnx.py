@@ -24,8 +24,9 @@ from gondola_rt.bundle import load_bundle, read_manifest
 
 REPO = Path(__file__).resolve().parents[2]
 PRESETS = ("tiny-a", "tiny-b")
-# Concrete sizes for the named axes (the attention mask and presents span P+S).
-AXES = {"N": 2, "B": 2, "S": 3, "P": 4, "P+S": 7}
+# Concrete sizes for the named axes: a past of P = 4 positions, no spare capacity (L = P), so the
+# presents span P+S.
+AXES = {"N": 2, "B": 2, "S": 3, "P": 4, "L": 4, "P+S": 7, "max(L,P+S)": 7}
 
 
 def _sha(path: Path) -> str:
@@ -65,8 +66,10 @@ def test_every_graph_runs_with_the_manifest_io(preset, tiny_bundle):
     for name in GRAPH_NAMES:
         spec = m.graphs[name]
         feeds = {}
+        # GroupQueryAttention runs a chunk (S > 1 over a past) at batch 1 only (docs/bundle.md)
+        axes = {**AXES, "B": 1} if name == "llm" else AXES
         for t in spec.inputs:
-            shape = [AXES[d] if isinstance(d, str) else d for d in t.shape]
+            shape = [axes[d] if isinstance(d, str) else d for d in t.shape]
             if t.name == "input_ids":
                 feeds[t.name] = rng.integers(0, m.llm.vocab_size, shape).astype(np.int64)
             elif t.name == "attention_mask":
@@ -79,7 +82,7 @@ def test_every_graph_runs_with_the_manifest_io(preset, tiny_bundle):
         outs = bundle.session(name).run(None, feeds)
         assert len(outs) == len(spec.outputs)
         for t, y in zip(spec.outputs, outs):
-            want = tuple(AXES[d] if isinstance(d, str) else d for d in t.shape)
+            want = tuple(axes[d] if isinstance(d, str) else d for d in t.shape)
             assert y.shape == want, f"{name}.{t.name}: ran to {y.shape}, the manifest says {t.shape} -> {want}"
             assert y.dtype == np.float32 and np.isfinite(y).all(), f"{name}.{t.name}"
 
@@ -113,7 +116,7 @@ def test_manifest_sections_come_from_the_checkpoint(preset, tiny_bundle, tiny_ch
     ck = loaded(preset)
     cfg = ck.config
     data = json.loads((root / "manifest.json").read_text())
-    assert data["format"] == "gondola-bundle" and data["format_version"] == 1 and data["quant"] == "fp32"
+    assert data["format"] == "gondola-bundle" and data["format_version"] == 2 and data["quant"] == "fp32"
     assert data["source"]["config_sha256"] == _sha(tiny_checkpoint(preset) / "config.json")
     assert dict(m.special_tokens) == ck.special_token_ids
     assert list(m.stop_token_ids) == ck.stop_token_ids
@@ -232,8 +235,9 @@ def test_graphs_use_fused_attention_and_never_repeat_the_kv_cache(preset, tiny_b
     root = tiny_bundle(preset, "fp32")
     layers = loaded(preset).config.llm_config["num_hidden_layers"]
     llm = _ops(root / "llm.onnx")
-    # sdpa/eager GQA expands K and V per layer (2 per layer); the folded attention expands nothing but the mask
-    assert llm.get("Expand", 0) < layers and llm.get("Softmax", 0) == layers, llm
+    # one GroupQueryAttention per layer: no KV repeat (Expand), no cache Concat, no softmax of its own
+    assert llm.get("GroupQueryAttention", 0) == layers, llm
+    assert llm.get("Expand", 0) == 0 and llm.get("Softmax", 0) == 0 and llm.get("Concat", 0) == 0, llm
     for name in ("vision", "sam2_encoder"):
         ops = _ops(root / f"{name}.onnx")
         assert ops.get("MultiHeadAttention", 0) > 0 and ops.get("Softmax", 0) == 0, (name, ops)
@@ -244,18 +248,16 @@ def test_graphs_use_fused_attention_and_never_repeat_the_kv_cache(preset, tiny_b
 
 def test_export_patches_are_undone(tiny_checkpoint):
     from export.gondola.intern_vit import InternAttention
-    from export.onnx_graphs import folded_gqa, image_encoder_export, model_dims
+    from export.onnx_graphs import image_encoder_export, model_dims
     from sam2.modeling.backbones.hieradet import MultiScaleAttention
 
     model = load_checkpoint(tiny_checkpoint("tiny-a")).model
-    lm, trunk = model.language_model, model.sam2_model.image_encoder.trunk
-    before = (lm.config._attn_implementation, InternAttention.forward, MultiScaleAttention.forward)
-    with folded_gqa(lm):
-        assert lm.config._attn_implementation != before[0]
+    trunk = model.sam2_model.image_encoder.trunk
+    before = (InternAttention.forward, MultiScaleAttention.forward)
     for graph in ("vision", "sam2_encoder"):
         with image_encoder_export(graph, model, model_dims(model)):
-            pass
-    assert (lm.config._attn_implementation, InternAttention.forward, MultiScaleAttention.forward) == before
+            assert (InternAttention.forward, MultiScaleAttention.forward) != before
+    assert (InternAttention.forward, MultiScaleAttention.forward) == before
     assert "_get_pos_embed" not in trunk.__dict__
 
 
