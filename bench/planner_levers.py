@@ -1,10 +1,14 @@
 """Speed levers of the planner bundle, measured one against the other (bench/README.md, "planner_levers.py").
 
-    python bench/planner_levers.py [--work DIR] [--threads 1] [--what llm,vision,sam2] [--tokens 16] [--context 1000]
+    python bench/planner_levers.py [--work DIR] [--threads 1] [--what attention,llm,vision,sam2] [--tokens 16]
+                                   [--context 1000]
 
 Builds graph variants from the fp32 graphs bench/planner.py cached in --work (run it, or
 `bench/planner.py --prepare-only`, first) into WORK/levers/, then times them interleaved in one
 process at one thread count:
+- attention: one layer's attention alone (Qwen2.5-0.5B heads), one decode token over --context
+  positions with the cache written in place, as the bundle does it against onnxruntime's fused
+  GroupQueryAttention and ONNX Attention-24 (needs no cached graphs);
 - llm: per-token decode (GreedyDecoder.step, IO binding) over a random KV cache of --context
   positions, the variants taking turns token by token; quality = last-position logits cosine
   and top-1 agreement against the fp32 graph on the same steps;
@@ -144,6 +148,10 @@ def session(path: Path, threads: int, **opts):
 # ----------------------------------------------------------------------------- llm decode
 
 
+SDPA = "int4 b32 acc4, sdpa attention (KV concatenated and repeated per head)"
+COPYING = "int4 b32 acc4, cache copied each step (fresh presents)"
+
+
 def llm_variants(work: Path, fp32: Path, threads: int) -> dict:
     import onnx
     import onnxruntime as ort
@@ -167,8 +175,7 @@ def llm_variants(work: Path, fp32: Path, threads: int) -> dict:
             lambda d: save(nbits(nbits(src, None, block=128, exclude=[head]), None, bits=8, block=32, include=[head]), d)),
     }
     sdpa = unfused(work, fp32, "llm")
-    v["int4 b32 acc4, sdpa attention (KV repeated per head)"] = build(work, fp32, "llm-int4-sdpa",
-                                                                      lambda d: nbits(sdpa, d, block=32))
+    v[SDPA] = build(work, fp32, "llm-int4-sdpa", lambda d: nbits(sdpa, d, block=32))
     base = v["int4 b32 acc4 (bundle int4)"]
     _PLANNER.clear()  # the torch model only served the unfused exports
     sessions = {k: session(p, threads) for k, p in v.items()}
@@ -181,12 +188,9 @@ def llm_variants(work: Path, fp32: Path, threads: int) -> dict:
     return sessions, files
 
 
-CONCAT = ("int4 b32 acc4, sdpa attention (KV repeated per head)", "int4 b32 acc4, GQA fed a fresh present each step")
-
-
 def concat_step(sess, io, names, embeds, start, past):
-    """One `llm` call that carries the presents forward as new buffers (format-1 style, no sharing):
-    the only way to run the sdpa graph, and the GQA graph's copying mode."""
+    """One `llm` call that carries the presents forward as new buffers (no sharing): the only way
+    to run the sdpa graph (past exactly P rows), and the bundle graph's copying mode (buffers)."""
     past_names, present_names = names
     s = embeds.shape[1]
     io.clear_binding_inputs()
@@ -214,8 +218,8 @@ def bench_llm(work: Path, fp32: Path, threads: int, tokens: int, context: int) -
     bundle_int4 = work / "bundles" / "int4" / "llm.onnx"
     sessions["int4 bundle llm (If: int8 prefill, int4 decode)"] = session(bundle_int4, threads)
     files["int4 bundle llm (If: int8 prefill, int4 decode)"] = bundle_int4
-    sessions[CONCAT[1]] = session(files["int4 b32 acc4 (bundle int4)"], threads)
-    files[CONCAT[1]] = files["int4 b32 acc4 (bundle int4)"]
+    sessions[COPYING] = session(files["int4 b32 acc4 (bundle int4)"], threads)
+    files[COPYING] = files["int4 b32 acc4 (bundle int4)"]
     rng = np.random.default_rng(0)
     L, kv, hd, H = manifest["num_layers"], manifest["num_kv_heads"], manifest["head_dim"], manifest["hidden_size"]
     past0 = [rng.standard_normal((1, kv, context, hd)).astype(np.float32) for _ in range(2 * L)]
@@ -225,14 +229,15 @@ def bench_llm(work: Path, fp32: Path, threads: int, tokens: int, context: int) -
     for k, s in sessions.items():
         dec = GreedyDecoder(s, None, num_layers=L, num_kv_heads=kv, head_dim=hd)
         st = {"dec": dec, "io": s.io_binding(), "ms": [], "logits": []}
-        if k in CONCAT:
+        arrays = [np.zeros((1, kv, capacity, hd), np.float32) for _ in past0]  # the random context in front
+        for a, p0 in zip(arrays, past0):
+            a[:, :, :context] = p0
+        if k == SDPA:
             st["past"] = past0
-        else:  # the runtime's way: one capacity buffer per layer and kind, the random context in front
-            arrays = [np.zeros((1, kv, capacity, hd), np.float32) for _ in past0]
-            for a, p0 in zip(arrays, past0):
-                a[:, :, :context] = p0
-            st["arrays"] = arrays
-            st["cache"] = KVCache([ort.OrtValue.ortvalue_from_numpy(a) for a in arrays], capacity)
+        elif k == COPYING:
+            st["past"] = arrays
+        else:  # the runtime's way: one buffer per layer and kind, bound as past and present
+            st["cache"] = KVCache([ort.OrtValue.ortvalue_from_numpy(a) for a in arrays], capacity, arrays)
         state[k] = st
     names = list(sessions)
     for i, e in enumerate(embeds):
@@ -240,7 +245,7 @@ def bench_llm(work: Path, fp32: Path, threads: int, tokens: int, context: int) -
         for k in order:
             st = state[k]
             t0 = time.perf_counter()
-            if k in CONCAT:
+            if k in (SDPA, COPYING):
                 logits, st["past"] = concat_step(sessions[k], st["io"], (st["dec"].past_names, st["dec"].present_names),
                                                  e, context + i, st["past"])
             else:
@@ -273,6 +278,94 @@ def bench_llm(work: Path, fp32: Path, threads: int, tokens: int, context: int) -
             "logits_cosine": bp.cosine(np.concatenate(lg), np.concatenate(ref)),
             "top1_agree": float(np.mean([int(a.argmax()) == int(b.argmax()) for a, b in zip(lg, ref)])),
         }
+    return out
+
+
+# ----------------------------------------------------------------------------- one layer's attention
+
+
+def attention_graph(kind: str, nh: int, kv: int, hd: int, max_pos: int):
+    """One decode step of one layer's attention over a cache buffer, the cache written in place:
+    - "fold+scatter": the bundle's (TensorScatter, q heads of a group folded into rows, masked);
+    - "gqa": com.microsoft GroupQueryAttention (rotary, append and attention in one kernel);
+    - "attention24": TensorScatter + ONNX Attention-24 over the buffer with nonpad_kv_seqlen."""
+    import onnx
+    from onnx import TensorProto as TP
+    from onnx import helper, numpy_helper
+
+    f, rep = TP.FLOAT, nh // kv
+    vi = helper.make_tensor_value_info
+    c = lambda name, a: numpy_helper.from_array(np.asarray(a), name)  # noqa: E731
+    ins = [vi("q", f, [1, 1, nh * hd]), vi("k", f, [1, 1, kv * hd]), vi("v", f, [1, 1, kv * hd]),
+           vi("pk", f, [1, kv, "L", hd]), vi("pv", f, [1, kv, "L", hd]), vi("p", TP.INT64, [1]), vi("mask", f, [1, 1, 1, "L"])]
+    outs = [vi("out", f, None), vi("prk", f, None), vi("prv", f, None)]
+    n = helper.make_node
+    inits = [c("kv4", np.array([1, 1, kv, hd], np.int64)), c("oshape", np.array([1, 1, nh * hd], np.int64))]
+    scatter = [n("Reshape", ["k", "kv4"], ["k4"]), n("Transpose", ["k4"], ["kh"], perm=[0, 2, 1, 3]),
+               n("Reshape", ["v", "kv4"], ["v4"]), n("Transpose", ["v4"], ["vh"], perm=[0, 2, 1, 3]),
+               n("TensorScatter", ["pk", "kh", "p"], ["prk"], axis=2), n("TensorScatter", ["pv", "vh", "p"], ["prv"], axis=2)]
+    opset = 24
+    if kind == "fold+scatter":
+        inits += [c("qshape", np.array([1, kv, rep, hd], np.int64)), c("scale", np.float32(hd ** -0.5))]
+        nodes = scatter + [n("Reshape", ["q", "qshape"], ["qf"]), n("Transpose", ["prk"], ["kT"], perm=[0, 1, 3, 2]),
+                           n("MatMul", ["qf", "kT"], ["w0"]), n("Mul", ["w0", "scale"], ["w1"]), n("Add", ["w1", "mask"], ["w2"]),
+                           n("Softmax", ["w2"], ["pr"], axis=-1), n("MatMul", ["pr", "prv"], ["o4"]),
+                           n("Reshape", ["o4", "oshape"], ["out"])]
+    elif kind == "attention24":
+        inits += [c("q4s", np.array([1, 1, nh, hd], np.int64))]
+        nodes = scatter + [n("Add", ["p", "one"], ["nonpad"]), n("Reshape", ["q", "q4s"], ["q4a"]),
+                           n("Transpose", ["q4a"], ["q4"], perm=[0, 2, 1, 3]),
+                           n("Attention", ["q4", "prk", "prv", "", "", "", "nonpad"], ["o4"], q_num_heads=nh, kv_num_heads=kv),
+                           n("Transpose", ["o4"], ["o4t"], perm=[0, 2, 1, 3]), n("Reshape", ["o4t", "oshape"], ["out"])]
+        inits.append(c("one", np.array([1], np.int64)))
+    elif kind == "gqa":
+        t = np.arange(max_pos, dtype=np.float32)[:, None] * (1e4 ** (-np.arange(0, hd, 2) / hd))[None]
+        inits += [c("cos", np.cos(t).astype(np.float32)), c("sin", np.sin(t).astype(np.float32)), c("one", np.array([1], np.int64))]
+        nodes = [n("Cast", ["p"], ["seqlens_k"], to=TP.INT32), n("Add", ["p", "one"], ["tot1"]),
+                 n("Squeeze", ["tot1"], ["tot64"]), n("Cast", ["tot64"], ["total"], to=TP.INT32),
+                 n("GroupQueryAttention", ["q", "k", "v", "pk", "pv", "seqlens_k", "total", "cos", "sin"], ["out", "prk", "prv"],
+                   domain="com.microsoft", num_heads=nh, kv_num_heads=kv, scale=hd ** -0.5, do_rotary=1)]
+    else:
+        raise KeyError(kind)
+    g = helper.make_graph(nodes, kind, ins, outs, inits)
+    m = helper.make_model(g, opset_imports=[helper.make_opsetid("", opset), helper.make_opsetid("com.microsoft", 1)])
+    m.ir_version = 10
+    return m.SerializeToString()
+
+
+def bench_attention(work: Path, threads: int, context: int, capacity: int, calls: int = 300) -> dict:
+    """One layer at Qwen2.5-0.5B's attention shape (14 q heads, 2 KV heads, head_dim 64), one decode
+    token over `context` cached positions in a `capacity`-row buffer bound as past and present."""
+    import onnxruntime as ort
+
+    nh, kv, hd = 14, 2, 64
+    rng = np.random.default_rng(3)
+    feeds = {"q": rng.standard_normal((1, 1, nh * hd)), "k": rng.standard_normal((1, 1, kv * hd)),
+             "v": rng.standard_normal((1, 1, kv * hd))}
+    feeds = {k: v.astype(np.float32) for k, v in feeds.items()}
+    mask = np.full((1, 1, 1, capacity), -np.inf, np.float32)
+    mask[..., : context + 1] = 0
+    out = {}
+    for kind in ("fold+scatter", "gqa", "attention24"):
+        so = ort.SessionOptions()
+        so.intra_op_num_threads, so.log_severity_level = threads, 3
+        s = ort.InferenceSession(attention_graph(kind, nh, kv, hd, 32768), so, providers=["CPUExecutionProvider"])
+        cache = [rng.standard_normal((1, kv, capacity, hd)).astype(np.float32) for _ in range(2)]
+        vals = [ort.OrtValue.ortvalue_from_numpy(a) for a in cache]
+        io = s.io_binding()
+        used = {i.name for i in s.get_inputs()}
+        for name, a in {**feeds, "p": np.array([context], np.int64), "mask": mask}.items():
+            if name in used:
+                io.bind_cpu_input(name, a)
+        io.bind_ortvalue_input("pk", vals[0]), io.bind_ortvalue_input("pv", vals[1])
+        io.bind_output("out", "cpu")
+        io.bind_ortvalue_output("prk", vals[0]), io.bind_ortvalue_output("prv", vals[1])
+        ts = []
+        for _ in range(calls):
+            t0 = time.perf_counter()
+            s.run_with_iobinding(io)
+            ts.append((time.perf_counter() - t0) * 1e6)
+        out[kind] = {"us": bp.stats(ts[20:]), "in_place": bool(vals[0].data_ptr() == io.get_outputs()[1].data_ptr())}
     return out
 
 
@@ -351,7 +444,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", type=Path, default=Path.home() / ".cache" / "gondola-rt" / "bench_planner")
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--what", default="llm,vision,sam2")
+    ap.add_argument("--what", default="attention,llm,vision,sam2")
     ap.add_argument("--tokens", type=int, default=16, help="timed decode tokens per variant (after 3 warm-up)")
     ap.add_argument("--context", type=int, default=1000, help="KV cache length the decode steps start from")
     ap.add_argument("--rounds", type=int, default=2, help="timed vision / sam2 rounds (after one warm-up)")
@@ -360,7 +453,7 @@ def main() -> None:
     _quiet()
     graphs_key, _ = bp.code_keys()
     fp32 = args.work / "fp32" / graphs_key
-    if not (fp32 / ".fp32-complete").is_file():
+    if args.what != "attention" and not (fp32 / ".fp32-complete").is_file():
         raise SystemExit(f"no fp32 graphs at {fp32}: run `python bench/planner.py --prepare-only --work {args.work}` first")
     for stale in (args.work / "levers").glob("*"):
         if stale.name != graphs_key:  # variants of older fp32 graphs
@@ -370,13 +463,20 @@ def main() -> None:
     res = {"threads": args.threads, "load_start": bp.load_str(), "bandwidth_gbs": bp.bandwidth_gbs()}
     for what in args.what.split(","):
         print(f"levers: {what} ...", file=sys.stderr, flush=True)
-        if what == "llm":
+        if what == "attention":
+            res["attention"] = bench_attention(args.work, args.threads, args.context, args.context + 256)
+        elif what == "llm":
             res["llm"] = bench_llm(args.work, fp32, args.threads, args.tokens, args.context)
         else:
             res[what] = bench_graphs(what, args.work, fp32, args.threads, args.rounds)
     res["load_end"] = bp.load_str()
     bw = res["bandwidth_gbs"]
     print(f"threads {args.threads}; load {res['load_start']} -> {res['load_end']}; bandwidth {bw:.1f} GB/s")
+    if "attention" in res:
+        print(f"\n| one layer's attention, 1 token over {args.context} positions in a {args.context + 256}-row buffer "
+              "| us per call | cache written in place |\n|---|---|---|")
+        for k, r in res["attention"].items():
+            print(f"| {k} | {bp.fmt_ms(r['us'])} | {'yes' if r['in_place'] else 'no'} |")
     if "llm" in res:
         print("\n| llm variant | weight bytes | decode ms/token | % of bound | logits cosine vs fp32 | top-1 agree |")
         print("|---|---|---|---|---|---|")

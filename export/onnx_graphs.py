@@ -132,7 +132,7 @@ def graph_spec(name: str, d: ModelDims) -> GraphSpec:
             name,
             (f("inputs_embeds", ("B", "S", h)), f("attention_mask", ("B", "P+S"), "int64"),
              f("position_ids", ("B", "S"), "int64"), *kv("past_key_values", "L")),
-            (f("logits", ("B", 1, d.vocab_size)), f("hidden_states", ("B", "S", h)), *kv("present", "max(L,P+S)")),
+            (f("logits", ("B", 1, d.vocab_size)), f("hidden_states", ("B", "S", h)), *kv("present", "L")),
         )
     if name == "seg_proj":
         return GraphSpec(name, (f("hidden_states", ("N", h)),), (f("prompt_embeds", ("N", c)),))
@@ -167,15 +167,26 @@ class EmbedTokensGraph(nn.Module):
 
 
 # ---------------------------------------------------------------------------------------------
-# The `llm` graph's attention: onnxruntime's GroupQueryAttention, the KV cache updated in place.
+# The `llm` graph's attention: the KV cache written in place, grouped-query heads folded into rows.
 #
 # transformers' attention traces, per layer, to a Concat of the past and the new K/V (the whole
-# cache copied on every decode step), ~14 small nodes of rotary embedding, and the mask arithmetic.
-# com.microsoft GroupQueryAttention does the rotary embedding (from cos/sin tables), the cache
-# append and causal grouped-query attention in one kernel, without repeating K/V per query head;
-# when the caller binds one buffer as both past and present it writes the new rows into it in
-# place (docs/bundle.md, "llm"). The torch model the parity checks compare against keeps its own
-# attention; `LLMGraph` only rewires the same modules for the trace.
+# cache copied on every decode step), an Expand repeating K/V per query head, ~14 small nodes of
+# rotary embedding, and the mask arithmetic. Traced instead:
+# - rotary embedding as com.microsoft RotaryEmbedding over cos/sin tables (one node per q and k);
+# - the new K/V rows written into the past buffer with ONNX TensorScatter (opset 24), which
+#   onnxruntime runs in place when the caller binds one buffer as both past and present
+#   (docs/bundle.md, "llm"): a decode step writes 2 rows per layer instead of copying the cache;
+# - attention of the query heads of a group folded into rows over their KV head as it is,
+#   q [B,Hq,S,D] -> [B,Hkv,rep*S,D]; softmax(q k^T * scale + mask) v -> [B,Hq,S,D] (query head
+#   h = g*rep + r uses KV head g, as repeat_kv orders them), over the whole buffer with a mask
+#   that is causal and hides the rows at or beyond P+S.
+# Measured against com.microsoft GroupQueryAttention, which does all of it in one kernel but
+# reads the cache once per query head: 205 vs 514 us per layer at 900 positions, one thread
+# (docs/benchmarks.md, "Planner"). The torch model the parity checks compare against keeps its
+# own attention; `LLMGraph` only rewires the same modules for the trace.
+
+EXPORT_DOMAIN = "gondola.export"  # placeholder domain of the ops rewritten after tracing
+TENSOR_SCATTER_OPSET = 24
 
 
 def rotary_tables(lm: nn.Module) -> tuple[torch.Tensor, torch.Tensor]:
@@ -184,43 +195,56 @@ def rotary_tables(lm: nn.Module) -> tuple[torch.Tensor, torch.Tensor]:
     rope = lm.model.rotary_emb
     if getattr(rope, "rope_type", "default") != "default":
         raise ValueError(f"llm: rope_type {rope.rope_type!r} (config.json llm_config.rope_parameters) is not "
-                         "exportable: the llm graph's GroupQueryAttention takes fixed cos/sin tables (default RoPE only)")
+                         "exportable: the llm graph takes fixed cos/sin tables (default RoPE only)")
     positions = torch.arange(int(lm.config.max_position_embeddings), dtype=torch.float32)
     freqs = positions[:, None] * rope.inv_freq.float()[None, :]
     return freqs.cos() * rope.attention_scaling, freqs.sin() * rope.attention_scaling
 
 
-class _GroupQueryAttention(torch.autograd.Function):
-    """q [B,S,Hq*D], k/v [B,S,Hkv*D] (before RoPE), past [B,Hkv,P,D] -> out [B,S,Hq*D], present
-    [B,Hkv,P+S,D]; seqlens_k [B] = total length - 1 (int32), total a 0-d int32. The torch forward
-    (used while tracing) is the concatenating reference of what the op computes."""
+class _RotaryEmbedding(torch.autograd.Function):
+    """x [B,S,heads*D] rotated (rotate-half layout) at position_ids [B,S] -> com.microsoft RotaryEmbedding."""
 
     @staticmethod
-    def forward(ctx, q, k, v, past_k, past_v, seqlens_k, total, cos, sin, position_ids,
-                num_heads: int, kv_heads: int, scale: float):
-        b, s, _ = q.shape
-        d = past_k.shape[-1]
-        heads = lambda t, n: t.reshape(b, s, n, d).transpose(1, 2)  # noqa: E731
-        c, sn = cos[position_ids][:, None], sin[position_ids][:, None]  # [B,1,S,D/2]
-
-        def rope(t):
-            t1, t2 = t[..., : d // 2], t[..., d // 2:]
-            return torch.cat((t1 * c - t2 * sn, t2 * c + t1 * sn), dim=-1)
-        qh, kh, vh = rope(heads(q, num_heads)), rope(heads(k, kv_heads)), heads(v, kv_heads)
-        present_k, present_v = torch.cat((past_k, kh), 2), torch.cat((past_v, vh), 2)
-        t, rep = present_k.shape[2], num_heads // kv_heads
-        w = qh.reshape(b, kv_heads, rep * s, d) @ present_k.transpose(2, 3) * scale
-        causal = torch.arange(t)[None, :] > (torch.arange(s) + (t - s))[:, None]  # [S,T]
-        w = w.reshape(b, kv_heads, rep, s, t).masked_fill(causal, float("-inf")).reshape(b, kv_heads, rep * s, t)
-        out = (torch.softmax(w, dim=-1) @ present_v).reshape(b, num_heads, s, d)
-        return out.transpose(1, 2).reshape(b, s, num_heads * d), present_k, present_v
+    def forward(ctx, x, position_ids, cos, sin):
+        b, s, width = x.shape
+        d = 2 * cos.shape[1]
+        h = x.reshape(b, s, width // d, d)
+        c, sn = cos[position_ids][:, :, None], sin[position_ids][:, :, None]  # [B,S,1,D/2]
+        x1, x2 = h[..., : d // 2], h[..., d // 2:]
+        return torch.cat((x1 * c - x2 * sn, x2 * c + x1 * sn), dim=-1).reshape(b, s, width)
 
     @staticmethod
-    def symbolic(g, q, k, v, past_k, past_v, seqlens_k, total, cos, sin, position_ids,
-                 num_heads: int, kv_heads: int, scale: float):
-        return g.op("com.microsoft::GroupQueryAttention", q, k, v, past_k, past_v, seqlens_k, total, cos, sin,
-                    position_ids, num_heads_i=num_heads, kv_num_heads_i=kv_heads, scale_f=scale, do_rotary_i=1,
-                    rotary_interleaved_i=0, outputs=3)
+    def symbolic(g, x, position_ids, cos, sin):
+        return g.op("com.microsoft::RotaryEmbedding", x, position_ids, cos, sin, interleaved_i=0)
+
+
+class _KVWrite(torch.autograd.Function):
+    """cache [B,kv,L,D] with rows start[b]..start[b]+S-1 replaced by new [B,kv,S,D] -> ONNX TensorScatter."""
+
+    @staticmethod
+    def forward(ctx, cache, new, start):
+        b, kv, s, d = new.shape
+        rows = (start[:, None] + torch.arange(s))[:, None, :, None].expand(b, kv, s, d)
+        return cache.clone().scatter_(2, rows, new)
+
+    @staticmethod
+    def symbolic(g, cache, new, start):
+        return g.op(f"{EXPORT_DOMAIN}::TensorScatter", cache, new, start, axis_i=2)
+
+
+def finish_llm_graph(model: onnx.ModelProto) -> None:
+    """The placeholder ops become ONNX TensorScatter, which needs opset 24 (the TorchScript exporter
+    writes at most opset 20; the graph's other ops mean the same at 24)."""
+    for node in model.graph.node:
+        if node.domain == EXPORT_DOMAIN:
+            node.domain = ""
+    imports = [o for o in model.opset_import if o.domain != EXPORT_DOMAIN]
+    for o in imports:
+        if o.domain in ("", "ai.onnx"):
+            o.version = max(o.version, TENSOR_SCATTER_OPSET)
+    del model.opset_import[:]
+    model.opset_import.extend(imports)
+    model.ir_version = max(model.ir_version, 10)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -317,11 +341,11 @@ def image_encoder_export(graph: str, planner: nn.Module, dims: "ModelDims"):
 
 
 class LLMGraph(nn.Module):
-    """The bundle's `llm`: Qwen2's decoder layers with GroupQueryAttention over a flat KV cache
-    (see above); returns the last position's logits, the post-norm hidden states of every position
-    and the presents. lm_head runs on the last row only: it is the only row greedy decoding reads,
-    and over a ~1300-token prefill the full [1,S,V] logits would be ~0.8 GB and ~400 GFLOP at
-    Sa2VA-1B size (torch's generate keeps only that row too)."""
+    """The bundle's `llm`: Qwen2's decoder layers with the attention above over a KV cache buffer;
+    returns the last position's logits, the post-norm hidden states of every position and the
+    presents (the buffers with the new rows written). lm_head runs on the last row only: it is the
+    only row greedy decoding reads, and over a ~1300-token prefill the full [1,S,V] logits would be
+    ~0.8 GB and ~400 GFLOP at Sa2VA-1B size (torch's generate keeps only that row too)."""
 
     def __init__(self, planner: nn.Module):
         super().__init__()
@@ -331,24 +355,33 @@ class LLMGraph(nn.Module):
             raise ValueError("llm: sliding-window layers (config.json llm_config.use_sliding_window / layer_types) "
                              "are not exportable; the llm graph's attention is full causal attention")
         self.heads, self.kv_heads = int(cfg.num_attention_heads), int(cfg.num_key_value_heads)
-        head_dim = int(self.lm.model.layers[0].self_attn.head_dim)
-        if head_dim % 16:
-            raise ValueError(f"llm: head_dim {head_dim} (config.json llm_config hidden_size / num_attention_heads) is not "
-                             "a multiple of 16, which onnxruntime's GroupQueryAttention requires for its rotary embedding")
         cos, sin = rotary_tables(self.lm)
         self.register_buffer("cos", cos, persistent=False)
         self.register_buffer("sin", sin, persistent=False)
 
     def forward(self, inputs_embeds, attention_mask, position_ids, *past):
-        seqlens_k = (attention_mask.sum(1) - 1).to(torch.int32)
-        total = torch._shape_as_tensor(attention_mask)[1].to(torch.int32)
+        b, s, _ = inputs_embeds.shape
+        kv, rep = self.kv_heads, self.heads // self.kv_heads
+        start = attention_mask.sum(1) - s  # [B]: each row's past length P
+        rows = torch.arange(past[0].shape[2])
+        visible = rows[None, None, :] <= (start[:, None] + torch.arange(s)[None, :])[:, :, None]  # [B,S,L]
+        mask = torch.zeros(visible.shape, dtype=inputs_embeds.dtype).masked_fill(~visible, float("-inf"))
+        mask = mask[:, None, None]  # [B,1,1,S,L]: broadcast over KV heads and the group's query heads
         h, presents = inputs_embeds, []
         for i, layer in enumerate(self.lm.model.layers):
             a = layer.self_attn
+            d = a.head_dim
             x = layer.input_layernorm(h)
-            out, pk, pv = _GroupQueryAttention.apply(
-                a.q_proj(x), a.k_proj(x), a.v_proj(x), past[2 * i], past[2 * i + 1], seqlens_k, total,
-                self.cos, self.sin, position_ids, self.heads, self.kv_heads, float(a.scaling))
+            q = _RotaryEmbedding.apply(a.q_proj(x), position_ids, self.cos, self.sin)
+            k = _RotaryEmbedding.apply(a.k_proj(x), position_ids, self.cos, self.sin)
+            heads = lambda t: t.reshape(b, s, kv, d).transpose(1, 2)  # noqa: E731
+            pk = _KVWrite.apply(past[2 * i], heads(k), start)
+            pv = _KVWrite.apply(past[2 * i + 1], heads(a.v_proj(x)), start)
+            qf = q.reshape(b, s, kv, rep, d).permute(0, 2, 3, 1, 4).reshape(b, kv, rep * s, d)
+            w = torch.matmul(qf, pk.transpose(2, 3)) * a.scaling
+            w = (w.reshape(b, kv, rep, s, -1) + mask).reshape(b, kv, rep * s, -1)
+            out = torch.matmul(torch.softmax(w, dim=-1), pv)  # [B,kv,rep*S,D]
+            out = out.reshape(b, kv, rep, s, d).permute(0, 3, 1, 2, 4).reshape(b, s, self.heads * d)
             h = h + a.o_proj(out)
             h = h + layer.mlp(layer.post_attention_layernorm(h))
             presents += [pk, pv]
@@ -358,8 +391,9 @@ class LLMGraph(nn.Module):
 
 class LLMGraphConcat(nn.Module):
     """The `llm` traced with transformers' own attention (sdpa, the KV cache concatenated and
-    repeated per query head): the baseline bench/planner_levers.py measures LLMGraph against. Its
-    presents are always past + new, so it cannot share one buffer between past and present."""
+    repeated per query head, as format 1 bundles had it): the baseline bench/planner_levers.py
+    measures LLMGraph against. Its past is exactly P rows and its presents P+S, so it cannot share
+    one buffer between past and present, and its I/O is not the bundle's."""
 
     def __init__(self, planner: nn.Module):
         super().__init__()
@@ -415,8 +449,9 @@ WRAPPERS: dict[str, Callable[[nn.Module], nn.Module]] = {
 
 
 def example_inputs(name: str, d: ModelDims, seed: int = 0) -> tuple[torch.Tensor, ...]:
-    """Trace inputs: batch 2 everywhere; the LLM gets S=3 over P=4 (S=1 would bake in sdpa's
-    single-query GQA branch and break prefill, see onnx_export_facts.md section 1)."""
+    """Trace inputs: batch 2 everywhere; the LLM gets S=3 over P=4 in a 9-row cache buffer (S=1
+    would bake in sdpa's single-query GQA branch of the concatenating baseline, see
+    onnx_export_facts.md section 1)."""
     g = torch.Generator().manual_seed(seed)
     rand = lambda *shape: torch.randn(*shape, generator=g)  # noqa: E731
     if name == "vision":
@@ -425,7 +460,7 @@ def example_inputs(name: str, d: ModelDims, seed: int = 0) -> tuple[torch.Tensor
         return (torch.randint(0, d.vocab_size, (2, 3), generator=g),)
     if name == "llm":
         b, s, p = 2, 3, 4
-        past = [rand(b, d.num_kv_heads, p, d.head_dim) for _ in range(2 * d.num_layers)]
+        past = [rand(b, d.num_kv_heads, p + s + 2, d.head_dim) for _ in range(2 * d.num_layers)]  # 2 spare rows
         mask = torch.ones(b, p + s, dtype=torch.int64)
         pos = torch.arange(p, p + s, dtype=torch.int64).unsqueeze(0).expand(b, s).contiguous()
         return (rand(b, s, d.hidden_size), mask, pos, *past)
@@ -520,6 +555,8 @@ def export_graph(name: str, planner: nn.Module, out_dir: Path, *, dims: ModelDim
     spec = graph_spec(name, dims)
     wrapper = WRAPPERS[name](planner).eval()
     args = example_inputs(name, dims)
+    if name == "llm" and not fused_attention:  # the concatenating baseline takes a past of exactly P rows
+        args = args[:3] + tuple(t[:, :, :4] for t in args[3:])
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     # The exporter scatters >2 GB weights over one file per tensor next to its output: let it do so in
@@ -539,6 +576,8 @@ def export_graph(name: str, planner: nn.Module, out_dir: Path, *, dims: ModelDim
                               dynamic_axes=spec.dynamic_axes(), opset_version=opset, dynamo=False,
                               do_constant_folding=True)
         model = onnx.load(str(raw), load_external_data=True)
+        if isinstance(wrapper, LLMGraph):
+            finish_llm_graph(model)
         stamp_io(model, spec)
         files = save_graph(model, out_dir / f"{name}.onnx")
     finally:

@@ -309,6 +309,7 @@ def torch_references(planner: nn.Module, dims: ModelDims, prompt_ids: Sequence[i
 
 def session(path: Path, threads: int | None = None) -> ort.InferenceSession:
     opts = ort.SessionOptions()
+    opts.log_severity_level = 3  # the llm runs here on copies of its cache, which TensorScatter warns about per call
     if threads:
         opts.intra_op_num_threads = threads
         opts.inter_op_num_threads = 1
@@ -330,12 +331,13 @@ class LLMRun:
     chunk_hidden: np.ndarray  # [1,S-split,H]: the second chunk's hidden states
 
 
-def _llm_step(sess, d: ModelDims, embeds: np.ndarray, past: list[np.ndarray]) -> list[np.ndarray]:
+def _llm_step(sess, d: ModelDims, embeds: np.ndarray, past: list[np.ndarray], start: int) -> list[np.ndarray]:
+    """One call at positions start..start+S-1 over cache buffers `past` (docs/bundle.md, "llm");
+    the presents come back as new arrays of the buffers' length."""
     b, s = embeds.shape[:2]
-    p = past[0].shape[2]
     feeds = {"inputs_embeds": embeds.astype(np.float32),
-             "attention_mask": np.ones((b, p + s), np.int64),
-             "position_ids": np.arange(p, p + s, dtype=np.int64)[None].repeat(b, 0)}
+             "attention_mask": np.ones((b, start + s), np.int64),
+             "position_ids": np.arange(start, start + s, dtype=np.int64)[None].repeat(b, 0)}
     for i in range(d.num_layers):
         feeds[f"past_key_values.{i}.key"] = past[2 * i]
         feeds[f"past_key_values.{i}.value"] = past[2 * i + 1]
@@ -343,20 +345,23 @@ def _llm_step(sess, d: ModelDims, embeds: np.ndarray, past: list[np.ndarray]) ->
 
 
 def run_llm(sess, d: ModelDims, ref: LLMReference, embed: Callable[[int], np.ndarray]) -> LLMRun:
-    """Teacher-forced over torch's tokens (tensor comparison, top-1), then free-running (prefix)."""
-    empty = [np.zeros((1, d.num_kv_heads, 0, d.head_dim), np.float32) for _ in range(2 * d.num_layers)]
+    """Teacher-forced over torch's tokens (tensor comparison, top-1), then free-running (prefix).
+    The cache buffers hold every position of the run plus 3 spare rows (which must not matter)."""
+    total = sum(e.shape[1] for e in ref.embeds) + 3
+    empty = [np.zeros((1, d.num_kv_heads, total, d.head_dim), np.float32) for _ in range(2 * d.num_layers)]
     logits, hidden, presents = [], [], []
-    past = empty
+    past, start = empty, 0
     for emb in ref.embeds:
-        out = _llm_step(sess, d, emb, past)
-        logits.append(out[0]), hidden.append(out[1]), presents.append(out[2:])
+        out = _llm_step(sess, d, emb, past, start)
+        start += emb.shape[1]
+        logits.append(out[0]), hidden.append(out[1]), presents.append([t[:, :, :start] for t in out[2:]])
         past = out[2:]
     top1 = float(np.mean([int(lg[0, -1].argmax()) == t for lg, t in zip(logits, ref.tokens)]))
     # free run: its own tokens from the prompt on
-    past, emb, same = empty, ref.embeds[0], 0
+    past, emb, same, start = empty, ref.embeds[0], 0, 0
     for t_ref in ref.tokens:
-        out = _llm_step(sess, d, emb, past)
-        past = out[2:]
+        out = _llm_step(sess, d, emb, past, start)
+        past, start = out[2:], start + emb.shape[1]
         token = int(out[0][0, -1].argmax())
         if token != t_ref:
             break
@@ -364,8 +369,8 @@ def run_llm(sess, d: ModelDims, ref: LLMReference, embed: Callable[[int], np.nda
         emb = embed(token)
     # the prompt in two chunks: the second chunk runs with S>1 over P>0
     k = ref.chunk_split
-    first = _llm_step(sess, d, ref.embeds[0][:, :k], empty)
-    second = _llm_step(sess, d, ref.embeds[0][:, k:], first[2:])
+    first = _llm_step(sess, d, ref.embeds[0][:, :k], empty, 0)
+    second = _llm_step(sess, d, ref.embeds[0][:, k:], first[2:], k)
     return LLMRun(logits, hidden, presents, top1, same / len(ref.tokens), second[0], second[1])
 
 

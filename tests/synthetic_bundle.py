@@ -184,7 +184,7 @@ def llm_graph(d: Dims, w: Weights) -> onnx.ModelProto:
         inits[f"Wkey{i}"], inits[f"Wvalue{i}"] = w.wk[i], w.wv[i]
         for kind in ("key", "value"):
             ins.append(_vi(f"past_key_values.{i}.{kind}", F32, ["B", d.kv, "L", d.hd]))
-            outs.append(_vi(f"present.{i}.{kind}", F32, ["B", d.kv, "max(L,P+S)", d.hd]))
+            outs.append(_vi(f"present.{i}.{kind}", F32, ["B", d.kv, "L", d.hd]))
             n.append(helper.make_node("MatMul", ["inputs_embeds", f"W{kind}{i}"], [f"{kind}{i}"]))
         n += [helper.make_node("Mul", [f"key{i}", "zero"], [f"query{i}"]),
               helper.make_node("GroupQueryAttention",

@@ -2,7 +2,7 @@
 
 The cache is one buffer per layer and kind, [1,kv,capacity,hd], allocated once per generation on
 the provider's device (`KVCache`). Every `llm` call binds the same buffer as `past_key_values.*`
-and as `present.*`: the graph's GroupQueryAttention then appends the new rows at positions
+and as `present.*`: the graph's TensorScatter then writes the new rows at positions
 start..start+S-1 in place (docs/bundle.md, "llm"), so no step copies the cache and the prompt is
 never fed again. Only `logits` (the last position's, [1,1,V]) and `hidden_states` ([1,S,H]) come
 back to the CPU. `step` is that one call, public for teacher-forced use (benchmarks feed a fixed
@@ -40,11 +40,13 @@ class Generation:
 @dataclass
 class KVCache:
     """The `llm`'s past = present buffers: `buffers[2*i]` / `[2*i+1]` are layer i's key / value,
-    each an OrtValue [1,kv,capacity,hd]. Rows at or beyond the valid length hold garbage: the
-    graph reads only the first start+S rows (its attention_mask's length)."""
+    each an OrtValue [1,kv,capacity,hd]. They start zero-filled: the graph's attention spans the
+    whole buffer with the rows at or beyond start+S masked out, which needs them finite
+    (docs/bundle.md). `host` keeps the numpy arrays that CPU OrtValues share memory with."""
 
     buffers: list[Any]
     capacity: int
+    host: list[Any] = field(default_factory=list)
 
 
 class GreedyDecoder:
@@ -59,14 +61,15 @@ class GreedyDecoder:
         self.device = device
 
     def new_cache(self, capacity: int) -> KVCache:
-        """Uninitialised buffers for `capacity` positions on the decoder's device."""
+        """Zero-filled buffers for `capacity` positions on the decoder's device (on a GPU, one copy
+        from the host per plan)."""
         import onnxruntime as ort
 
         if capacity < 1:
             raise ValueError(f"KV cache capacity must be >= 1, got {capacity}")
-        shape = [1, self.num_kv_heads, int(capacity), self.head_dim]
-        return KVCache([ort.OrtValue.ortvalue_from_shape_and_type(shape, np.float32, self.device, 0)
-                        for _ in self.past_names], int(capacity))
+        host = [np.zeros((1, self.num_kv_heads, int(capacity), self.head_dim), np.float32) for _ in self.past_names]
+        buffers = [ort.OrtValue.ortvalue_from_numpy(a, self.device, 0) for a in host]
+        return KVCache(buffers, int(capacity), host if self.device == "cpu" else [])
 
     def step(self, io: Any, embeds: NDArray[np.float32], start: int, cache: KVCache) -> tuple[
             NDArray[np.float32], NDArray[np.float32]]:

@@ -72,8 +72,8 @@ def test_int4_llm_runs_int8_for_prefill_and_int4_for_decode(tiny_export, tmp_pat
     sess = {k: ort.InferenceSession(str(p)) for k, p in (*paths.items(), ("plain", tmp_path / "plain-int4.onnx"))}
     rng = np.random.default_rng(0)
 
-    def run(s, seq, past_len):
-        past = {f"past_key_values.{i}.{k}": rng.standard_normal((1, m["num_kv_heads"], past_len, m["head_dim"]))
+    def run(s, seq, past_len):  # cache buffers with one spare row
+        past = {f"past_key_values.{i}.{k}": rng.standard_normal((1, m["num_kv_heads"], past_len + seq + 1, m["head_dim"]))
                 .astype(np.float32) for i in range(m["num_layers"]) for k in ("key", "value")}
         feeds = {"inputs_embeds": rng.standard_normal((1, seq, m["hidden_size"])).astype(np.float32),
                  "attention_mask": np.ones((1, past_len + seq), np.int64),
@@ -146,10 +146,10 @@ def test_mask_iou_metric():
 
 
 @pytest.mark.parametrize("quant", ["fp32", "int8", "int4"])
-def test_in_place_kv_cache_decodes_as_a_concatenated_one(quant, tiny_bundle):
-    """GreedyDecoder binds one capacity buffer as past and present (GroupQueryAttention appends in
-    place; for int4 through the If); feeding exact-length numpy pasts and carrying the presents
-    forward must give the same logits and hidden states."""
+def test_in_place_kv_cache_decodes_as_fresh_buffers(quant, tiny_bundle):
+    """GreedyDecoder binds one buffer as past and present (TensorScatter writes in place; for int4
+    through the If); feeding numpy buffers and carrying the graph's fresh presents forward (the
+    copying path) must give the same logits and hidden states, and rows past the end stay zero."""
     from gondola_rt.planner.generate import GreedyDecoder
 
     b = load_bundle(tiny_bundle("tiny-a", quant), num_threads=1)
@@ -159,7 +159,7 @@ def test_in_place_kv_cache_decodes_as_a_concatenated_one(quant, tiny_bundle):
     rng = np.random.default_rng(0)
     chunks = [rng.standard_normal((1, s, m.hidden_size)).astype(np.float32) for s in (6, 1, 1, 3, 1)]
     cache, io = dec.new_cache(20), llm.io_binding()
-    past = {n: np.zeros((1, m.num_kv_heads, 0, m.head_dim), np.float32) for n in dec.past_names}
+    past = {n: np.zeros((1, m.num_kv_heads, 20, m.head_dim), np.float32) for n in dec.past_names}
     start = 0
     for e in chunks:
         got = dec.step(io, e, start, cache)
@@ -170,7 +170,8 @@ def test_in_place_kv_cache_decodes_as_a_concatenated_one(quant, tiny_bundle):
             np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-5, err_msg=f"{what} at positions {start}..")
         past = dict(zip(dec.past_names, outs[2:]))
         start += s
-    kept = cache.buffers[0].numpy()[:, :, :start]
-    np.testing.assert_array_equal(kept, past["past_key_values.0.key"])
+    buf = cache.buffers[0].numpy()
+    np.testing.assert_array_equal(buf, past["past_key_values.0.key"])
+    assert np.abs(buf[:, :, :start]).min() > 0 and not buf[:, :, start:].any()
     with pytest.raises(ValueError, match="KV cache of 20 positions cannot take positions 12..20"):
         dec.step(io, rng.standard_normal((1, 9, m.hidden_size)).astype(np.float32), start, cache)

@@ -24,9 +24,8 @@ from gondola_rt.bundle import load_bundle, read_manifest
 
 REPO = Path(__file__).resolve().parents[2]
 PRESETS = ("tiny-a", "tiny-b")
-# Concrete sizes for the named axes: a past of P = 4 positions, no spare capacity (L = P), so the
-# presents span P+S.
-AXES = {"N": 2, "B": 2, "S": 3, "P": 4, "L": 4, "P+S": 7, "max(L,P+S)": 7}
+# Concrete sizes for the named axes: a past of P = 4 positions in cache buffers of L = 9 rows.
+AXES = {"N": 2, "B": 2, "S": 3, "P": 4, "L": 9, "P+S": 7}
 
 
 def _sha(path: Path) -> str:
@@ -66,10 +65,8 @@ def test_every_graph_runs_with_the_manifest_io(preset, tiny_bundle):
     for name in GRAPH_NAMES:
         spec = m.graphs[name]
         feeds = {}
-        # GroupQueryAttention runs a chunk (S > 1 over a past) at batch 1 only (docs/bundle.md)
-        axes = {**AXES, "B": 1} if name == "llm" else AXES
         for t in spec.inputs:
-            shape = [axes[d] if isinstance(d, str) else d for d in t.shape]
+            shape = [AXES[d] if isinstance(d, str) else d for d in t.shape]
             if t.name == "input_ids":
                 feeds[t.name] = rng.integers(0, m.llm.vocab_size, shape).astype(np.int64)
             elif t.name == "attention_mask":
@@ -82,7 +79,7 @@ def test_every_graph_runs_with_the_manifest_io(preset, tiny_bundle):
         outs = bundle.session(name).run(None, feeds)
         assert len(outs) == len(spec.outputs)
         for t, y in zip(spec.outputs, outs):
-            want = tuple(axes[d] if isinstance(d, str) else d for d in t.shape)
+            want = tuple(AXES[d] if isinstance(d, str) else d for d in t.shape)
             assert y.shape == want, f"{name}.{t.name}: ran to {y.shape}, the manifest says {t.shape} -> {want}"
             assert y.dtype == np.float32 and np.isfinite(y).all(), f"{name}.{t.name}"
 
@@ -160,7 +157,8 @@ def test_fp32_llm_prefill_and_three_decode_steps_match_torch(preset, tiny_bundle
     model = loaded(preset).model
     lm = model.language_model
     ids = torch.randint(0, lm_spec.vocab_size, (1, 9), generator=torch.Generator().manual_seed(3))
-    past = {f"past_key_values.{i}.{k}": np.zeros((1, lm_spec.num_kv_heads, 0, lm_spec.head_dim), np.float32)
+    capacity = 9 + 3 + 2  # prefill + 3 steps, and 2 spare rows the presents must leave at zero
+    past = {f"past_key_values.{i}.{k}": np.zeros((1, lm_spec.num_kv_heads, capacity, lm_spec.head_dim), np.float32)
             for i in range(lm_spec.num_layers) for k in ("key", "value")}
     cache, p, step_ids = DynamicCache(), 0, ids
     with torch.no_grad():
@@ -180,8 +178,10 @@ def test_fp32_llm_prefill_and_three_decode_steps_match_torch(preset, tiny_bundle
             _close(got["logits"], ref.logits[:, -1:], f"logits step {step}")
             _close(got["hidden_states"], ref.hidden_states[-1], f"hidden step {step}")
             for i, layer in enumerate(cache.layers):
-                _close(got[f"present.{i}.key"], layer.keys, f"present.{i}.key step {step}")
-                _close(got[f"present.{i}.value"], layer.values, f"present.{i}.value step {step}")
+                for kind, want in (("key", layer.keys), ("value", layer.values)):
+                    present = got[f"present.{i}.{kind}"]
+                    assert present.shape[2] == capacity and not present[:, :, p + s:].any()
+                    _close(present[:, :, :p + s], want, f"present.{i}.{kind} step {step}")
             assert int(got["logits"][0, -1].argmax()) == int(ref.logits[0, -1].argmax()), f"greedy token, step {step}"
             past = {f"past_key_values.{n[len('present.'):]}": got[n] for n in names if n.startswith("present.")}
             p += s
@@ -235,9 +235,14 @@ def test_graphs_use_fused_attention_and_never_repeat_the_kv_cache(preset, tiny_b
     root = tiny_bundle(preset, "fp32")
     layers = loaded(preset).config.llm_config["num_hidden_layers"]
     llm = _ops(root / "llm.onnx")
-    # one GroupQueryAttention per layer: no KV repeat (Expand), no cache Concat, no softmax of its own
-    assert llm.get("GroupQueryAttention", 0) == layers, llm
-    assert llm.get("Expand", 0) == 0 and llm.get("Softmax", 0) == 0 and llm.get("Concat", 0) == 0, llm
+    # per layer: rotary on q and k, one TensorScatter per cache kind, no KV repeat (Expand)
+    assert llm.get("RotaryEmbedding", 0) == llm.get("TensorScatter", 0) == 2 * layers, llm
+    assert llm.get("Expand", 0) == 0 and llm.get("Softmax", 0) == layers, llm
+    llm_model = onnx.load(str(root / "llm.onnx"), load_external_data=False)
+    readers = {n.op_type for n in llm_model.graph.node for x in n.input if x.startswith("past_key_values.")}
+    assert readers == {"TensorScatter", "Shape"}, f"the cache is read only to be written in place, not {readers}"
+    assert {o.domain or "ai.onnx": o.version for o in llm_model.opset_import if o.domain in ("", "ai.onnx")} == {
+        "ai.onnx": 24}
     for name in ("vision", "sam2_encoder"):
         ops = _ops(root / f"{name}.onnx")
         assert ops.get("MultiHeadAttention", 0) > 0 and ops.get("Softmax", 0) == 0, (name, ops)
