@@ -6,7 +6,9 @@ One process, one cloud (a synthetic labelled tabletop, all four labels), the sam
 engine: the index tensors are computed once by the Rust core (timed on their own) and fed to
 - torch eager fp32: `export.lotus.model.MotionPlannerPTV3CA` (random weights, the released shapes),
   as the original computes it, and with the label-folded stem the ONNX graph uses (for transparency);
-- ONNX Runtime fp32 and int8 (dynamic QInt8 MatMul) of the same model, exported here.
+- ONNX Runtime fp32 and int8 (dynamic QInt8 MatMul) of the same model, exported here (block convs
+  over rule books, docs/policy.md §2.7), and fp32 with the dense conv tables (the former graph), to
+  show that lever in the same run.
 Each engine gets one warm-up run, then `--repeat` timed runs, interleaved; the report gives the
 median and the ratio to torch, with and without the index computation. The decoded decisions of
 every engine are compared with torch's (argmax flips explained by torch's top-2 margin are noted).
@@ -57,12 +59,14 @@ def main(argv: list[str] | None = None) -> int:
         fp32 = export_onnx(model, Path(tmp) / "policy.onnx", txt)
         t_export = time.perf_counter() - t0
         quantize_int8(fp32, Path(tmp) / "policy.int8.onnx")
+        dense = export_onnx(model, Path(tmp) / "policy.dense.onnx", txt, rule_books=False)
         folded = build_policy("released", seed=args.seed)
         folded.fold_label_stem = True  # the graph's label-folded stem, in torch
         engines = {
             "torch eager fp32": lambda: run_torch(model, feeds),
             "torch eager fp32, folded stem": lambda: run_torch(folded, feeds),
             "ORT fp32": (lambda s: lambda: run_session(s, feeds))(session(fp32, args.threads)),
+            "ORT fp32, dense conv tables": (lambda s: lambda: run_session(s, feeds))(session(dense, args.threads)),
             "ORT int8": (lambda s: lambda: run_session(s, feeds))(session(Path(tmp) / "policy.int8.onnx", args.threads)),
         }
         outs = {name: fn() for name, fn in engines.items()}  # warm-up, and the outputs compared below

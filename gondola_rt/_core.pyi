@@ -131,14 +131,17 @@ def ptv3_indices(
     grid_size: float = 0.01,
     stem_kernel: int = 5,
     kernel: int = 3,
+    dense_conv: bool = False,
     debug: bool = False,
-) -> dict[str, NDArray[np.int64]]:
-    """The PTv3 index tensors of the motion policy graph (docs/policy.md §2), int64, keyed by the
-    graph's input names: stem_nbr (N,stem_kernel³), vox_members (V,M), conv{s} (N_s,kernel³),
-    attn{s} (P_s,K_s), attn_inv{s} (N_s,), pool{s} (N_s,M_s) and unpool{s} (N_{s-1},) for s >= 1.
+) -> dict[str, NDArray[np.int32]]:
+    """The PTv3 index tensors of the motion policy graph (docs/policy.md §2), int32, keyed by the
+    graph's input names: stem_nbr (N,stem_kernel³), vox_members (V,M), conv_in{s} / conv_out{s}
+    (H_s,) and conv_off{s} (kernel³+1,) (the block conv's rule book), attn{s} (P_s,K_s),
+    attn_inv{s} (N_s,), pool{s} (N_s,M_s) and unpool{s} (N_{s-1},) for s >= 1. dense_conv=True
+    (or debug) adds the dense conv{s} (N_s,kernel³) tables (the torch definition's input).
 
     coord (N,3) float32 = the centred xyz; orders: one of 0 z, 1 z-trans, 2 hilbert,
     3 hilbert-trans per stage; patch_size: the attention patch size per stage (its length is the
-    number of stages). debug=True adds grid{s} (N_s,3), codes{s} (4,N_s), order{s} (N_s,) and
-    depth{s} (int). Releases the GIL. ValueError/TypeError name the bad argument.
+    number of stages). debug=True adds grid{s} (N_s,3) and codes{s} (4,N_s) (int64), order{s}
+    (N_s,) and depth{s} (int). Releases the GIL. ValueError/TypeError name the bad argument.
     """

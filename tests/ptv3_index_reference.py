@@ -127,6 +127,22 @@ def unique_conv_table(g: NDArray[np.int64], k: int) -> NDArray[np.int64]:
     return np.where(hit >= 0, order[np.maximum(hit, 0)], n)
 
 
+def rule_book(table: NDArray[np.int64], none: int) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
+    """(conv_in, conv_out, conv_off) of a conv table (docs/policy.md §2.7): per tap except the centre,
+    the pairs (table[i, t], i) with table[i, t] != none, i ascending; tap t at conv_off[t]:conv_off[t+1]."""
+    k3 = table.shape[1]
+    hit = table != none
+    hit[:, (k3 - 1) // 2] = False
+    t, i = np.nonzero(hit.T)  # tap-major, then i ascending
+    off = np.zeros(k3 + 1, np.int64)
+    off[1:] = np.cumsum(hit.sum(axis=0))
+    return table[i, t], i.astype(np.int64), off
+
+
+# index tables (graph inputs, and the debug order) are int32; grid and codes stay int64
+INT32_KEYS = ("stem_nbr", "vox_members", "conv", "attn", "pool", "unpool", "order")
+
+
 def ptv3_indices(
     coord: NDArray[np.float32],
     orders: list[int],
@@ -165,5 +181,11 @@ def ptv3_indices(
         order = np.argsort(codes[o], kind="stable").astype(np.int64)
         out[f"attn{s}"], out[f"attn_inv{s}"] = attention(order, patch_size[s])
         out[f"grid{s}"], out[f"codes{s}"], out[f"order{s}"], out[f"depth{s}"] = g, codes, order, depth
+        none = len(coord) + len(out["vox_members"]) if s == 0 else len(g)
+        out[f"conv_in{s}"], out[f"conv_out{s}"], out[f"conv_off{s}"] = rule_book(out[f"conv{s}"], none)
         prev_order = o
+    for key, v in out.items():
+        if key.startswith(INT32_KEYS):
+            assert v.max(initial=0) < 2**31
+            out[key] = v.astype(np.int32)
     return out

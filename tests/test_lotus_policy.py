@@ -61,7 +61,7 @@ def test_predict_matches_torch_and_is_well_formed(bundle):
 
     inp = policy.prepare(cloud)
     orders = policy.last_decoded["orders"].tolist()
-    idx = _core.ptv3_indices(np.ascontiguousarray(inp.feat[:, :3]), orders, list(policy.spec.patch_size))
+    idx = _core.ptv3_indices(np.ascontiguousarray(inp.feat[:, :3]), orders, list(policy.spec.patch_size), dense_conv=True)
     with torch.no_grad():
         out = model.forward_dict(torch.from_numpy(inp.feat), torch.from_numpy(inp.label),
                                  torch.from_numpy(policy.bundle.text["grasp"]), idx)
@@ -173,6 +173,27 @@ def test_bundle_is_checked_before_loading(bundle, tmp_path):
         LotusPolicy(tmp_path)
     with pytest.raises(ValueError, match="orders"):
         LotusPolicy(path, orders=[0, 1])
+
+
+def test_a_graph_with_the_former_dense_inputs_is_refused(bundle, tmp_path):
+    import torch
+
+    from export.bundle_writer import sha256_file
+    from export.lotus.export_policy import load_policy
+    from export.lotus.onnx_policy import export_onnx
+
+    path, ckpt = bundle
+    old = tmp_path / "old"
+    shutil.copytree(path, old)
+    model = load_policy(ckpt, ckpt.parent / "config.yaml")
+    txt = np.random.default_rng(0).standard_normal((3, model.config.action.txt_ft_size)).astype(np.float32)
+    torch.set_num_threads(1)
+    export_onnx(model, old / "policy.onnx", txt, rule_books=False)  # the former inputs: dense conv{s} tables
+    m = json.loads((old / "manifest.json").read_text())
+    m["graphs"]["policy"]["sha256"] = sha256_file(old / "policy.onnx")
+    (old / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(PolicyBundleError, match="export it again"):
+        LotusPolicy(old)
 
 
 def test_sim_option_and_one_episode(bundle, tmp_path):

@@ -36,7 +36,7 @@ def compare(coord: np.ndarray, orders, patch=PATCH, **kw) -> dict:
         if isinstance(w, int):
             assert g == w, key
             continue
-        assert g.dtype == np.int64, key
+        assert g.dtype == w.dtype, key  # int32 index tables, int64 grid and codes
         assert g.shape == w.shape, (key, g.shape, w.shape)
         np.testing.assert_array_equal(g, w, err_msg=key)
     return got
@@ -116,12 +116,38 @@ def test_table_semantics():
         pool, unpool = d[f"pool{s}"], d[f"unpool{s}"]
         np.testing.assert_array_equal(unpool[pool], np.broadcast_to(np.arange(len(pool))[:, None], pool.shape))
         assert np.bincount(unpool).min() >= 1
+    # rule books: the non-centre taps of each conv table, tap by tap, rebuild it exactly
+    for s in range(5):
+        table = d[f"conv{s}"]
+        none = n + v if s == 0 else len(table)
+        cin, cout, off = d[f"conv_in{s}"], d[f"conv_out{s}"], d[f"conv_off{s}"]
+        assert off.shape == (28,) and off[0] == 0 and off[13] == off[14] and off[-1] == len(cin) == len(cout)
+        tap = np.repeat(np.arange(27), np.diff(off))
+        rebuilt = np.full_like(table, none)
+        rebuilt[:, 13] = np.arange(len(table))
+        rebuilt[cout, tap] = cin
+        np.testing.assert_array_equal(rebuilt, table)
+        assert (cin != none).all()
     # attention: every point appears in its own slot; padded slots repeat earlier points
     for s in range(5):
         attn, inv = d[f"attn{s}"], d[f"attn_inv{s}"]
         flat = attn.reshape(-1)
         np.testing.assert_array_equal(flat[inv], np.arange(len(inv)))
         assert attn.shape[1] == min(len(inv), 128)
+
+
+def test_plain_call_returns_the_graph_inputs_only():
+    x = tabletop(500, seed=6, dup_frac=0.2)
+    plain = _core.ptv3_indices(x, [1, 2, 3, 0, 1], PATCH)
+    dense = _core.ptv3_indices(x, [1, 2, 3, 0, 1], PATCH, dense_conv=True)
+    graph = ["stem_nbr", "vox_members"] + [f"{k}{s}" for s in range(5) for k in
+                                           ("conv_in", "conv_out", "conv_off", "attn", "attn_inv")
+                                           + (("pool", "unpool") if s else ())]
+    assert sorted(plain) == sorted(graph)
+    assert all(v.dtype == np.int32 and v.flags.c_contiguous for v in plain.values())
+    assert sorted(dense) == sorted(graph + [f"conv{s}" for s in range(5)])
+    for k, v in plain.items():
+        np.testing.assert_array_equal(dense[k], v)
 
 
 def test_errors_are_clear():

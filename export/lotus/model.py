@@ -21,17 +21,20 @@ from export.lotus.ptv3 import PointTransformerV3CA, StageIndex
 OUTPUT_NAMES = ("pos_logits", "rot_logits", "open_logit", "stop_logit")
 
 
-def index_names(num_stages: int) -> list[str]:
+def index_names(num_stages: int, rule_books: bool = False) -> list[str]:
+    """The index inputs; `rule_books`: each block conv as its rule book (the graph's form) instead
+    of the dense `conv{s}` table (the torch definition's)."""
     names = ["stem_nbr", "vox_members"]
     for s in range(num_stages):
-        names += [f"conv{s}", f"attn{s}", f"attn_inv{s}"]
+        names += [f"conv_in{s}", f"conv_out{s}", f"conv_off{s}"] if rule_books else [f"conv{s}"]
+        names += [f"attn{s}", f"attn_inv{s}"]
         if s > 0:
             names += [f"pool{s}", f"unpool{s}"]
     return names
 
 
-def input_names(num_stages: int) -> list[str]:
-    return ["feat", "label", "txt_embeds"] + index_names(num_stages)
+def input_names(num_stages: int, rule_books: bool = False) -> list[str]:
+    return ["feat", "label", "txt_embeds"] + index_names(num_stages, rule_books)
 
 
 class ActionHead(nn.Module):
@@ -79,29 +82,44 @@ class MotionPlannerPTV3CA(nn.Module):
         self.act_proj_head = ActionHead(config)
         # False: the stem as the original computes it; True: label-folded (Embedding), for export
         self.fold_label_stem = False
+        # False: block convs over the dense conv{s} tables; True: over their rule books (the export's form)
+        self.rule_books = False
+        # the folded stem weight as a plain tensor while exporting (a graph constant, not an Einsum)
+        self.stem_weight_const: Tensor | None = None
 
     @property
     def num_stages(self) -> int:
         return self.config.ptv3.num_stages
 
+    @property
+    def input_names(self) -> list[str]:
+        return input_names(self.num_stages, self.rule_books)
+
     def forward(self, feat: Tensor, label: Tensor, txt_embeds: Tensor, *indices: Tensor):
-        names = index_names(self.num_stages)
+        names = index_names(self.num_stages, self.rule_books)
         if len(indices) != len(names):
             raise ValueError(f"expected {len(names)} index tensors ({', '.join(names)}), got {len(indices)}")
         ix = dict(zip(names, indices))
-        stages = [StageIndex(ix[f"conv{s}"], ix[f"attn{s}"], ix[f"attn_inv{s}"], ix.get(f"pool{s}"), ix.get(f"unpool{s}"))
+
+        def conv(s: int):
+            return (ix[f"conv_in{s}"], ix[f"conv_out{s}"], ix[f"conv_off{s}"]) if self.rule_books else ix[f"conv{s}"]
+
+        stages = [StageIndex(conv(s), ix[f"attn{s}"], ix[f"attn_inv{s}"], ix.get(f"pool{s}"), ix.get(f"unpool{s}"))
                   for s in range(self.num_stages)]
         context = self.txt_fc(txt_embeds)
         if self.fold_label_stem:  # the export's form: the same sums over 8 instead of 68 channels
             x = torch.cat([feat, torch.nn.functional.one_hot(label, 4).to(feat.dtype)], dim=-1)
-            w = self.ptv3_model.embedding.folded_weight(self.pc_label_embedding.weight, feat.shape[1])
+            w = self.folded_stem_weight() if self.stem_weight_const is None else self.stem_weight_const
         else:  # the original's form
             x, w = torch.cat([feat, self.pc_label_embedding(label)], dim=-1), None
         point = self.ptv3_model(x, context, ix["stem_nbr"], ix["vox_members"], stages, stem_weight=w)
         return self.act_proj_head(point)
 
+    def folded_stem_weight(self) -> Tensor:
+        return self.ptv3_model.embedding.folded_weight(self.pc_label_embedding.weight, self.config.ptv3.in_channels)
+
     def forward_dict(self, feat: Tensor, label: Tensor, txt_embeds: Tensor, indices: dict) -> tuple[Tensor, ...]:
-        names = index_names(self.num_stages)
+        names = index_names(self.num_stages, self.rule_books)
         missing = [n for n in names if n not in indices]
         if missing:
             raise ValueError(f"index tensors missing: {', '.join(missing)}")

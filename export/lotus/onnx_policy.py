@@ -40,24 +40,29 @@ class PolicyExportError(RuntimeError):
 
 
 def policy_inputs(model: MotionPlannerPTV3CA, cloud: Cloud, txt: np.ndarray, orders: Sequence[int]) -> dict[str, np.ndarray]:
-    """The graph's feeds for one cloud (indices from the Rust core, as the runtime computes them)."""
+    """The graph's feeds for one cloud (indices from the Rust core, as the runtime computes them): every
+    index tensor, the dense conv tables (the torch definition's) and their rule books (the graph's)."""
     from gondola_rt import _core
 
     cfg = model.config
     feat, _ = cloud.features()
     idx = _core.ptv3_indices(np.ascontiguousarray(feat[:, :3]), list(orders), list(cfg.ptv3.enc_patch_size),
-                             grid_size=cfg.action.voxel_size)
+                             grid_size=cfg.action.voxel_size, dense_conv=True)
     feeds = {"feat": feat, "label": cloud.label.astype(np.int64), "txt_embeds": np.ascontiguousarray(txt, np.float32)}
-    feeds.update({k: idx[k] for k in index_names(model.num_stages)})
+    s_count = model.num_stages
+    feeds.update({k: idx[k] for k in dict.fromkeys(index_names(s_count) + index_names(s_count, rule_books=True))})
     return feeds
 
 
-def dynamic_axes(num_stages: int) -> dict[str, dict[int, str]]:
+def dynamic_axes(num_stages: int, rule_books: bool = True) -> dict[str, dict[int, str]]:
     ax: dict[str, dict[int, str]] = {"feat": {0: "N"}, "label": {0: "N"}, "txt_embeds": {0: "L"},
                                      "stem_nbr": {0: "N"}, "vox_members": {0: "V", 1: "M"}}
     for s in range(num_stages):
         n = "N" if s == 0 else f"N{s}"
-        ax[f"conv{s}"] = {0: n}
+        if rule_books:  # conv_off{s} is (k³ + 1,)
+            ax[f"conv_in{s}"] = ax[f"conv_out{s}"] = {0: f"H{s}"}
+        else:
+            ax[f"conv{s}"] = {0: n}
         ax[f"attn{s}"] = {0: f"P{s}", 1: f"K{s}"}
         ax[f"attn_inv{s}"] = {0: n}
         if s > 0:
@@ -86,28 +91,31 @@ def example_feeds(model: MotionPlannerPTV3CA, txt: np.ndarray) -> dict[str, np.n
 
 
 def export_onnx(model: MotionPlannerPTV3CA, path: Path, txt: np.ndarray, opset: int = 18,
-                fold_label_stem: bool = True) -> Path:
+                fold_label_stem: bool = True, rule_books: bool = True) -> Path:
     """torch -> fp32 `path` (weights inline; the released model is 275 MB, under protobuf's 2 GB).
-    The graph uses the label-folded stem (`export.lotus.ptv3.Embedding`); parity checks compare it
-    with the unfolded torch forward, the original's arithmetic."""
+    The graph uses the label-folded stem (`export.lotus.ptv3.Embedding`) and the block convs' rule
+    books (`export.lotus.ptv3.SubMConv3d`); parity checks compare it with the dense, unfolded torch
+    forward, the original's arithmetic."""
     model = model.eval()
     feeds = example_feeds(model, txt)
-    names = input_names(model.num_stages)
+    names = input_names(model.num_stages, rule_books)
     args = tuple(torch.from_numpy(feeds[k]) for k in names)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fold = model.fold_label_stem
-    model.fold_label_stem = fold_label_stem
+    saved = model.fold_label_stem, model.rule_books, model.stem_weight_const
+    model.fold_label_stem, model.rule_books = fold_label_stem, rule_books
     with warnings.catch_warnings(), torch.no_grad():
         warnings.simplefilter("ignore")
+        if fold_label_stem:  # computed here, so the graph holds the folded weight, not the Einsum making it
+            model.stem_weight_const = model.folded_stem_weight().detach().clone()
         try:
             torch.onnx.export(model, args, str(path), input_names=names, output_names=list(OUTPUT_NAMES),
-                              dynamic_axes=dynamic_axes(model.num_stages), opset_version=opset, dynamo=False,
-                              do_constant_folding=True)
+                              dynamic_axes=dynamic_axes(model.num_stages, rule_books), opset_version=opset,
+                              dynamo=False, do_constant_folding=True)
         except Exception as e:
             raise PolicyExportError(f"policy: torch.onnx export failed: {type(e).__name__}: {e}") from e
         finally:
-            model.fold_label_stem = fold
+            model.fold_label_stem, model.rule_books, model.stem_weight_const = saved
     return path
 
 
@@ -188,7 +196,7 @@ def run_session(sess, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
 
 def run_torch(model: MotionPlannerPTV3CA, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
     with torch.no_grad():
-        out = model(*[torch.from_numpy(feeds[k]) for k in input_names(model.num_stages)])
+        out = model(*[torch.from_numpy(feeds[k]) for k in model.input_names])
     return [o.numpy() for o in out]
 
 

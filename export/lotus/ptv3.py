@@ -21,11 +21,48 @@ def bn(channels: int) -> nn.BatchNorm1d:
     return nn.BatchNorm1d(channels, eps=1e-3, momentum=0.01)
 
 
+RuleBook = tuple[Tensor, Tensor, Tensor]  # (conv_in, conv_out, conv_off), docs/policy.md §2.7
+
+
+class _TapRun(torch.autograd.Function):
+    """`idx[off[t]:off[t+1]]`, exported as one Slice whose bounds are read from `off` at run time
+    (traced slicing would bake the example's offsets into the graph)."""
+
+    @staticmethod
+    def forward(ctx, idx: Tensor, off: Tensor, t: int) -> Tensor:  # noqa: ARG004
+        return idx[int(off[t]) : int(off[t + 1])]
+
+    @staticmethod
+    def symbolic(g, idx, off, t):
+        start = g.op("Slice", off, g.op("Constant", value_t=torch.tensor([t])), g.op("Constant", value_t=torch.tensor([t + 1])))
+        end = g.op("Slice", off, g.op("Constant", value_t=torch.tensor([t + 1])), g.op("Constant", value_t=torch.tensor([t + 2])))
+        return g.op("Slice", idx, start, end, g.op("Constant", value_t=torch.tensor([0], dtype=torch.int32)))
+
+
+class _ScatterAddRows(torch.autograd.Function):
+    """`y[rows[h]] += upd[h]` for every h (rows may repeat), exported as ScatterND(reduction add),
+    which takes int64 indices: the int32 rows are cast in the graph (a few 10⁴ values)."""
+
+    @staticmethod
+    def forward(ctx, y: Tensor, rows: Tensor, upd: Tensor) -> Tensor:  # noqa: ARG004
+        return y.index_add(0, rows.long(), upd)
+
+    @staticmethod
+    def symbolic(g, y, rows, upd):
+        idx = g.op("Unsqueeze", g.op("Cast", rows, to_i=7), g.op("Constant", value_t=torch.tensor([1])))  # 7 = INT64
+        return g.op("ScatterND", y, idx, upd, reduction_s="add")
+
+
 class SubMConv3d(nn.Module):
     """Submanifold sparse conv as a table gather: `y_i = Σ_t R[table[i, t]] W_t (+ b)`.
 
     `R` = `[x; voxel sums; 0]` when `vox_members` is given (stage 0, spconv's repeated-voxel
     rule), else `[x; 0]`. Weight layout (out, k, k, k, in) as spconv stores it.
+
+    `table` is the dense (N, k³) table, or its rule book (the export's form, docs/policy.md §2.7):
+    the centre tap is `x W_c`, every other tap t multiplies only its occupied rows
+    `R[conv_in[run t]] W_t` and scatter-adds them into `conv_out[run t]` — the same sums without the
+    dense form's matmuls over empty taps (three quarters of them at stage 0 on a tabletop).
     """
 
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int, bias: bool) -> None:
@@ -34,9 +71,12 @@ class SubMConv3d(nn.Module):
         self.weight = nn.Parameter(torch.zeros(out_channels, kernel_size, kernel_size, kernel_size, in_channels))
         self.bias = nn.Parameter(torch.zeros(out_channels)) if bias else None
 
-    def forward(self, x: Tensor, table: Tensor, vox_members: Tensor | None = None, weight: Tensor | None = None) -> Tensor:
+    def forward(self, x: Tensor, table: Tensor | RuleBook, vox_members: Tensor | None = None,
+                weight: Tensor | None = None) -> Tensor:
         """`weight` overrides the parameter (the label-folded stem, see `Embedding`)."""
         w = self.weight if weight is None else weight
+        if isinstance(table, tuple):
+            return self._rule_book_forward(x, table, vox_members, w)
         zero = x.new_zeros(1, x.shape[1])
         if vox_members is not None:
             sums = torch.cat([x, zero])[vox_members].sum(dim=1)
@@ -48,6 +88,23 @@ class SubMConv3d(nn.Module):
         if self.bias is not None:
             y = y + self.bias
         return y
+
+    def _rule_book_forward(self, x: Tensor, rules: RuleBook, vox_members: Tensor | None, w: Tensor) -> Tensor:
+        conv_in, conv_out, conv_off = rules
+        k3 = self.kernel_size**3
+        centre = (k3 - 1) // 2
+        if vox_members is not None:  # rows [x; voxel sums] (no zero row: a rule book has no empty taps)
+            zero = x.new_zeros(1, x.shape[1])
+            rows = torch.cat([x, torch.cat([x, zero])[vox_members].sum(dim=1)])
+        else:
+            rows = x
+        taps = w.reshape(w.shape[0], k3, -1)  # (out, k³, in)
+        y = x @ taps[:, centre].t()
+        if self.bias is not None:
+            y = y + self.bias
+        parts = [torch.index_select(rows, 0, _TapRun.apply(conv_in, conv_off, t)) @ taps[:, t].t()
+                 for t in range(k3) if t != centre]
+        return _ScatterAddRows.apply(y, conv_out, torch.cat(parts))  # conv_out: the runs in tap order, as parts
 
 
 class MLP(nn.Module):
@@ -207,7 +264,7 @@ class Embedding(nn.Module):
 class StageIndex:
     """The index tensors of one stage (docs/policy.md §1)."""
 
-    conv: Tensor
+    conv: Tensor | RuleBook  # the dense table, or its rule book (the export's form)
     attn: Tensor
     attn_inv: Tensor
     pool: Tensor | None = None  # s >= 1

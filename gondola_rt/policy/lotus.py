@@ -78,9 +78,11 @@ class PolicySpec:
         return spec
 
     def index_names(self) -> list[str]:
+        """The graph's index inputs (all int32, docs/policy.md §1): each block conv as its rule book."""
         names = ["stem_nbr", "vox_members"]
         for s in range(self.num_stages):
-            names += [f"conv{s}", f"attn{s}", f"attn_inv{s}"] + ([f"pool{s}", f"unpool{s}"] if s else [])
+            names += [f"conv_in{s}", f"conv_out{s}", f"conv_off{s}", f"attn{s}", f"attn_inv{s}"]
+            names += [f"pool{s}", f"unpool{s}"] if s else []
         return names
 
 
@@ -249,7 +251,13 @@ class LotusPolicy:
         want = ["feat", "label", "txt_embeds"] + self.spec.index_names()
         got = [i.name for i in self.session.get_inputs()]
         if got != want:
-            raise PolicyBundleError(f"{self.bundle.graph_file}: graph inputs {got} differ from the contract {want}")
+            raise PolicyBundleError(f"{self.bundle.graph_file}: graph inputs {got} differ from the contract {want} "
+                                    "(a policy exported before the int32 rule-book inputs: export it again)")
+        types = {i.name: i.type for i in self.session.get_inputs()}
+        bad = [n for n in self.spec.index_names() if types[n] != "tensor(int32)"]
+        if bad:
+            raise PolicyBundleError(f"{self.bundle.graph_file}: index inputs {bad} are not int32 "
+                                    f"({types[bad[0]]}); export the policy again")
         outs = [o.name for o in self.session.get_outputs()]
         if outs != list(OUTPUT_NAMES):
             raise PolicyBundleError(f"{self.bundle.graph_file}: graph outputs {outs} differ from {list(OUTPUT_NAMES)}")

@@ -11,7 +11,7 @@ fn main() {
         eprintln!("usage: ptv3_profile COORD.f32 [RUNS]");
         std::process::exit(2);
     };
-    let runs: usize = args.next().and_then(|a| a.parse().ok()).unwrap_or(5);
+    let runs: usize = args.next().and_then(|a| a.parse().ok()).unwrap_or(5).max(1);
     let bytes = match std::fs::read(&path) {
         Ok(b) => b,
         Err(e) => {
@@ -31,7 +31,7 @@ fn main() {
         Order::Z,
     ];
     let params = Ptv3Params::default();
-    let mut best = f64::INFINITY;
+    let mut times = Vec::with_capacity(runs);
     for _ in 0..runs {
         let t = Instant::now();
         match ptv3_indices(&coord, &orders, &params) {
@@ -41,10 +41,12 @@ fn main() {
                 std::process::exit(1);
             }
         };
-        best = best.min(t.elapsed().as_secs_f64() * 1e3);
+        times.push(t.elapsed().as_secs_f64() * 1e3);
     }
+    times.sort_by(f64::total_cmp);
+    let (best, median) = (times[0], times[times.len() / 2]);
     println!(
-        "{} points: best of {runs} runs {best:.3} ms",
+        "{} points, {runs} runs: median {median:.3} ms, best {best:.3} ms",
         coord.len() / 3
     );
 }

@@ -14,6 +14,10 @@ pub const MAX_DEPTH: u32 = 16;
 /// Number of serialisation orders.
 pub const NUM_ORDERS: usize = 4;
 
+/// Element type of every index table: the graph takes int32 (half the bytes of int64 to write and
+/// gather; `TooMany` keeps every row number below i32::MAX).
+pub type Idx = i32;
+
 #[derive(Debug, Error, PartialEq)]
 pub enum Ptv3IndexError {
     #[error("coord: expected at least one point, got 0")]
@@ -127,20 +131,51 @@ pub struct Stage {
     /// The order this stage attends in (o_s).
     pub order_used: Order,
     /// σ: stable argsort of `codes[order_used]`.
-    pub order: Vec<i64>,
+    pub order: Vec<Idx>,
     /// Attention patches (num_patches, patch), flat.
-    pub attn: Vec<i64>,
+    pub attn: Vec<Idx>,
     pub patch: usize,
     pub num_patches: usize,
     /// rank = inverse of σ, (n,).
-    pub attn_inv: Vec<i64>,
-    /// Block conv table (n, kernel³), flat.
-    pub conv: Vec<i64>,
+    pub attn_inv: Vec<Idx>,
+    /// The block conv (kernel³ taps) as a rule book (docs/policy.md §2.7).
+    pub rules: RuleBook,
+    /// The conv's "no neighbour" row (n + voxels at stage 0, n above).
+    pub conv_none: Idx,
     /// Pooling members (n, pool_width), flat; empty at stage 0.
-    pub pool: Vec<i64>,
+    pub pool: Vec<Idx>,
     pub pool_width: usize,
     /// Cluster of each previous-stage point, (n_{s-1},); empty at stage 0.
-    pub unpool: Vec<i64>,
+    pub unpool: Vec<Idx>,
+}
+
+/// A sparse conv as (input row, output point) pairs grouped by tap: tap t's pairs are
+/// `off[t]..off[t+1]`, outputs ascending; the centre tap (always the point itself) has none.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct RuleBook {
+    pub input: Vec<Idx>,
+    pub output: Vec<Idx>,
+    pub off: Vec<Idx>,
+}
+
+impl RuleBook {
+    /// The dense (n, k³) table it was read from (docs/policy.md §2.6): `none` where no pair.
+    pub fn dense(&self, n: usize, none: Idx) -> Vec<Idx> {
+        let k3 = self.off.len().saturating_sub(1);
+        let mut table = vec![none; n * k3];
+        for (i, row) in table.chunks_exact_mut(k3.max(1)).enumerate() {
+            if k3 > 0 {
+                row[(k3 - 1) / 2] = i as Idx;
+            }
+        }
+        for (t, w) in self.off.windows(2).enumerate() {
+            let run = w[0] as usize..w[1] as usize;
+            for (&i, &j) in self.output[run.clone()].iter().zip(&self.input[run]) {
+                table[i as usize * k3 + t] = j;
+            }
+        }
+        table
+    }
 }
 
 /// All index tensors of one forward.
@@ -148,9 +183,9 @@ pub struct Stage {
 pub struct Ptv3Index {
     pub stages: Vec<Stage>,
     /// Stem conv table (n, stem_kernel³), flat, into rows `[x; voxel sums; 0]`.
-    pub stem: Vec<i64>,
+    pub stem: Vec<Idx>,
     /// Stage-0 voxel members (num_voxels, vox_width), flat, padded with n.
-    pub vox_members: Vec<i64>,
+    pub vox_members: Vec<Idx>,
     pub num_voxels: usize,
     pub vox_width: usize,
 }
@@ -347,13 +382,13 @@ const DIGIT: u32 = 11;
 /// Stable argsort of codes (non-negative): LSD radix sort on 11-bit digits, only as many passes
 /// as the largest key has digits; a comparison sort of (key, index) pairs for short inputs. Both
 /// order ties by index.
-fn stable_argsort(keys: &[i64]) -> Vec<i64> {
+fn stable_argsort(keys: &[i64]) -> Vec<Idx> {
     let n = keys.len();
     let max = keys.iter().copied().max().unwrap_or(0);
     if n < RADIX_MIN || keys.iter().any(|&k| k < 0) {
         return sorted_pairs(keys)
             .into_iter()
-            .map(|(_, i)| i64::from(i))
+            .map(|(_, i)| i as Idx)
             .collect();
     }
     let passes = bit_length(max).div_ceil(DIGIT) as usize;
@@ -386,17 +421,17 @@ fn stable_argsort(keys: &[i64]) -> Vec<i64> {
         std::mem::swap(&mut key, &mut key2);
         std::mem::swap(&mut idx, &mut idx2);
     }
-    idx.into_iter().map(i64::from).collect()
+    idx.into_iter().map(|i| i as Idx).collect()
 }
 
 // -------------------------------------------------------------------------------------------
 // attention patches
 
-fn attention_tables(order: &[i64], patch_max: usize) -> (Vec<i64>, usize, usize, Vec<i64>) {
+fn attention_tables(order: &[Idx], patch_max: usize) -> (Vec<Idx>, usize, usize, Vec<Idx>) {
     let n = order.len();
-    let mut inv = vec![0i64; n];
+    let mut inv = vec![0 as Idx; n];
     for (j, &p) in order.iter().enumerate() {
-        inv[p as usize] = j as i64;
+        inv[p as usize] = j as Idx;
     }
     if n <= patch_max {
         return (order.to_vec(), n, 1, inv);
@@ -604,7 +639,7 @@ impl Cells {
 }
 
 /// Conv table for unique cells (stage >= 1): the point at each tap, or n.
-fn unique_conv_table(cells: &Cells, k: usize) -> Result<Vec<i64>> {
+fn unique_conv_table(cells: &Cells, k: usize) -> Result<Vec<Idx>> {
     let n = cells.cell_of.len();
     if cells.len() != n {
         return Err(Ptv3IndexError::Internal(format!(
@@ -614,19 +649,19 @@ fn unique_conv_table(cells: &Cells, k: usize) -> Result<Vec<i64>> {
         )));
     }
     let k3 = k * k * k;
-    let mut out = vec![n as i64; n * k3];
+    let mut out = vec![n as Idx; n * k3];
     let first = &cells.first;
     cells.walk(k, |c, hits| {
         let row = &mut out[first[c] as usize * k3..(first[c] as usize + 1) * k3];
         for &(t, nb) in hits {
-            row[t as usize] = i64::from(first[nb as usize]);
+            row[t as usize] = first[nb as usize] as Idx;
         }
     });
     Ok(out)
 }
 
 /// Stage-0 voxel numbering by first appearance: (voxel id of each cell, members table, width).
-fn voxel_members(cells: &Cells, n: usize) -> (Vec<u32>, Vec<i64>, usize) {
+fn voxel_members(cells: &Cells, n: usize) -> (Vec<u32>, Vec<Idx>, usize) {
     let v = cells.len();
     let mut by_first: Vec<u32> = (0..v as u32).collect();
     by_first.sort_by_key(|&c| cells.first[c as usize]);
@@ -635,10 +670,10 @@ fn voxel_members(cells: &Cells, n: usize) -> (Vec<u32>, Vec<i64>, usize) {
         vox_of_cell[c as usize] = id as u32;
     }
     let width = (0..v).map(|c| cells.members(c).len()).max().unwrap_or(0);
-    let mut members = vec![n as i64; v * width];
+    let mut members = vec![n as Idx; v * width];
     for (id, &c) in by_first.iter().enumerate() {
         for (m, &p) in cells.members(c as usize).iter().enumerate() {
-            members[id * width + m] = i64::from(p);
+            members[id * width + m] = p as Idx;
         }
     }
     (vox_of_cell, members, width)
@@ -646,12 +681,12 @@ fn voxel_members(cells: &Cells, n: usize) -> (Vec<u32>, Vec<i64>, usize) {
 
 /// Stage-0 conv table with spconv's repeated-voxel semantics (docs/policy.md §2.6), into rows
 /// `[x (n); voxel sums (v); 0]`.
-fn repeated_conv_table(cells: &Cells, vox_of_cell: &[u32], k: usize) -> Vec<i64> {
+fn repeated_conv_table(cells: &Cells, vox_of_cell: &[u32], k: usize) -> Vec<Idx> {
     let n = cells.cell_of.len();
     let v = cells.len();
     let k3 = k * k * k;
     let centre = (k3 - 1) / 2;
-    let none = (n + v) as i64;
+    let none = (n + v) as Idx;
     let mut out = vec![none; n * k3];
     cells.walk(k, |c, hits| {
         // hits come in tap order: below the centre, the centre (the cell itself), above it
@@ -662,14 +697,14 @@ fn repeated_conv_table(cells: &Cells, vox_of_cell: &[u32], k: usize) -> Vec<i64>
             let p = p as usize;
             let row = &mut out[p * k3..(p + 1) * k3];
             for &(t, nb) in upper {
-                row[t as usize] = i64::from(cells.first[nb as usize]);
+                row[t as usize] = cells.first[nb as usize] as Idx;
             }
             if p == first {
                 for &(t, nb) in lower {
-                    row[t as usize] = (n + vox_of_cell[nb as usize] as usize) as i64;
+                    row[t as usize] = (n + vox_of_cell[nb as usize] as usize) as Idx;
                 }
             }
-            row[centre] = p as i64; // after `upper`, which holds the centre tap too
+            row[centre] = p as Idx; // after `upper`, which holds the centre tap too
         }
     });
     out
@@ -683,11 +718,12 @@ const VALUE_GRID_MAX: i64 = 1 << 22;
 /// Scratch grids larger than this (bytes) are freed after the call instead of kept.
 const SCRATCH_KEEP: usize = 32 << 20;
 
-/// The dense grid of cell ids, kept per thread between calls: a fresh megabyte-sized buffer per
-/// call costs more in page faults than the tables themselves.
+/// The dense grids of table entries, kept per thread between calls: a fresh megabyte-sized buffer
+/// per call costs more in page faults than the tables themselves.
 #[derive(Default)]
 struct Scratch {
-    ids: Vec<u32>,
+    upper: Vec<Idx>,
+    lower: Vec<Idx>,
 }
 
 thread_local! {
@@ -700,7 +736,7 @@ fn with_scratch<T>(f: impl FnOnce(&mut Scratch) -> T) -> T {
     SCRATCH.with(|cell| match cell.try_borrow_mut() {
         Ok(mut s) => {
             let out = f(&mut s);
-            if 4 * s.ids.capacity() > SCRATCH_KEEP {
+            if 4 * (s.upper.capacity() + s.lower.capacity()) > SCRATCH_KEEP {
                 *s = Scratch::default();
             }
             out
@@ -709,10 +745,10 @@ fn with_scratch<T>(f: impl FnOnce(&mut Scratch) -> T) -> T {
     })
 }
 
-/// `v` as `len` zeros, reusing its allocation.
-fn zeroed(v: &mut Vec<u32>, len: usize) -> &mut [u32] {
+/// `v` as `len` copies of `value`, reusing its allocation.
+fn filled(v: &mut Vec<Idx>, len: usize, value: Idx) -> &mut [Idx] {
     v.clear();
-    v.resize(len, 0);
+    v.resize(len, value);
     v
 }
 
@@ -759,73 +795,129 @@ impl DenseBox {
             .collect()
     }
 
-    /// The k³ table, one row per cell `base[i]`, from `ids` (0 = empty, else the cell's id + 1):
-    /// the taps after the centre map the neighbour's id through `upper`, the taps before it
-    /// through `lower` when `gets_lower(i)` (else `none`), the centre is i. Rows are written in
-    /// point order: the output streams, and the small id grid takes the random reads.
-    #[allow(clippy::too_many_arguments)]
+    /// The k³ table, one row per cell `base[i]`, from two grids of entries (`none` where empty):
+    /// the taps after the centre read `upper`, the taps before it `lower` when `gets_lower(i)`
+    /// (else `none`), the centre is i. A tap column (k cells along axis 2) is a plain copy from
+    /// the grid. Rows are written in point order: the output streams, and the grids, small enough
+    /// for L2, take the random reads.
     fn table(
         &self,
         k: usize,
-        ids: &[u32],
+        upper: &[Idx],
+        lower: &[Idx],
         base: &[usize],
-        upper: &[i64],
-        lower: &[i64],
         gets_lower: impl Fn(usize) -> bool,
-        none: i64,
-    ) -> Result<Vec<i64>> {
+        none: Idx,
+    ) -> Result<Vec<Idx>> {
         match k {
-            1 => Ok(self.table_k::<1>(ids, base, upper, lower, gets_lower, none)),
-            3 => Ok(self.table_k::<3>(ids, base, upper, lower, gets_lower, none)),
-            5 => Ok(self.table_k::<5>(ids, base, upper, lower, gets_lower, none)),
-            7 => Ok(self.table_k::<7>(ids, base, upper, lower, gets_lower, none)),
+            1 => Ok(self.table_k::<1>(upper, lower, base, gets_lower, none)),
+            3 => Ok(self.table_k::<3>(upper, lower, base, gets_lower, none)),
+            5 => Ok(self.table_k::<5>(upper, lower, base, gets_lower, none)),
+            7 => Ok(self.table_k::<7>(upper, lower, base, gets_lower, none)),
             _ => Err(Ptv3IndexError::Internal(format!(
                 "dense table for kernel {k}"
             ))),
         }
     }
 
+    /// The rule book of the k³ conv `table` would build (docs/policy.md §2.7), straight from the
+    /// grids: tap by tap, every point's cell read (`lower` taps only where `lower_ok[i]`), appended
+    /// branch-free (every entry written, the length grows on a hit: a quarter of the taps hit at
+    /// stage 0, a branch would mispredict; the slot past a run's end is the next run's first).
+    fn rules(
+        &self,
+        k: usize,
+        upper: &[Idx],
+        lower: &[Idx],
+        base: &[usize],
+        lower_ok: Option<&[bool]>,
+        none: Idx,
+    ) -> RuleBook {
+        let k3 = k * k * k;
+        let centre = (k3 - 1) / 2;
+        let r = (k / 2) as isize;
+        let (sx, sy) = (self.sx as isize, self.sy as isize);
+        let n = base.len();
+        let mut input: Vec<Idx> = Vec::with_capacity(n * 8);
+        let mut output: Vec<Idx> = Vec::with_capacity(n * 8);
+        let mut off = vec![0 as Idx; k3 + 1];
+        for t in 0..k3 {
+            if t != centre {
+                let d = ((t / (k * k)) as isize - r) * sx
+                    + (((t / k) % k) as isize - r) * sy
+                    + ((t % k) as isize - r);
+                let grid = if t > centre { upper } else { lower };
+                let start = input.len();
+                input.resize(start + n + 1, 0);
+                output.resize(start + n + 1, 0);
+                let (dst_in, dst_out) = (&mut input[start..], &mut output[start..]);
+                let mut len = 0usize;
+                match lower_ok {
+                    Some(ok) if t < centre => {
+                        for (i, (&b, &ok)) in base.iter().zip(ok).enumerate() {
+                            let v = if ok {
+                                grid[b.wrapping_add_signed(d)]
+                            } else {
+                                none
+                            };
+                            dst_in[len] = v;
+                            dst_out[len] = i as Idx;
+                            len += usize::from(v != none);
+                        }
+                    }
+                    _ => {
+                        for (i, &b) in base.iter().enumerate() {
+                            let v = grid[b.wrapping_add_signed(d)];
+                            dst_in[len] = v;
+                            dst_out[len] = i as Idx;
+                            len += usize::from(v != none);
+                        }
+                    }
+                }
+                input.truncate(start + len);
+                output.truncate(start + len);
+            }
+            off[t + 1] = input.len() as Idx;
+        }
+        RuleBook { input, output, off }
+    }
+
     fn table_k<const K: usize>(
         &self,
-        ids: &[u32],
+        upper: &[Idx],
+        lower: &[Idx],
         base: &[usize],
-        upper: &[i64],
-        lower: &[i64],
         gets_lower: impl Fn(usize) -> bool,
-        none: i64,
-    ) -> Vec<i64> {
+        none: Idx,
+    ) -> Vec<Idx> {
         let mid = (K * K - 1) / 2; // the column holding the centre
         let r = K / 2;
         let cols = self.columns(K);
         let mut out = Vec::with_capacity(base.len() * K * K * K);
         // A row is assembled column by column (a tap's z-column is contiguous in the grid and the
         // row) in a buffer that stays in L1, then appended whole.
-        let mut row = vec![[0i64; K]; K * K];
+        let mut row = vec![[0 as Idx; K]; K * K];
         for (i, &b) in base.iter().enumerate() {
             let lower_taps = gets_lower(i);
             for (c, (dst, &off)) in row.iter_mut().zip(&cols).enumerate() {
                 let start = b.wrapping_add_signed(off);
-                let col = &ids[start..start + K];
-                let map = if c > mid || (c == mid && !lower_taps) {
-                    upper
-                } else {
-                    lower
-                };
-                if c < mid && !lower_taps {
-                    *dst = [none; K];
-                    continue;
-                }
-                for (d, &id) in dst.iter_mut().zip(col) {
-                    *d = map[id as usize];
-                }
-                if c == mid {
-                    for (d, &id) in dst[r..].iter_mut().zip(&col[r..]) {
-                        *d = upper[id as usize];
+                let (up, low) = (&upper[start..start + K], &lower[start..start + K]);
+                if c > mid {
+                    dst.copy_from_slice(up);
+                } else if c < mid {
+                    if lower_taps {
+                        dst.copy_from_slice(low);
+                    } else {
+                        *dst = [none; K];
                     }
-                    if !lower_taps {
+                } else {
+                    if lower_taps {
+                        dst[..r].copy_from_slice(&low[..r]);
+                    } else {
                         dst[..r].fill(none);
                     }
-                    dst[r] = i as i64;
+                    dst[r + 1..].copy_from_slice(&up[r + 1..]);
+                    dst[r] = i as Idx;
                 }
             }
             out.extend_from_slice(row.as_flattened());
@@ -836,9 +928,9 @@ impl DenseBox {
 
 /// Stage-0 voxels and tables (docs/policy.md §2.6).
 struct Stage0Tables {
-    stem: Vec<i64>,
-    conv: Vec<i64>,
-    vox_members: Vec<i64>,
+    stem: Vec<Idx>,
+    rules: RuleBook,
+    vox_members: Vec<Idx>,
     num_voxels: usize,
     vox_width: usize,
 }
@@ -847,7 +939,7 @@ struct Stage0Tables {
 /// runs of equal codes along σ are the voxels, each run ascending (σ is stable). Returns the
 /// members table (voxels numbered by first appearance, padded with n), its width, the voxel of
 /// each point and the first point of each voxel.
-fn voxels_from_order(key: &[i64], order: &[i64]) -> (Vec<i64>, usize, Vec<u32>, Vec<u32>) {
+fn voxels_from_order(key: &[i64], order: &[Idx]) -> (Vec<Idx>, usize, Vec<u32>, Vec<u32>) {
     let n = key.len();
     // run of each point, and each run's extent along σ
     let mut run_of = vec![0u32; n];
@@ -880,7 +972,7 @@ fn voxels_from_order(key: &[i64], order: &[i64]) -> (Vec<i64>, usize, Vec<u32>, 
         .map(|w| (w[1] - w[0]) as usize)
         .max()
         .unwrap_or(0);
-    let mut members = vec![n as i64; v * width];
+    let mut members = vec![n as Idx; v * width];
     for (run, w) in run_start.windows(2).enumerate() {
         let row = vox_of_run[run] as usize * width;
         members[row..row + (w[1] - w[0]) as usize]
@@ -894,7 +986,7 @@ fn stage0_dense(
     grid0: &[[i32; 3]],
     hi: [i32; 3],
     key: &[i64],
-    order: &[i64],
+    order: &[Idx],
     params: &Ptv3Params,
 ) -> Result<Option<Stage0Tables>> {
     let pad = params.stem_kernel.max(params.kernel) / 2;
@@ -905,34 +997,26 @@ fn stage0_dense(
     let base: Vec<usize> = grid0.iter().map(|&g| bx.at(g)).collect();
     let (vox_members, vox_width, vox, first) = voxels_from_order(key, order);
     let v = first.len();
-    let none = (n + v) as i64;
-    // id -> entry maps (id 0 = no voxel): upper taps name the neighbour's first point, lower taps
-    // (first points only) its voxel-sum row
-    let upper: Vec<i64> = std::iter::once(none)
-        .chain(first.iter().map(|&f| i64::from(f)))
-        .collect();
-    let lower: Vec<i64> = std::iter::once(none)
-        .chain((n..n + v).map(|row| row as i64))
-        .collect();
+    let none = (n + v) as Idx;
     with_scratch(|scratch| {
-        let ids = zeroed(&mut scratch.ids, bx.cells);
-        for (id, &f) in first.iter().enumerate() {
-            ids[base[f as usize]] = id as u32 + 1;
+        // upper taps name the neighbour voxel's first point, lower taps (first points only) its
+        // voxel-sum row
+        let upper = filled(&mut scratch.upper, bx.cells, none);
+        for &f in &first {
+            upper[base[f as usize]] = f as Idx;
         }
+        let lower = filled(&mut scratch.lower, bx.cells, none);
+        for (id, &f) in first.iter().enumerate() {
+            lower[base[f as usize]] = (n + id) as Idx;
+        }
+        let (upper, lower) = (&scratch.upper[..], &scratch.lower[..]);
         let is_first = |i: usize| first[vox[i] as usize] as usize == i;
-        let stem = bx.table(
-            params.stem_kernel,
-            ids,
-            &base,
-            &upper,
-            &lower,
-            is_first,
-            none,
-        )?;
-        let conv = bx.table(params.kernel, ids, &base, &upper, &lower, is_first, none)?;
+        let stem = bx.table(params.stem_kernel, upper, lower, &base, is_first, none)?;
+        let first_mask: Vec<bool> = (0..n).map(is_first).collect();
+        let rules = bx.rules(params.kernel, upper, lower, &base, Some(&first_mask), none);
         Ok(Some(Stage0Tables {
             stem,
-            conv,
+            rules,
             vox_members,
             num_voxels: v,
             vox_width,
@@ -944,17 +1028,19 @@ fn stage0_dense(
 fn stage0_sorted(grid0: &[[i32; 3]], params: &Ptv3Params) -> Stage0Tables {
     let cells = Cells::new(grid0);
     let (vox_of_cell, vox_members, vox_width) = voxel_members(&cells, grid0.len());
+    let conv = repeated_conv_table(&cells, &vox_of_cell, params.kernel);
+    let none = (grid0.len() + cells.len()) as Idx;
     Stage0Tables {
         stem: repeated_conv_table(&cells, &vox_of_cell, params.stem_kernel),
-        conv: repeated_conv_table(&cells, &vox_of_cell, params.kernel),
+        rules: rule_book(&conv, params.kernel.pow(3), none),
         vox_members,
         num_voxels: cells.len(),
         vox_width,
     }
 }
 
-/// Conv table of a pooled stage (unique cells): the point at each tap, or n.
-fn pooled_conv_table(grid: &[[i32; 3]], k: usize) -> Result<Vec<i64>> {
+/// Rule book of a pooled stage's conv (unique cells: the point at each tap, or n).
+fn pooled_rules(grid: &[[i32; 3]], k: usize) -> Result<RuleBook> {
     let n = grid.len();
     let mut hi = [0i32; 3];
     for g in grid {
@@ -963,24 +1049,25 @@ fn pooled_conv_table(grid: &[[i32; 3]], k: usize) -> Result<Vec<i64>> {
         }
     }
     let Some(bx) = DenseBox::new(hi, k / 2) else {
-        return unique_conv_table(&Cells::new(grid), k);
+        let table = unique_conv_table(&Cells::new(grid), k)?;
+        return Ok(rule_book(&table, k.pow(3), n as Idx));
     };
-    let none = n as i64;
+    let none = n as Idx;
     let base: Vec<usize> = grid.iter().map(|&g| bx.at(g)).collect();
-    let point: Vec<i64> = std::iter::once(none).chain(0..none).collect();
     with_scratch(|scratch| {
-        let ids = zeroed(&mut scratch.ids, bx.cells);
+        let grid = filled(&mut scratch.upper, bx.cells, none);
         for (j, &b) in base.iter().enumerate() {
-            if ids[b] != 0 {
+            if grid[b] != none {
                 return Err(Ptv3IndexError::Internal(format!(
                     "pooled stage: points {} and {j} share a cell (cells must be unique after \
                      pooling)",
-                    ids[b] - 1
+                    grid[b]
                 )));
             }
-            ids[b] = j as u32 + 1;
+            grid[b] = j as Idx;
         }
-        bx.table(k, ids, &base, &point, &point, |_| true, none)
+        let grid = &scratch.upper[..];
+        Ok(bx.rules(k, grid, grid, &base, None, none))
     })
 }
 
@@ -1104,7 +1191,7 @@ pub fn ptv3_indices(coord: &[f32], orders: &[Order], params: &Ptv3Params) -> Res
         orders[0],
         order0,
         params.patch_size[0],
-        t0.conv,
+        (t0.rules, (n + t0.num_voxels) as Idx),
         Vec::new(),
         0,
         Vec::new(),
@@ -1120,7 +1207,7 @@ pub fn ptv3_indices(coord: &[f32], orders: &[Order], params: &Ptv3Params) -> Res
         // Clusters: the runs of equal shifted codes along the previous stage's serialized order
         // (sorted by that order's code, and shifting keeps it sorted), numbered ascending.
         let key = &prev.codes[prev.order_used as usize];
-        let mut unpool = vec![0i64; prev.n];
+        let mut unpool = vec![0 as Idx; prev.n];
         let mut sizes: Vec<usize> = Vec::new();
         let mut last = None;
         for &i in &prev.order {
@@ -1131,16 +1218,16 @@ pub fn ptv3_indices(coord: &[f32], orders: &[Order], params: &Ptv3Params) -> Res
             }
             let j = sizes.len() - 1;
             sizes[j] += 1;
-            unpool[i as usize] = j as i64;
+            unpool[i as usize] = j as Idx;
         }
         let m = sizes.len();
         let width = sizes.iter().copied().max().unwrap_or(1);
         // Members ascending (filled in index order), padded with the first member.
-        let mut pool = vec![0i64; m * width];
+        let mut pool = vec![0 as Idx; m * width];
         let mut fill = vec![0usize; m];
         for (i, &j) in unpool.iter().enumerate() {
             let j = j as usize;
-            pool[j * width + fill[j]] = i as i64;
+            pool[j * width + fill[j]] = i as Idx;
             fill[j] += 1;
         }
         for (row, &len) in pool.chunks_exact_mut(width).zip(&fill) {
@@ -1155,9 +1242,19 @@ pub fn ptv3_indices(coord: &[f32], orders: &[Order], params: &Ptv3Params) -> Res
             .map(|&h| prev.grid[h].map(|v| v >> p))
             .collect();
         let sigma = stable_argsort(&codes[order as usize]);
-        let conv = pooled_conv_table(&grid, params.kernel)?;
+        let rules = pooled_rules(&grid, params.kernel)?;
+        let none = grid.len() as Idx;
         out_stages.push(finish_stage(
-            grid, depth, codes, order, sigma, patch, conv, pool, width, unpool,
+            grid,
+            depth,
+            codes,
+            order,
+            sigma,
+            patch,
+            (rules, none),
+            pool,
+            width,
+            unpool,
         ));
     }
 
@@ -1176,12 +1273,12 @@ fn finish_stage(
     depth: u32,
     codes: [Vec<i64>; NUM_ORDERS],
     order_used: Order,
-    order: Vec<i64>,
+    order: Vec<Idx>,
     patch_max: usize,
-    conv: Vec<i64>,
-    pool: Vec<i64>,
+    (rules, conv_none): (RuleBook, Idx),
+    pool: Vec<Idx>,
     pool_width: usize,
-    unpool: Vec<i64>,
+    unpool: Vec<Idx>,
 ) -> Stage {
     let (attn, patch, num_patches, attn_inv) = attention_tables(&order, patch_max);
     Stage {
@@ -1195,11 +1292,32 @@ fn finish_stage(
         patch,
         num_patches,
         attn_inv,
-        conv,
+        rules,
+        conv_none,
         pool,
         pool_width,
         unpool,
     }
+}
+
+/// The rule book of a dense conv table (docs/policy.md §2.7), for clouds too wide for the dense
+/// box: for each tap t except the centre, the pairs (table[i, t], i) with table[i, t] != none,
+/// i ascending. The graph multiplies each run by its tap's weight and scatter-adds, skipping the
+/// empty taps a dense gather would multiply.
+fn rule_book(table: &[Idx], k3: usize, none: Idx) -> RuleBook {
+    let centre = (k3 - 1) / 2;
+    let mut off = vec![0 as Idx; k3 + 1];
+    let (mut input, mut output) = (Vec::new(), Vec::new());
+    for t in 0..k3 {
+        for (i, row) in table.chunks_exact(k3).enumerate() {
+            if t != centre && row[t] != none {
+                input.push(row[t]);
+                output.push(i as Idx);
+            }
+        }
+        off[t + 1] = input.len() as Idx;
+    }
+    RuleBook { input, output, off }
 }
 
 #[cfg(test)]
@@ -1381,6 +1499,7 @@ mod tests {
         let st = &idx.stages[0];
         let (n, v) = (st.n, idx.num_voxels);
         assert_eq!(v, n);
+        let conv = st.rules.dense(n, st.conv_none);
         for i in 0..n {
             for t in 0..27 {
                 let d = [
@@ -1392,15 +1511,15 @@ mod tests {
                     .grid
                     .iter()
                     .position(|g| (0..3).all(|a| g[a] == st.grid[i][a] + d[a]));
-                let got = st.conv[i * 27 + t];
+                let got = conv[i * 27 + t];
                 let centre_or_upper = t >= 13;
                 match want {
-                    None => assert_eq!(got, (n + v) as i64),
-                    Some(j) if centre_or_upper => assert_eq!(got, j as i64),
+                    None => assert_eq!(got, (n + v) as Idx),
+                    Some(j) if centre_or_upper => assert_eq!(got, j as Idx),
                     Some(j) => {
                         // lower half: the voxel-sum row of the neighbour voxel
                         let vid = (got as usize).checked_sub(n).expect("voxel-sum row");
-                        assert_eq!(idx.vox_members[vid * idx.vox_width], j as i64);
+                        assert_eq!(idx.vox_members[vid * idx.vox_width], j as Idx);
                     }
                 }
             }
@@ -1419,14 +1538,14 @@ mod tests {
         let (n, v) = (3usize, idx.num_voxels);
         assert_eq!(v, 2);
         assert_eq!(idx.vox_width, 2);
-        assert_eq!(idx.vox_members, vec![0, 2, 1, n as i64]);
-        let c = &idx.stages[0].conv;
-        let none = (n + v) as i64;
+        assert_eq!(idx.vox_members, vec![0, 2, 1, n as Idx]);
+        let c = &idx.stages[0].rules.dense(n, idx.stages[0].conv_none);
+        let none = (n + v) as Idx;
         let up = 9 + 9 + 4; // d = (+1, 0, 0)
         let down = 4; // d = (-1, 0, 0)
         assert_eq!(c[up], 1); // first point of cell 0 sees point 1 on the upper tap
         assert_eq!(c[2 * 27 + up], 1); // the repeated point too
-        assert_eq!(c[27 + down], n as i64); // point 1 sees the sum of cell 0 (voxel id 0 -> row n + 0)
+        assert_eq!(c[27 + down], n as Idx); // point 1 sees the sum of cell 0 (voxel id 0 -> row n + 0)
         assert_eq!(c[2 * 27 + 13], 2);
         // the repeated point sees nothing on the lower half
         assert!(c[2 * 27..2 * 27 + 13].iter().all(|&x| x == none));
@@ -1456,8 +1575,8 @@ mod tests {
             // the pool table lists exactly the members
             for j in 0..st.n {
                 let row = &st.pool[j * st.pool_width..(j + 1) * st.pool_width];
-                let mut want: Vec<i64> = (0..prev.n as i64)
-                    .filter(|&i| st.unpool[i as usize] == j as i64)
+                let mut want: Vec<Idx> = (0..prev.n as Idx)
+                    .filter(|&i| st.unpool[i as usize] == j as Idx)
                     .collect();
                 let head = want[0];
                 want.resize(st.pool_width, head);
@@ -1475,17 +1594,55 @@ mod tests {
     }
 
     #[test]
+    fn rule_books_from_the_grid_match_the_sorted_cells_tables() {
+        // the dense-box path reads the rule books off the grids; the wide-cloud path reads them off
+        // tables built from sorted cells: the same pairs
+        // a sparse cloud, and a dense one whose stage 0 repeats cells
+        for (n, extent) in [(700, 0.3), (400, 0.04)] {
+            let pts = lcg_cloud(n, 5, extent);
+            let idx = ptv3_indices(&pts, &[Order::Z; 5], &Ptv3Params::default()).unwrap();
+            assert!(extent > 0.1 || idx.num_voxels < n / 2);
+            check_rule_books(&idx);
+        }
+    }
+
+    fn check_rule_books(idx: &Ptv3Index) {
+        for (s, st) in idx.stages.iter().enumerate() {
+            let cells = Cells::new(&st.grid);
+            let table = if s == 0 {
+                let (vox_of_cell, _, _) = voxel_members(&cells, st.n);
+                repeated_conv_table(&cells, &vox_of_cell, 3)
+            } else {
+                unique_conv_table(&cells, 3).unwrap()
+            };
+            let none = if s == 0 { st.n + idx.num_voxels } else { st.n } as Idx;
+            assert_eq!(st.conv_none, none);
+            assert_eq!(st.rules, rule_book(&table, 27, none), "stage {s}");
+            assert_eq!(st.rules.off[13], st.rules.off[14]); // the centre tap is implicit
+            assert_eq!(st.rules.dense(st.n, none), table);
+            for t in 0..27 {
+                let run = st.rules.off[t] as usize..st.rules.off[t + 1] as usize;
+                let outs = &st.rules.output[run];
+                assert!(
+                    outs.windows(2).all(|w| w[0] < w[1]),
+                    "outputs ascend within a tap"
+                );
+            }
+        }
+    }
+
+    #[test]
     fn attention_patches_borrow_from_the_previous_patch() {
-        let order: Vec<i64> = (0..300).rev().collect();
+        let order: Vec<Idx> = (0..300).rev().collect();
         let (attn, k, p, inv) = attention_tables(&order, 128);
         assert_eq!((k, p), (128, 3));
         assert_eq!(&attn[..300], &order[..]);
         assert_eq!(&attn[300..], &order[300 - 128..256]);
         assert_eq!(inv[299], 0);
-        let small: Vec<i64> = (0..50).rev().collect();
+        let small: Vec<Idx> = (0..50).rev().collect();
         let (attn, k, p, _) = attention_tables(&small, 128);
         assert_eq!((k, p, attn.len()), (50, 1, 50));
-        let exact: Vec<i64> = (0..256).collect();
+        let exact: Vec<Idx> = (0..256).collect();
         let (attn, k, p, _) = attention_tables(&exact, 128);
         assert_eq!((k, p, attn.len()), (128, 2, 256));
     }

@@ -747,7 +747,7 @@ fn int_list(obj: &Bound<'_, PyAny>, arg: &str) -> PyResult<Vec<i64>> {
 }
 
 #[pyfunction]
-#[pyo3(signature = (coord, orders, patch_size, grid_size=None, stem_kernel=None, kernel=None, debug=false))]
+#[pyo3(signature = (coord, orders, patch_size, grid_size=None, stem_kernel=None, kernel=None, dense_conv=false, debug=false))]
 #[allow(clippy::too_many_arguments)]
 fn ptv3_indices<'py>(
     py: Python<'py>,
@@ -757,6 +757,7 @@ fn ptv3_indices<'py>(
     grid_size: Option<&Bound<'py, PyAny>>,
     stem_kernel: Option<&Bound<'py, PyAny>>,
     kernel: Option<&Bound<'py, PyAny>>,
+    dense_conv: bool,
     debug: bool,
 ) -> PyResult<Bound<'py, PyDict>> {
     let grid_size = real(grid_size, "grid_size", 0.01)? as f32;
@@ -791,7 +792,17 @@ fn ptv3_indices<'py>(
     d.set_item("stem_nbr", rows(py, idx.stem, stem_kernel.pow(3))?)?;
     d.set_item("vox_members", rows(py, idx.vox_members, idx.vox_width)?)?;
     for (s, st) in idx.stages.into_iter().enumerate() {
-        d.set_item(format!("conv{s}"), rows(py, st.conv, k3)?)?;
+        // the dense table only on request (the torch definition's input, tests): the graph reads
+        // the rule book
+        if dense_conv || debug {
+            d.set_item(
+                format!("conv{s}"),
+                rows(py, st.rules.dense(st.n, st.conv_none), k3)?,
+            )?;
+        }
+        d.set_item(format!("conv_in{s}"), flat(py, st.rules.input))?;
+        d.set_item(format!("conv_out{s}"), flat(py, st.rules.output))?;
+        d.set_item(format!("conv_off{s}"), flat(py, st.rules.off))?;
         d.set_item(format!("attn{s}"), rows(py, st.attn, st.patch)?)?;
         d.set_item(format!("attn_inv{s}"), flat(py, st.attn_inv))?;
         if s > 0 {

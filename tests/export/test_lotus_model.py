@@ -188,7 +188,8 @@ def test_label_folded_stem_is_the_same_function():
     model = build_policy("tiny", seed=2, scale=2.0)
     cloud = tabletop(900, seed=4)
     feat, _ = cloud.features()
-    idx = _core.ptv3_indices(np.ascontiguousarray(feat[:, :3]), [1, 2, 3, 0, 1], list(model.config.ptv3.enc_patch_size))
+    idx = _core.ptv3_indices(np.ascontiguousarray(feat[:, :3]), [1, 2, 3, 0, 1], list(model.config.ptv3.enc_patch_size),
+                             dense_conv=True)
     txt = torch.randn(5, model.config.action.txt_ft_size)
     args = (torch.from_numpy(feat), torch.from_numpy(cloud.label.astype(np.int64)), txt, idx)
     with torch.no_grad():
@@ -199,6 +200,25 @@ def test_label_folded_stem_is_the_same_function():
         assert (a - b).abs().max() <= 1e-5 * a.abs().max()
 
 
+def test_rule_book_convs_are_the_same_function():
+    """The graph's block convs (rule books, docs/policy.md §2.7) against the dense tables, in torch."""
+    model = build_policy("tiny", seed=3, scale=2.0)
+    cloud = tabletop(1200, seed=5)
+    feat, _ = cloud.features()
+    idx = _core.ptv3_indices(np.ascontiguousarray(feat[:, :3]), [2, 3, 0, 1, 2], list(model.config.ptv3.enc_patch_size),
+                             dense_conv=True)
+    assert idx["vox_members"].shape[1] >= 2  # repeated stage-0 cells: the voxel-sum rows are in the rule book
+    txt = torch.randn(4, model.config.action.txt_ft_size)
+    args = (torch.from_numpy(feat), torch.from_numpy(cloud.label.astype(np.int64)), txt, idx)
+    with torch.no_grad():
+        dense = model.forward_dict(*args)
+        model.rule_books = True
+        rules = model.forward_dict(*args)
+    for a, b in zip(dense, rules):
+        assert (a - b).abs().max() <= 1e-5 * a.abs().max()
+    assert dense[0].abs().max() > 0.1
+
+
 def test_decoder_conv_reads_the_skip_projection_only():
     """The original's decoder blocks run their sparse conv on a spconv tensor last refreshed before
     the unpooling sum (found by the reference check against the original): the conv input is
@@ -206,7 +226,8 @@ def test_decoder_conv_reads_the_skip_projection_only():
     model = build_policy("tiny", seed=1)
     cloud = tabletop(300, seed=2)
     feat, _ = cloud.features()
-    idx = _core.ptv3_indices(np.ascontiguousarray(feat[:, :3]), [0, 1, 2, 3, 0], list(model.config.ptv3.enc_patch_size))
+    idx = _core.ptv3_indices(np.ascontiguousarray(feat[:, :3]), [0, 1, 2, 3, 0], list(model.config.ptv3.enc_patch_size),
+                             dense_conv=True)
     seen = {}
     dec = model.ptv3_model.dec["dec1"]
     h1 = dec.up.proj_skip.register_forward_hook(lambda m, i, o: seen.update(skip=o))
