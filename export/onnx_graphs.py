@@ -181,8 +181,8 @@ class EmbedTokensGraph(nn.Module):
 #   h = g*rep + r uses KV head g, as repeat_kv orders them), over the whole buffer with a mask
 #   that is causal and hides the rows at or beyond P+S.
 # Measured against com.microsoft GroupQueryAttention, which does all of it in one kernel but
-# reads the cache once per query head: 205 vs 514 us per layer at 900 positions, one thread
-# (docs/benchmarks.md, "Planner"). The torch model the parity checks compare against keeps its
+# reads the cache once per query head: 210 vs 525 us per layer at 1000 positions, one thread
+# (bench/planner_levers.py --what attention; docs/benchmarks.md, "Planner"). The torch model the parity checks compare against keeps its
 # own attention; `LLMGraph` only rewires the same modules for the trace.
 
 EXPORT_DOMAIN = "gondola.export"  # placeholder domain of the ops rewritten after tracing

@@ -4,7 +4,8 @@ docs/bundle.md I/O contract, and its arithmetic is simple enough to mirror in nu
 - tokenizer: a byte-level BPE trained here, with Sa2VA's special tokens and qwen stop tokens;
 - vision: pixel_values reshaped to [N, T, 3*I*I/T] @ W;
 - embed_tokens: Gather from a [V,H] table;
-- llm: per layer a com.microsoft GroupQueryAttention (as the exported graph, docs/bundle.md) over
+- llm: per layer a com.microsoft GroupQueryAttention (it keeps the llm contract of docs/bundle.md,
+  writing the cache buffer in place, by another op than the exported graph's TensorScatter) over
   k/v = embeds @ Wk/Wv with a zero query, so its output at position t is the mean of the values at
   positions 0..t read from the cache it appends to in place; hidden_states = embeds +
   pos_table[position_ids] + the last layer's output (so a wrong or stale cache shows in the hidden
