@@ -326,13 +326,27 @@ def test_recover_after_a_dropped_connection_reconnects(make_arm, emu):
 def test_ctrl_c_in_a_move_stops_the_arm_and_ends_the_script(make_arm, emu):
     arm = make_arm()
     target = _target(arm, dx=0.15)
-    timer = threading.Timer(0.4, _thread.interrupt_main)
-    with pytest.raises(KeyboardInterrupt):
+    seen: dict = {}
+
+    def ctrl_c():  # what the main thread was doing when the interrupt was sent, for a failure message
+        seen.update(at_s=time.monotonic() - t0, handler=signal.getsignal(signal.SIGINT))
+        _thread.interrupt_main()
+
+    timer = threading.Timer(0.4, ctrl_c)
+    t0 = time.monotonic()
+    try:
         with arm:
             timer.start()
-            arm.move_to(target)
+            seen["move_to"] = arm.move_to(target)
+            seen["move_s"] = time.monotonic() - t0
             time.sleep(5)  # not reached in a passing run
-    timer.cancel()
+    except KeyboardInterrupt:
+        pass
+    else:
+        pytest.fail(f"no KeyboardInterrupt reached the caller: {seen}")
+    finally:
+        timer.cancel()
+    assert "move_to" not in seen, f"the interrupt came after the move ({seen})"
     names = _names(emu)
     assert "STOPL" in names and names[-1] == "STOP_SCRIPT"
     st = _wait_still(emu)
