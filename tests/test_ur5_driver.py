@@ -333,6 +333,9 @@ def test_ctrl_c_in_a_move_stops_the_arm_and_ends_the_script(make_arm, emu):
         _thread.interrupt_main()
 
     timer = threading.Timer(0.4, ctrl_c)
+    # Python started in the background of a non-interactive shell (`cmd &`, nohup) inherits SIGINT
+    # ignored, and interrupt_main() then does nothing: give the test the handler a terminal run has
+    handler = signal.signal(signal.SIGINT, signal.default_int_handler)
     t0 = time.monotonic()
     try:
         with arm:
@@ -346,6 +349,7 @@ def test_ctrl_c_in_a_move_stops_the_arm_and_ends_the_script(make_arm, emu):
         pytest.fail(f"no KeyboardInterrupt reached the caller: {seen}")
     finally:
         timer.cancel()
+        signal.signal(signal.SIGINT, handler)
     assert "move_to" not in seen, f"the interrupt came after the move ({seen})"
     names = _names(emu)
     assert "STOPL" in names and names[-1] == "STOP_SCRIPT"
