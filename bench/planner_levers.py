@@ -148,6 +148,7 @@ def session(path: Path, threads: int, **opts):
 # ----------------------------------------------------------------------------- llm decode
 
 
+BUNDLE_INT4 = "int4 bundle llm (If: int8 prefill, int4 decode)"
 SDPA = "int4 b32 acc4, sdpa attention (KV concatenated and repeated per head)"
 COPYING = "int4 b32 acc4, cache copied each step (fresh presents)"
 
@@ -209,15 +210,13 @@ def concat_step(sess, io, names, embeds, start, past):
 
 
 def bench_llm(work: Path, fp32: Path, threads: int, tokens: int, context: int) -> dict:
-    import onnxruntime as ort
-
-    from gondola_rt.planner.generate import GreedyDecoder, KVCache
+    from gondola_rt.planner.generate import GreedyDecoder
 
     manifest = json.loads((work / "bundles" / "fp32" / "manifest.json").read_text())["llm"]
     sessions, files = llm_variants(work, fp32, threads)
     bundle_int4 = work / "bundles" / "int4" / "llm.onnx"
-    sessions["int4 bundle llm (If: int8 prefill, int4 decode)"] = session(bundle_int4, threads)
-    files["int4 bundle llm (If: int8 prefill, int4 decode)"] = bundle_int4
+    sessions[BUNDLE_INT4] = session(bundle_int4, threads)
+    files[BUNDLE_INT4] = bundle_int4
     sessions[COPYING] = session(files["int4 b32 acc4 (bundle int4)"], threads)
     files[COPYING] = files["int4 b32 acc4 (bundle int4)"]
     rng = np.random.default_rng(0)
@@ -225,19 +224,21 @@ def bench_llm(work: Path, fp32: Path, threads: int, tokens: int, context: int) -
     past0 = [rng.standard_normal((1, kv, context, hd)).astype(np.float32) for _ in range(2 * L)]
     embeds = [rng.standard_normal((1, 1, H)).astype(np.float32) * 0.5 for _ in range(tokens + 3)]
     capacity = context + len(embeds)
+
     state = {}
     for k, s in sessions.items():
         dec = GreedyDecoder(s, None, num_layers=L, num_kv_heads=kv, head_dim=hd)
         st = {"dec": dec, "io": s.io_binding(), "ms": [], "logits": []}
-        arrays = [np.zeros((1, kv, capacity, hd), np.float32) for _ in past0]  # the random context in front
-        for a, p0 in zip(arrays, past0):
-            a[:, :, :context] = p0
         if k == SDPA:
             st["past"] = past0
-        elif k == COPYING:
-            st["past"] = arrays
-        else:  # the runtime's way: one buffer per layer and kind, bound as past and present
-            st["cache"] = KVCache([ort.OrtValue.ortvalue_from_numpy(a) for a in arrays], capacity, arrays)
+        else:  # zero-filled buffers as the runtime's, the random context in front
+            cache = dec.new_cache(capacity)
+            for a, p0 in zip(cache.host, past0):
+                a[:, :, :context] = p0
+            if k == COPYING:
+                st["past"] = cache.host
+            else:  # the runtime's way: bound as past and present
+                st["cache"] = cache
         state[k] = st
     names = list(sessions)
     for i, e in enumerate(embeds):
@@ -257,7 +258,7 @@ def bench_llm(work: Path, fp32: Path, threads: int, tokens: int, context: int) -
     # prefill of `context` positions: the kernels differ by far more with many rows than with one
     prefill = {"fp32": files["fp32"], "int8 MatMulInteger (bundle int8)": files["int8 MatMulInteger (bundle int8)"],
                "int4 b32 acc4 (bundle int4)": files["int4 b32 acc4 (bundle int4)"],
-               "int4 bundle llm (If: int8 prefill, int4 decode)": bundle_int4}
+               BUNDLE_INT4: bundle_int4}
     big = rng.standard_normal((1, context, H)).astype(np.float32) * 0.5
     pre_ms = {k: [] for k in prefill}
     pre_sess = {k: sessions.get(k) or session(p, threads) for k, p in prefill.items()}

@@ -7,7 +7,6 @@ loader (`gondola_rt.bundle`), so a bundle the runtime would reject is never repo
 
 from __future__ import annotations
 
-import hashlib
 import json
 import shutil
 from dataclasses import dataclass
@@ -18,6 +17,7 @@ import numpy as np
 import onnx
 
 from export.onnx_graphs import GRAPH_NAMES, ModelDims
+from gondola_rt.bundle import sha256_file  # the loader's checksum, so both sides hash alike
 
 FORMAT = "gondola-bundle"
 FORMAT_VERSION = 2
@@ -35,14 +35,6 @@ DEFAULT_MAX_LLM_VIEWS = 5
 
 class BundleWriteError(RuntimeError):
     """The checkpoint lacks something the manifest must carry, or a written file is inconsistent."""
-
-
-def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
 
 
 def bf16_rounded(values: Sequence[float]) -> list[float]:

@@ -277,12 +277,7 @@ class _FusedAttention(torch.autograd.Function):
 def _intern_attention_forward(self, x: torch.Tensor) -> torch.Tensor:
     """InternAttention.forward (export/gondola/intern_vit.py) with the fused attention."""
     b, n, c = x.shape
-    qkv = self.qkv(x).reshape(b, n, 3, self.num_heads, c // self.num_heads).permute(2, 0, 3, 1, 4)
-    q, k, v = qkv.unbind(0)
-    if self.qk_normalization:
-        bh, hh, nh, dh = q.shape
-        q = self.q_norm(q.transpose(1, 2).flatten(-2, -1)).view(bh, nh, hh, dh).transpose(1, 2)
-        k = self.k_norm(k.transpose(1, 2).flatten(-2, -1)).view(bh, nh, hh, dh).transpose(1, 2)
+    q, k, v = self.heads(x)
     flat = lambda t: t.transpose(1, 2).reshape(b, n, c)  # noqa: E731
     x = _FusedAttention.apply(flat(q), flat(k), flat(v), self.num_heads, float(self.scale))
     return self.proj(x)
@@ -556,7 +551,8 @@ def export_graph(name: str, planner: nn.Module, out_dir: Path, *, dims: ModelDim
     wrapper = WRAPPERS[name](planner).eval()
     args = example_inputs(name, dims)
     if name == "llm" and not fused_attention:  # the concatenating baseline takes a past of exactly P rows
-        args = args[:3] + tuple(t[:, :, :4] for t in args[3:])
+        p = args[1].shape[1] - args[0].shape[1]  # mask length - S
+        args = args[:3] + tuple(t[:, :, :p] for t in args[3:])
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     # The exporter scatters >2 GB weights over one file per tensor next to its output: let it do so in

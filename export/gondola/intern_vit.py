@@ -82,7 +82,8 @@ class InternAttention(nn.Module):
             self.k_norm = InternRMSNorm(self.embed_dim, eps=cfg.layer_norm_eps)
         self.proj = nn.Linear(self.embed_dim, self.embed_dim)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def heads(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """q, k, v [B,heads,N,head_dim] of x [B,N,C], q and k normalised when the config says so."""
         b, n, c = x.shape
         qkv = self.qkv(x).reshape(b, n, 3, self.num_heads, c // self.num_heads).permute(2, 0, 3, 1, 4)
         q, k, v = qkv.unbind(0)
@@ -90,6 +91,11 @@ class InternAttention(nn.Module):
             bh, hh, nh, dh = q.shape
             q = self.q_norm(q.transpose(1, 2).flatten(-2, -1)).view(bh, nh, hh, dh).transpose(1, 2)
             k = self.k_norm(k.transpose(1, 2).flatten(-2, -1)).view(bh, nh, hh, dh).transpose(1, 2)
+        return q, k, v
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, n, c = x.shape
+        q, k, v = self.heads(x)
         attn = ((q * self.scale) @ k.transpose(-2, -1)).softmax(dim=-1)
         x = (attn @ v).transpose(1, 2).reshape(b, n, c)
         return self.proj(x)
