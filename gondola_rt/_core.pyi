@@ -145,3 +145,7 @@ def ptv3_indices(
     number of stages). debug=True adds grid{s} (N_s,3) and codes{s} (4,N_s) (int64), order{s}
     (N_s,) and depth{s} (int). Releases the GIL. ValueError/TypeError name the bad argument.
     """
+
+def q4_fast_path() -> bool:
+    """Whether the 4-bit decode matmul gondola.cpu::MatMulQ4 (this library's onnxruntime custom
+    op, see gondola_rt/planner/q4_kernel.py) runs its AVX-512 VNNI path on this CPU."""

@@ -10,11 +10,14 @@ pub mod error;
 pub mod geometry;
 pub mod pipeline;
 pub mod ptv3_index;
+pub mod q4_matmul;
 pub mod robot;
 pub mod sample;
 pub mod views;
 pub mod voxel;
 
+#[cfg(feature = "ort-ops")]
+pub mod ort_op;
 #[cfg(feature = "python")]
 mod python;
 

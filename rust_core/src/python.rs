@@ -825,6 +825,12 @@ fn ptv3_indices<'py>(
     Ok(d)
 }
 
+/// Whether the 4-bit decode matmul (`gondola.cpu::MatMulQ4`) runs its AVX-512 VNNI path here.
+#[pyfunction]
+fn q4_fast_path() -> bool {
+    crate::q4_matmul::fast_path_available()
+}
+
 #[pymodule(gil_used = true)]
 #[pyo3(name = "_core")]
 fn core_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
@@ -841,5 +847,6 @@ fn core_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(sample_indices, m)?)?;
     m.add_function(wrap_pyfunction!(policy_features, m)?)?;
     m.add_function(wrap_pyfunction!(ptv3_indices, m)?)?;
+    m.add_function(wrap_pyfunction!(q4_fast_path, m)?)?;
     Ok(())
 }
