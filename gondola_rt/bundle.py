@@ -18,6 +18,7 @@ from pathlib import Path, PurePosixPath
 from typing import Any, Callable, Mapping, Sequence
 
 from gondola_rt.planner.prompt import ChatTemplate
+from gondola_rt.planner.providers import CPU as CPU_PROVIDER
 from gondola_rt.planner.providers import ProviderChoice, ProviderReport, check_session_providers, choose_providers
 
 MANIFEST = "manifest.json"
@@ -533,6 +534,8 @@ class Bundle:
     manifest: Manifest
     sessions: dict[str, Any]  # graph name -> onnxruntime.InferenceSession
     providers: ProviderChoice
+    # graph name -> MatMulNBits nodes running gondola.cpu::MatMulQ4 (gondola_rt/planner/q4_kernel.py)
+    cpu_kernels: dict[str, int] = field(default_factory=dict)
 
     def session(self, graph: str) -> Any:
         try:
@@ -542,7 +545,7 @@ class Bundle:
 
     def provider_report(self) -> ProviderReport:
         return ProviderReport(self.providers.providers, self.providers.source,
-                              {g: tuple(s.get_providers()) for g, s in self.sessions.items()})
+                              {g: tuple(s.get_providers()) for g, s in self.sessions.items()}, dict(self.cpu_kernels))
 
     def file(self, name: str) -> Path:
         return self.path / name
@@ -575,9 +578,12 @@ def load_bundle(
     providers: str | Sequence[str] | None = None,
     num_threads: int | None = None,
     graphs: Sequence[str] | None = None,
+    cpu_kernels: bool | None = None,
 ) -> Bundle:
     """Check the bundle at `path` (module docstring), then create one session per graph
-    (all listed graphs, or just `graphs`)."""
+    (all listed graphs, or just `graphs`). On the CPU execution provider an int4 graph's
+    MatMulNBits nodes run the Rust kernel (gondola_rt/planner/q4_kernel.py) unless `cpu_kernels`
+    is False or GONDOLA_CPU_KERNELS=off; None: wherever this CPU has its fast path."""
     root = Path(path)
     m = read_manifest(root)
     verify_files(root, m)
@@ -588,15 +594,28 @@ def load_bundle(
     choice = choose_providers(providers)
     import onnxruntime as ort
 
+    from gondola_rt.planner import q4_kernel
+
+    if cpu_kernels is None:
+        cpu_kernels = q4_kernel.env_enabled() and q4_kernel.available()
+    swap_here = bool(cpu_kernels) and choice.providers[0] == CPU_PROVIDER
     sessions: dict[str, Any] = {}
+    swapped: dict[str, int] = {}
     for g in wanted:
         spec = m.graphs[g]
         so = session_options(num_threads, mem_arena=g not in NO_ARENA_GRAPHS)
+        source: str | bytes = str(root / spec.file)
+        if swap_here and spec.precision == "int4":
+            sg = q4_kernel.swapped_graph(root / spec.file)
+            if sg is not None:
+                source, swapped[g] = sg.model, sg.swapped
+                q4_kernel.register(so)
+            del sg
         try:
-            sess = ort.InferenceSession(str(root / spec.file), sess_options=so, providers=list(choice.providers))
+            sess = ort.InferenceSession(source, sess_options=so, providers=list(choice.providers))
         except Exception as e:  # onnxruntime raises its own Fail/InvalidGraph/... types
             raise BundleError(f"{root / spec.file}: onnxruntime cannot load graph {g!r}: {e}") from None
         check_session_io(spec, sess)
         check_session_providers(choice, g, sess.get_providers())
         sessions[g] = sess
-    return Bundle(root, m, sessions, choice)
+    return Bundle(root, m, sessions, choice, swapped)

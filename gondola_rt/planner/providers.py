@@ -42,9 +42,15 @@ class ProviderReport:
     requested: tuple[str, ...]
     source: str
     sessions: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
+    # graph -> MatMulNBits nodes swapped for the Rust kernel gondola.cpu::MatMulQ4
+    cpu_kernels: Mapping[str, int] = field(default_factory=dict)
 
     def __str__(self) -> str:
-        per = ", ".join(f"{g}: {s[0] if s else '?'}" for g, s in self.sessions.items())
+        def one(g: str, s: tuple[str, ...]) -> str:
+            k = self.cpu_kernels.get(g)
+            return f"{g}: {s[0] if s else '?'}" + (f" + {k} gondola.cpu::MatMulQ4" if k else "")
+
+        per = ", ".join(one(g, s) for g, s in self.sessions.items())
         return f"execution providers ({self.source}: {', '.join(self.requested)}): {per}"
 
 
