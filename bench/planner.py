@@ -1,7 +1,7 @@
 """Planner benchmark: ONNX Runtime fp32 / int8 / int4 against torch eager fp32, on the Sa2VA-1B shapes.
 
     python bench/planner.py [--work DIR] [--threads 1 2] [--tokens 16] [--repeats 2]
-                            [--engines torch,fp32,int8,int4] [--out results/bench_planner.json] [--markdown OUT.md]
+                            [--engines torch,fp32,int8,int4-mlas,int4] [--out results/bench_planner.json] [--markdown OUT.md]
 
 Builds (or reuses, from --work) the `sa2va-1b` random-weight checkpoint and its fp32 / int8 / int4
 bundles, then, once per thread count and in a fresh subprocess, loads every engine and runs the
@@ -30,8 +30,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 PRESET = "sa2va-1b"
 QUANTS = ("fp32", "int8", "int4")
-ENGINES = ("torch", *QUANTS)
-LABELS = {"torch": "torch eager fp32", "fp32": "ORT fp32", "int8": "ORT int8", "int4": "ORT int4"}
+# int4-mlas: the int4 bundle with onnxruntime's own MatMulNBits kernel (GONDOLA_CPU_KERNELS=off);
+# int4: as the runtime runs it on this CPU, MatMulNBits swapped for gondola.cpu::MatMulQ4
+ENGINES = ("torch", "fp32", "int8", "int4-mlas", "int4")
+BUNDLE_OF = {"fp32": "fp32", "int8": "int8", "int4-mlas": "int4", "int4": "int4"}
+LABELS = {"torch": "torch eager fp32", "fp32": "ORT fp32", "int8": "ORT int8", "int4-mlas": "ORT int4 (MLAS MatMulNBits)",
+          "int4": "ORT int4 (Rust MatMulQ4)"}
 VIEWS, HEIGHT, WIDTH = 3, 480, 640
 PHRASES = 2  # [SEG] phrases segmented in the planning step (object + location)
 WARM_TOKENS = 2  # decode tokens of each step left out of the per-token figure
@@ -80,6 +84,23 @@ def bandwidth_gbs(gib: float = 1.0, tries: int = 5, threads: int = 1) -> float:
             list(pool.map(lambda ds: np.copyto(*ds), parts))
             best = min(best, now() - t0)
     return 2 * src.nbytes / best / 1e9
+
+
+def read_bandwidth_gbs(gib: float = 1.0, tries: int = 5, threads: int = 1) -> float:
+    """Best read-only bandwidth: numpy's max over `gib` GiB of float64 (a SIMD reduction that only
+    reads), each thread over its own slice at the same time."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    src = np.ones(int(gib * 2**30) // 8)
+    cuts = np.linspace(0, src.size, threads + 1).astype(int)
+    parts = [src[a:b] for a, b in zip(cuts, cuts[1:])]
+    best = float("inf")
+    with ThreadPoolExecutor(threads) as pool:
+        for _ in range(tries):
+            t0 = now()
+            list(pool.map(np.max, parts))
+            best = min(best, now() - t0)
+    return src.nbytes / best / 1e9
 
 
 def onnx_weight_bytes(path: Path) -> int:
@@ -189,7 +210,9 @@ class OrtEngine:
         from gondola_rt.planner.onnx_planner import OnnxPlanner
 
         self.name = name
-        self.planner = OnnxPlanner(bundle, num_threads=threads, providers="cpu")
+        self.planner = OnnxPlanner(bundle, num_threads=threads, providers="cpu",
+                                   cpu_kernels=False if name == "int4-mlas" else None)
+        self.cpu_kernels = dict(self.planner.bundle.cpu_kernels)
         self.llm_path = Path(bundle) / self.planner.manifest.graphs["llm"].file
         self.weight_bytes = onnx_weight_bytes(self.llm_path)
 
@@ -368,6 +391,7 @@ def worker(args) -> dict:
     names = args.engines
     # the machine's bandwidth: the best of one copying thread and as many as the engines use
     bw = [bandwidth_gbs(threads=t) for t in sorted({1, threads})]
+    rbw = [read_bandwidth_gbs(threads=t) for t in sorted({1, threads})]
     engines = {}
     t0 = now()
     for name in names:
@@ -379,7 +403,7 @@ def worker(args) -> dict:
             info["torch"] = torch.__version__
             engines[name] = TorchEngine(Path(bundles["checkpoint"]), read_manifest(bundles["fp32"]))
         else:
-            engines[name] = OrtEngine(name, Path(bundles[name]), threads)
+            engines[name] = OrtEngine(name, Path(bundles[BUNDLE_OF[name]]), threads)
     info["load_seconds"] = time.perf_counter() - t0
     import onnxruntime as ort
 
@@ -410,8 +434,10 @@ def worker(args) -> dict:
             first_outs.setdefault(n, out)
         prep.append(preprocess_ms())
     weights = {n: int(e.weight_bytes) for n, e in engines.items()}
+    kernels = {n: getattr(e, "cpu_kernels", {}) for n, e in engines.items()}
     engines.clear()  # the closing bandwidth run needs 2 GiB
     bw += [bandwidth_gbs(threads=t) for t in sorted({1, threads})]
+    rbw += [read_bandwidth_gbs(threads=t) for t in sorted({1, threads})]
     res_engines = {}
     for n in names:
         timed = runs[n][1:]
@@ -422,6 +448,7 @@ def worker(args) -> dict:
             "stages": st,
             "cold": runs[n][0].timings,
             "weight_bytes": weights[n],
+            "cpu_kernels": kernels[n],
             "token_ms": [o.token_ms for o in timed],
         }
     agree = {}
@@ -431,6 +458,7 @@ def worker(args) -> dict:
                 agree[n] = agreement(first_outs[n], first_outs["torch"])
     info.update(
         engines=res_engines, agreement=agree, bandwidth_gbs=max(bw), bandwidth_runs=bw,
+        read_bandwidth_gbs=max(rbw), read_bandwidth_runs=rbw,
         preprocess=stats(prep[1:] or prep), load_end=load_str(),
         peak_rss_gb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
         repeats=args.repeats,
@@ -470,8 +498,11 @@ def verdicts(res: dict) -> list[dict]:
         int4_tok = e["int4"]["stages"]["decode_token"]["median"]
         bound_ms = e["int4"]["weight_bytes"] / (res["bandwidth_gbs"] * 1e9) * 1e3
         of_bound = bound_ms / int4_tok
+        read_ms = e["int4"]["weight_bytes"] / (res["read_bandwidth_gbs"] * 1e9) * 1e3
         out.append({"target": "int4 decode ≥ 50 % of the bandwidth bound", "goal": TARGETS["int4_decode_of_bound"],
-                    "value": of_bound, "text": f"{100 * of_bound:.0f} % ({int4_tok:.1f} ms vs {bound_ms:.1f} ms bound)"})
+                    "value": of_bound, "text": f"{100 * of_bound:.0f} % ({int4_tok:.1f} ms vs {bound_ms:.1f} ms bound at "
+                                               f"the copy bandwidth; {100 * read_ms / int4_tok:.0f} % of the "
+                                               f"{read_ms:.1f} ms read-only bound)"})
         if "torch" in e:
             tt = e["torch"]["stages"]["decode_token"]["median"]
             out.insert(0, {"target": "int4 decode ≥ 3× torch eager fp32", "goal": TARGETS["int4_decode_vs_torch"],
@@ -508,7 +539,8 @@ def report(machine: dict, results: list[dict], load_start: str, load_end: str) -
         tref = e.get("torch", {}).get("stages")
         lines += [
             f"#### {res['threads']} thread{'s' if res['threads'] > 1 else ''} (load {res['load_start']} → "
-            f"{res['load_end']}; bandwidth {res['bandwidth_gbs']:.1f} GB/s; peak RSS {res['peak_rss_gb']:.1f} GiB)",
+            f"{res['load_end']}; bandwidth {res['bandwidth_gbs']:.1f} GB/s copy, {res['read_bandwidth_gbs']:.1f} GB/s "
+            f"read-only; peak RSS {res['peak_rss_gb']:.1f} GiB)",
             "",
             "| stage | " + " | ".join(LABELS[n] for n in names) + " |",
             "|---|" + "---|" * len(names),
@@ -524,15 +556,19 @@ def report(machine: dict, results: list[dict], load_start: str, load_end: str) -
         lines.append(f"| {STAGE_LABELS['preprocess']} | {fmt_ms(res['preprocess'])} |" + " |" * (len(names) - 1))
         cold = [f"{e[n]['cold']['total'] / 1e3:.1f} s" for n in names]
         lines.append("| whole step, first run after loading (warm-up round) | " + " | ".join(cold) + " |")
-        lines += ["", "| engine | llm weight bytes | bound (ms/token) | decode ms/token | tok/s | % of bound | × torch |",
-                  "|---|---|---|---|---|---|---|"]
+        lines += ["", "| engine | llm weight bytes | bound, copy bw (ms/token) | decode ms/token | tok/s | % of bound | "
+                  "% of read-only bound | × torch |", "|---|---|---|---|---|---|---|---|"]
         for n in names:
             wb = e[n]["weight_bytes"]
             bound = wb / (res["bandwidth_gbs"] * 1e9) * 1e3
+            rbound = wb / (res["read_bandwidth_gbs"] * 1e9) * 1e3
             tok = e[n]["stages"]["decode_token"]["median"]
             x = f"{tref['decode_token']['median'] / tok:.2f}×" if tref else "–"
             lines.append(f"| {LABELS[n]} | {wb / 1e9:.3f} GB | {bound:.1f} | {tok:.1f} | {1e3 / tok:.1f} | "
-                         f"{100 * bound / tok:.0f} % | {x} |")
+                         f"{100 * bound / tok:.0f} % | {100 * rbound / tok:.0f} % | {x} |")
+        swapped = {n: e[n].get("cpu_kernels") for n in names if e[n].get("cpu_kernels")}
+        lines += ["", "Rust kernel: " + ("; ".join(f"{LABELS[n]}: {', '.join(f'{g} {k} MatMulNBits → MatMulQ4' for g, k in v.items())}"
+                                                for n, v in swapped.items()) or "not used (no AVX-512 VNNI here)")]
         if res["agreement"]:
             lines += ["", "| vs torch (warm-up round) | vision cosine | prefill logits cosine | top-1 agree | "
                       "[SEG] hidden cosine | mask IoU (min) |", "|---|---|---|---|---|---|"]
@@ -548,7 +584,8 @@ def report(machine: dict, results: list[dict], load_start: str, load_end: str) -
         f"KV cache read per decode token at the end of the step: {r0['kv_bytes_per_token'] / 1e6:.1f} MB (not in the bound). "
         "Bound = the engine's `llm` weight bytes (lm_head included) ÷ the bandwidth (numpy copyto of 1 GiB, read + write, "
         "best of 5 with one copying thread and with as many as the engines use, measured in the same process before "
-        "and after the rounds).",
+        "and after the rounds); the target is judged on it. The read-only bound divides by numpy's max over 1 GiB "
+        "instead (reads only, the same best-of), which is what a decode step does with its weights.",
     ]
     return "\n".join(lines) + "\n"
 
@@ -603,7 +640,7 @@ def main() -> None:
     sys.path.insert(0, str(ROOT))
 
     if args.prepare:
-        quants = [q for q in QUANTS if q in args.engines or q == "fp32"]
+        quants = [q for q in QUANTS if q in {BUNDLE_OF.get(e) for e in args.engines} or q == "fp32"]
         res = prepare(args.work, quants, lambda msg: print(msg, file=sys.stderr, flush=True))
         args.result.write_text(json.dumps(res))
         return
