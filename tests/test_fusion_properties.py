@@ -69,7 +69,10 @@ def test_every_point_is_inside_the_box_and_above_the_table(rust_fuse, s, data):
 @given(scenes(), st.floats(0.004, 0.03), st.floats(1.0, 1.3))
 def test_no_point_is_left_inside_an_arm_link(core, s, padding, scale):
     robot = dict(s.robot_arrays(), padding=np.full(len(s.robot_kind), padding), scale=np.full(len(s.robot_kind), scale))
-    params = default_params(s, max_points=NO_SAMPLING)
+    # Step 6 off (every point a core point, every cluster kept): it may turn a mask label that
+    # outranked a gripper point in its voxel into 0 (docs/fusion.md), which the gripper check
+    # below does not model; the arm check holds either way.
+    params = default_params(s, max_points=NO_SAMPLING, dbscan_min_points=1, dbscan_keep_ratio=0.0)
     fuser = core.Fuser(**params.fuser_kwargs(), num_threads=1, robot=core.RobotModel(**robot))
     out = fuser.fuse(**s.fuse_inputs())
     # Every *pixel* point inside an inflated arm link is removed; a voxel mean of outside points
