@@ -615,6 +615,7 @@ def load_bundle(
             sess = ort.InferenceSession(source, sess_options=so, providers=list(choice.providers))
         except Exception as e:  # onnxruntime raises its own Fail/InvalidGraph/... types
             raise BundleError(f"{root / spec.file}: onnxruntime cannot load graph {g!r}: {e}") from None
+        del source  # a swapped graph's bytes: onnxruntime holds its own copy now
         check_session_io(spec, sess)
         check_session_providers(choice, g, sess.get_providers())
         sessions[g] = sess
