@@ -3,7 +3,7 @@ onnxruntime's `com.microsoft::MatMulNBits` on the CPU execution provider.
 
 Why: onnxruntime 1.32's MLAS kernel for MatMulNBits streams the int4 `llm` weights at ~7 GB/s
 per core, under memory speed, and it is 80 % of a decode step (docs/bundle.md, "The int4 decode
-kernel"). The bundle keeps the standard op (it runs on every provider); at load time, on CPU
+kernel on CPU"). The bundle keeps the standard op (it runs on every provider); at load time, on CPU
 only, the runtime rewrites the nodes it supports in memory — 4 bits, block 32, symmetric (no
 zero points), fp32 scales, no g_idx or bias — and registers the op library (the `gondola_rt._core`
 extension itself exports `RegisterCustomOps`). Other MatMulNBits nodes stay as they are.
