@@ -68,39 +68,38 @@ def stats(xs) -> dict:
     return {"median": float(np.median(xs)), "p90": float(np.percentile(xs, 90)), "n": int(xs.size)}
 
 
-def bandwidth_gbs(gib: float = 1.0, tries: int = 5, threads: int = 1) -> float:
-    """Best numpy copyto bandwidth over `gib` GiB, counting bytes read + bytes written; with
-    `threads` > 1 each thread copies its own slice at the same time (numpy releases the GIL)."""
+def _best_gbs(op, parts: list, bytes_moved: int, tries: int) -> float:
+    """Best rate of `op` over `parts`, one thread per part at the same time (numpy releases the GIL)."""
     from concurrent.futures import ThreadPoolExecutor
 
-    src = np.ones(int(gib * 2**30) // 8)
-    dst = np.zeros_like(src)
-    cuts = np.linspace(0, src.size, threads + 1).astype(int)
-    parts = [(dst[a:b], src[a:b]) for a, b in zip(cuts, cuts[1:])]
     best = float("inf")
-    with ThreadPoolExecutor(threads) as pool:
+    with ThreadPoolExecutor(len(parts)) as pool:
         for _ in range(tries):
             t0 = now()
-            list(pool.map(lambda ds: np.copyto(*ds), parts))
+            list(pool.map(op, parts))
             best = min(best, now() - t0)
-    return 2 * src.nbytes / best / 1e9
+    return bytes_moved / best / 1e9
+
+
+def _slices(a: np.ndarray, threads: int) -> list[slice]:
+    cuts = np.linspace(0, a.size, threads + 1).astype(int)
+    return [slice(lo, hi) for lo, hi in zip(cuts, cuts[1:])]
+
+
+def bandwidth_gbs(gib: float = 1.0, tries: int = 5, threads: int = 1) -> float:
+    """Best numpy copyto bandwidth over `gib` GiB, counting bytes read + bytes written; with
+    `threads` > 1 each thread copies its own slice at the same time."""
+    src = np.ones(int(gib * 2**30) // 8)
+    dst = np.zeros_like(src)
+    parts = [(dst[s], src[s]) for s in _slices(src, threads)]
+    return _best_gbs(lambda ds: np.copyto(*ds), parts, 2 * src.nbytes, tries)
 
 
 def read_bandwidth_gbs(gib: float = 1.0, tries: int = 5, threads: int = 1) -> float:
     """Best read-only bandwidth: numpy's max over `gib` GiB of float64 (a SIMD reduction that only
     reads), each thread over its own slice at the same time."""
-    from concurrent.futures import ThreadPoolExecutor
-
     src = np.ones(int(gib * 2**30) // 8)
-    cuts = np.linspace(0, src.size, threads + 1).astype(int)
-    parts = [src[a:b] for a, b in zip(cuts, cuts[1:])]
-    best = float("inf")
-    with ThreadPoolExecutor(threads) as pool:
-        for _ in range(tries):
-            t0 = now()
-            list(pool.map(np.max, parts))
-            best = min(best, now() - t0)
-    return src.nbytes / best / 1e9
+    return _best_gbs(np.max, [src[s] for s in _slices(src, threads)], src.nbytes, tries)
 
 
 def onnx_weight_bytes(path: Path) -> int:

@@ -54,25 +54,23 @@ def _attrs(node: Any) -> dict[str, Any]:
     return {a.name: onnx.helper.get_attribute_value(a) for a in node.attribute}
 
 
-def _float_initializers(graph: Any, acc: set[str]) -> set[str]:
+def _graphs(graph: Any) -> list[Any]:
+    """`graph` and every subgraph under it (If branches included)."""
     import onnx
 
-    acc |= {t.name for t in graph.initializer if t.data_type == onnx.TensorProto.FLOAT}
+    out = [graph]
     for node in graph.node:
         for a in node.attribute:
             for sub in ([a.g] if a.type == onnx.AttributeProto.GRAPH else list(a.graphs)):
-                _float_initializers(sub, acc)
-    return acc
+                out += _graphs(sub)
+    return out
 
 
-def supported(node: Any, float_inits: set[str]) -> bool:
+def _supported(node: Any, attrs: dict[str, Any], float_inits: set[str]) -> bool:
     """A MatMulNBits node of the one form MatMulQ4 computes."""
-    if node.op_type != "MatMulNBits" or node.domain != "com.microsoft":
-        return False
-    a = _attrs(node)
     extra = [i for i in node.input[3:] if i]
-    return (a.get("bits", 4) == 4 and a.get("block_size") == 32 and not extra and len(node.input) >= 3
-            and node.input[2] in float_inits and "K" in a and "N" in a)
+    return (attrs.get("bits", 4) == 4 and attrs.get("block_size") == 32 and not extra and len(node.input) >= 3
+            and node.input[2] in float_inits and "K" in attrs and "N" in attrs)
 
 
 def swap(model: Any) -> int:
@@ -80,26 +78,22 @@ def swap(model: Any) -> int:
     gondola.cpu::MatMulQ4; returns how many."""
     import onnx
 
-    float_inits = _float_initializers(model.graph, set())
-
-    def visit(graph: Any) -> int:
-        n = 0
-        for node in graph.node:
-            for a in node.attribute:
-                for sub in ([a.g] if a.type == onnx.AttributeProto.GRAPH else list(a.graphs)):
-                    n += visit(sub)
-            if supported(node, float_inits):
-                a = _attrs(node)
-                inputs = list(node.input[:3])
-                del node.input[:]
-                node.input.extend(inputs)
-                del node.attribute[:]
-                node.attribute.extend(onnx.helper.make_attribute(k, int(a.get(k, 4))) for k in ("K", "N", "bits", "block_size"))
-                node.op_type, node.domain = OP, DOMAIN
-                n += 1
-        return n
-
-    n = visit(model.graph)
+    graphs = _graphs(model.graph)
+    float_inits = {t.name for g in graphs for t in g.initializer if t.data_type == onnx.TensorProto.FLOAT}
+    n = 0
+    for node in (node for g in graphs for node in g.node):
+        if node.op_type != "MatMulNBits" or node.domain != "com.microsoft":
+            continue
+        attrs = _attrs(node)
+        if not _supported(node, attrs, float_inits):
+            continue
+        inputs = list(node.input[:3])
+        del node.input[:]
+        node.input.extend(inputs)
+        del node.attribute[:]
+        node.attribute.extend(onnx.helper.make_attribute(k, int(attrs.get(k, 4))) for k in ("K", "N", "bits", "block_size"))
+        node.op_type, node.domain = OP, DOMAIN
+        n += 1
     if n and not any(o.domain == DOMAIN for o in model.opset_import):
         model.opset_import.append(onnx.helper.make_opsetid(DOMAIN, 1))
     return n
@@ -129,26 +123,14 @@ def swapped_graph(path: Path) -> SwappedGraph | None:
     n = swap(model)
     if n == 0:
         return None
-    external = sum(int(kv.value) for t in _tensors(model.graph) if t.data_location == onnx.TensorProto.EXTERNAL
-                   for kv in t.external_data if kv.key == "length")
+    external = sum(int(kv.value) for g in _graphs(model.graph) for t in g.initializer
+                   if t.data_location == onnx.TensorProto.EXTERNAL for kv in t.external_data if kv.key == "length")
     if model.ByteSize() + external > PROTO_LIMIT:
         log.warning("%s: %.1f GB is too large to swap MatMulNBits for gondola.cpu::MatMulQ4 in memory; "
                     "onnxruntime's MatMulNBits runs", path, (model.ByteSize() + external) / 1e9)
         return None
     onnx.load_external_data_for_model(model, str(path.parent))
     return SwappedGraph(model.SerializeToString(), n)
-
-
-def _tensors(graph: Any):
-    import onnx
-
-    yield from graph.initializer
-    for node in graph.node:
-        for a in node.attribute:
-            if a.type == onnx.AttributeProto.TENSOR:
-                yield a.t
-            for sub in ([a.g] if a.type == onnx.AttributeProto.GRAPH else list(a.graphs)):
-                yield from _tensors(sub)
 
 
 def register(so: Any) -> None:

@@ -8,7 +8,7 @@
 //! Columns are split over the session's intra-op threads (KernelContext_ParallelFor).
 
 use std::ffi::{c_char, c_void, CStr, CString};
-use std::sync::atomic::{AtomicBool, AtomicPtr, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use ort_sys::{
     ONNXTensorElementDataType, OrtApi, OrtApiBase, OrtCustomOp,
@@ -24,13 +24,6 @@ pub const DOMAIN: &CStr = c"gondola.cpu";
 const OP_NAME: &CStr = c"MatMulQ4";
 /// Columns per ParallelFor task.
 const CHUNK: usize = 256;
-
-static API: AtomicPtr<OrtApi> = AtomicPtr::new(std::ptr::null_mut());
-
-fn api() -> Option<&'static OrtApi> {
-    // SAFETY: set once from onnxruntime's GetApi, which returns a static table.
-    unsafe { API.load(Ordering::Acquire).as_ref() }
-}
 
 /// A failure inside the op: the message onnxruntime reports, naming the input.
 struct OpError(String);
@@ -234,7 +227,7 @@ unsafe extern "system" fn create_kernel_v2(
 ) -> OrtStatusPtr {
     // SAFETY: onnxruntime passes its static API table (of the version this op declares); it is
     // never null, and without it no error status could be made.
-    let Some(api) = api_in.as_ref().or_else(api) else {
+    let Some(api) = api_in.as_ref() else {
         return OrtStatusPtr::default();
     };
     match create(api, info) {
@@ -354,7 +347,6 @@ pub unsafe extern "C" fn RegisterCustomOps(
         eprintln!("gondola.cpu: this onnxruntime does not offer C API version {API_VERSION} (needs onnxruntime >= 1.16)");
         return OrtStatusPtr::default();
     };
-    API.store(api_ptr as *mut OrtApi, Ordering::Release);
     let mut domain = std::ptr::null_mut();
     let mut steps = || -> Result<(), OpError> {
         check(

@@ -211,26 +211,6 @@ pub fn matmul(a: &[f32], m: usize, w: &Q4Weights, y: &mut [f32]) -> Result<()> {
     Ok(())
 }
 
-/// The dequantised weight, [K, N] row-major: the definition the kernels are tested against.
-pub fn dequantize(w: &Q4Weights) -> Vec<f32> {
-    let mut out = vec![0f32; w.k * w.n];
-    for n in 0..w.n {
-        for b in 0..w.blocks {
-            let s = w.scales[n * w.blocks + b];
-            let blob = &w.packed[(n * w.blocks + b) * BLOB..][..BLOB];
-            for (j, &byte) in blob.iter().enumerate() {
-                for (h, nib) in [(0, byte & 0x0F), (1, byte >> 4)] {
-                    let k = b * BLOCK + 2 * j + h;
-                    if k < w.k {
-                        out[k * w.n + n] = (i32::from(nib) - ZERO_POINT) as f32 * s;
-                    }
-                }
-            }
-        }
-    }
-    out
-}
-
 /// The same arithmetic as the AVX-512 kernel, lane by lane.
 fn portable_columns(row: &QuantizedRow, w: &Q4Weights, cols: Range<usize>, y: &mut [f32]) {
     for (out, c) in y.iter_mut().zip(cols) {
@@ -377,6 +357,26 @@ mod tests {
             .map(|_| 0.01 + rng.f32().abs() * 0.05)
             .collect();
         (packed, scales)
+    }
+
+    /// The dequantised weight, [K, N] row-major: the definition the kernels are tested against.
+    fn dequantize(w: &Q4Weights) -> Vec<f32> {
+        let mut out = vec![0f32; w.k * w.n];
+        for n in 0..w.n {
+            for b in 0..w.blocks {
+                let s = w.scales[n * w.blocks + b];
+                let blob = &w.packed[(n * w.blocks + b) * BLOB..][..BLOB];
+                for (j, &byte) in blob.iter().enumerate() {
+                    for (h, nib) in [(0, byte & 0x0F), (1, byte >> 4)] {
+                        let k = b * BLOCK + 2 * j + h;
+                        if k < w.k {
+                            out[k * w.n + n] = (i32::from(nib) - ZERO_POINT) as f32 * s;
+                        }
+                    }
+                }
+            }
+        }
+        out
     }
 
     /// y from the dequantised weight and the int8-rounded activations, in f64.
