@@ -6,6 +6,7 @@
 //! `tests/fusion_reference.py`.
 
 pub mod dbscan;
+pub mod decode_layer;
 pub mod error;
 pub mod geometry;
 pub mod pipeline;

@@ -2,7 +2,7 @@
 //! `com.microsoft.MatMulNBits` weight layout as it is (bits 4, block 32, symmetric, fp32 scales).
 //!
 //! Why: onnxruntime 1.32's MLAS kernel streams the weights at ~7 GB/s per core on the target
-//! AVX-512 CPU, well under memory speed (docs/bundle.md, "The int4 decode kernel on CPU"). This
+//! AVX-512 CPU, well under memory speed (docs/bundle.md, "The int4 decode kernels on CPU"). This
 //! kernel quantises the activation row to int8 per block (as MatMulNBits' accuracy_level 4 does)
 //! and multiplies with AVX-512 VNNI, four blocks per 64-byte load, prefetching ahead of the loads.
 //!

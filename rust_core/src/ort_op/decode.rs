@@ -1,0 +1,298 @@
+//! `gondola.cpu::DecodeLayerQ4` and `gondola.cpu::DecodeHeadQ4`: the decode branch of an int4
+//! `llm` graph as one op per decoder layer plus one for the final norm and lm_head
+//! (crate::decode_layer has the semantics). B = S = 1 only: the runtime puts them in the branch
+//! that runs for one position.
+//!
+//! DecodeLayerQ4 inputs: 0 hidden [1,1,H], 1 attention_mask int64 [1,L] (its sum is the number of
+//! visible rows), 2 position_ids int64 [1,1], 3/4 past key/value [1,kv,capacity,head_dim],
+//! 5/6 input/post-attention norm weights [H], then MatMulNBits B (uint8) and scales (float) for
+//! q, k, v (each followed by its bias [N]), o, gate, up, down, then the RoPE cos and sin tables
+//! [positions, head_dim/2]. Attributes: hidden_size, heads, kv_heads, head_dim,
+//! intermediate_size, epsilon. Outputs: 0 hidden [1,1,H], 1/2 present key/value — the past with
+//! row L-1 written; when the caller binds one buffer as both past and present (as the runtime's
+//! decoder does) only that row is written, otherwise the past is copied first.
+//!
+//! DecodeHeadQ4 inputs: 0 hidden [1,1,H], 1 norm weight [H], 2/3 lm_head B and scales;
+//! attributes hidden_size, vocab_size, epsilon. Outputs: 0 logits [1,1,V], 1 hidden_states
+//! [1,1,H] (after the norm).
+
+use std::ffi::CStr;
+use std::sync::Mutex;
+
+use ort_sys::{ONNXTensorElementDataType, OrtApi, OrtKernelContext, OrtKernelInfo};
+
+use super::{attr_f32, attr_size, input, output, OpError, OpKind, OpResult, OrtParallel, Tensor};
+use crate::decode_layer::{
+    decode_head, decode_layer, LayerCache, LayerDims, LayerWeights, Rope, Scratch,
+};
+use crate::q4_matmul::{Q4Weights, BLOCK};
+
+use ONNXTensorElementDataType::{
+    ONNX_TENSOR_ELEMENT_DATA_TYPE_FLOAT as F32, ONNX_TENSOR_ELEMENT_DATA_TYPE_INT64 as I64,
+    ONNX_TENSOR_ELEMENT_DATA_TYPE_UINT8 as U8,
+};
+
+/// The hidden state of one token of batch 1: [1, 1, H].
+unsafe fn one_token(api: &OrtApi, ctx: *mut OrtKernelContext, hidden: usize) -> OpResult<Tensor> {
+    let t = input(api, ctx, 0, "hidden", F32)?;
+    if t.shape != [1, 1, hidden as i64] {
+        return Err(OpError(format!(
+            "runs one token of batch 1: input hidden must be [1, 1, {hidden}], got {:?}",
+            t.shape
+        )));
+    }
+    Ok(t)
+}
+
+/// MatMulNBits weight `name` (B at `index`, scales at index + 1) with K = `k`; N from B's shape.
+unsafe fn q4_input<'a>(
+    api: &OrtApi,
+    ctx: *mut OrtKernelContext,
+    index: usize,
+    name: &str,
+    k: usize,
+) -> OpResult<Q4Weights<'a>> {
+    let b = input(api, ctx, index, &format!("{name}.B"), U8)?;
+    let scales = input(api, ctx, index + 1, &format!("{name}.scales"), F32)?;
+    let blocks = k.div_ceil(BLOCK) as i64;
+    let n = match b.shape.as_slice() {
+        [n, b1, 16] if *b1 == blocks && *n > 0 => *n as usize,
+        s => {
+            return Err(OpError(format!(
+                "input {name}.B must be [N, {blocks}, 16] for K={k}, got {s:?}"
+            )))
+        }
+    };
+    Q4Weights::new(b.slice::<u8>(), scales.slice::<f32>(), n, k)
+        .map_err(|e| OpError(format!("{name}: {e}")))
+}
+
+unsafe fn floats<'a>(
+    api: &OrtApi,
+    ctx: *mut OrtKernelContext,
+    index: usize,
+    name: &str,
+) -> OpResult<&'a [f32]> {
+    Ok(input(api, ctx, index, name, F32)?.slice::<f32>())
+}
+
+pub(crate) struct DecodeLayerQ4;
+
+pub(crate) struct LayerKernel {
+    api: &'static OrtApi,
+    dims: LayerDims,
+    scratch: Mutex<Scratch>,
+}
+
+impl OpKind for DecodeLayerQ4 {
+    const NAME: &'static CStr = c"DecodeLayerQ4";
+    const INPUTS: &'static [ONNXTensorElementDataType] = &[
+        F32, I64, I64, F32, F32, F32, F32, // hidden, mask, positions, past k/v, norms
+        U8, F32, F32, U8, F32, F32, U8, F32, F32, // q, k, v (+ bias)
+        U8, F32, U8, F32, U8, F32, U8, F32, // o, gate, up, down
+        F32, F32, // cos, sin
+    ];
+    const OUTPUTS: usize = 3;
+    type Kernel = LayerKernel;
+
+    unsafe fn create(api: &'static OrtApi, info: *const OrtKernelInfo) -> OpResult<LayerKernel> {
+        let dims = LayerDims {
+            hidden: attr_size(api, info, c"hidden_size")?,
+            heads: attr_size(api, info, c"heads")?,
+            kv_heads: attr_size(api, info, c"kv_heads")?,
+            head_dim: attr_size(api, info, c"head_dim")?,
+            intermediate: attr_size(api, info, c"intermediate_size")?,
+            eps: attr_f32(api, info, c"epsilon")?,
+        };
+        dims.check()?;
+        Ok(LayerKernel {
+            api,
+            dims,
+            scratch: Mutex::new(Scratch::default()),
+        })
+    }
+
+    unsafe fn compute(kernel: &LayerKernel, ctx: *mut OrtKernelContext) -> OpResult<()> {
+        let (api, d) = (kernel.api, &kernel.dims);
+        let h_in = one_token(api, ctx, d.hidden)?.slice::<f32>();
+        let mask = input(api, ctx, 1, "attention_mask", I64)?.slice::<i64>();
+        let positions = input(api, ctx, 2, "position_ids", I64)?;
+        let position = match (positions.shape.as_slice(), positions.slice::<i64>()) {
+            ([1, 1], &[p]) if p >= 0 => p as usize,
+            (s, v) => {
+                return Err(OpError(format!(
+                    "input position_ids must be one non-negative position [1, 1], got {s:?} {v:?}"
+                )))
+            }
+        };
+        let visible = mask.iter().sum::<i64>();
+        let past_k = input(api, ctx, 3, "past_key", F32)?;
+        let past_v = input(api, ctx, 4, "past_value", F32)?;
+        let cap = match past_k.shape.as_slice() {
+            [1, kv, cap, hd]
+                if *kv == d.kv_heads as i64 && *hd == d.head_dim as i64 && *cap > 0 =>
+            {
+                *cap as usize
+            }
+            s => {
+                return Err(OpError(format!(
+                    "input past_key must be [1, {}, capacity, {}], got {s:?}",
+                    d.kv_heads, d.head_dim
+                )))
+            }
+        };
+        if past_v.shape != past_k.shape {
+            return Err(OpError(format!(
+                "input past_value must match past_key {:?}, got {:?}",
+                past_k.shape, past_v.shape
+            )));
+        }
+        if visible < 1 || visible as usize > cap {
+            return Err(OpError(format!(
+                "input attention_mask sums to {visible}: expected 1..={cap} (the cache's capacity)"
+            )));
+        }
+        let (hd, q_width) = (d.head_dim, d.heads * d.head_dim);
+        let w = LayerWeights {
+            input_norm: floats(api, ctx, 5, "input_norm")?,
+            post_norm: floats(api, ctx, 6, "post_norm")?,
+            q: q4_input(api, ctx, 7, "q", d.hidden)?,
+            q_bias: floats(api, ctx, 9, "q.bias")?,
+            k: q4_input(api, ctx, 10, "k", d.hidden)?,
+            k_bias: floats(api, ctx, 12, "k.bias")?,
+            v: q4_input(api, ctx, 13, "v", d.hidden)?,
+            v_bias: floats(api, ctx, 15, "v.bias")?,
+            o: q4_input(api, ctx, 16, "o", q_width)?,
+            gate: q4_input(api, ctx, 18, "gate", d.hidden)?,
+            up: q4_input(api, ctx, 20, "up", d.hidden)?,
+            down: q4_input(api, ctx, 22, "down", d.intermediate)?,
+        };
+        let rope = Rope::new(
+            floats(api, ctx, 24, "cos")?,
+            floats(api, ctx, 25, "sin")?,
+            hd,
+        )?;
+
+        let h = output(api, ctx, 0, "hidden", &[1, 1, d.hidden as i64])?.slice_mut::<f32>();
+        h.copy_from_slice(h_in);
+        let mut caches = [past_k, past_v].into_iter().enumerate().map(|(i, past)| {
+            let present = output(
+                api,
+                ctx,
+                1 + i,
+                ["present_key", "present_value"][i],
+                &past.shape,
+            )?;
+            // One buffer bound as past and present: it already holds the past rows. Otherwise
+            // the past is copied (never read through `past` once `present` may alias it).
+            if present.data != past.data {
+                std::ptr::copy_nonoverlapping(
+                    past.data as *const f32,
+                    present.data as *mut f32,
+                    past.count,
+                );
+            }
+            Ok::<_, OpError>(present.slice_mut::<f32>())
+        });
+        let (key, value) = match (caches.next(), caches.next()) {
+            (Some(k), Some(v)) => (k?, v?),
+            _ => return Err(OpError("internal: two caches expected".into())),
+        };
+        let mut cache = LayerCache {
+            key,
+            value,
+            capacity: cap,
+        };
+        let mut scratch = kernel
+            .scratch
+            .lock()
+            .map_err(|_| OpError("scratch buffer poisoned by an earlier failure".into()))?;
+        let par = OrtParallel { api, ctx };
+        decode_layer(
+            &par,
+            d,
+            &w,
+            &rope,
+            position,
+            visible as usize,
+            h,
+            &mut cache,
+            &mut scratch,
+        )?;
+        Ok(())
+    }
+
+    fn api(kernel: &LayerKernel) -> &'static OrtApi {
+        kernel.api
+    }
+}
+
+pub(crate) struct DecodeHeadQ4;
+
+pub(crate) struct HeadKernel {
+    api: &'static OrtApi,
+    hidden: usize,
+    vocab: usize,
+    eps: f32,
+    scratch: Mutex<Scratch>,
+}
+
+impl OpKind for DecodeHeadQ4 {
+    const NAME: &'static CStr = c"DecodeHeadQ4";
+    const INPUTS: &'static [ONNXTensorElementDataType] = &[F32, F32, U8, F32];
+    const OUTPUTS: usize = 2;
+    type Kernel = HeadKernel;
+
+    unsafe fn create(api: &'static OrtApi, info: *const OrtKernelInfo) -> OpResult<HeadKernel> {
+        let eps = attr_f32(api, info, c"epsilon")?;
+        if !(eps.is_finite() && eps >= 0.0) {
+            return Err(OpError(format!(
+                "attribute epsilon must be finite and >= 0, got {eps}"
+            )));
+        }
+        Ok(HeadKernel {
+            api,
+            hidden: attr_size(api, info, c"hidden_size")?,
+            vocab: attr_size(api, info, c"vocab_size")?,
+            eps,
+            scratch: Mutex::new(Scratch::default()),
+        })
+    }
+
+    unsafe fn compute(kernel: &HeadKernel, ctx: *mut OrtKernelContext) -> OpResult<()> {
+        let api = kernel.api;
+        let h = one_token(api, ctx, kernel.hidden)?.slice::<f32>();
+        let norm = floats(api, ctx, 1, "norm")?;
+        let lm_head = q4_input(api, ctx, 2, "lm_head", kernel.hidden)?;
+        if lm_head.n() != kernel.vocab {
+            return Err(OpError(format!(
+                "input lm_head.B has N={}, vocab_size is {}",
+                lm_head.n(),
+                kernel.vocab
+            )));
+        }
+        let logits =
+            output(api, ctx, 0, "logits", &[1, 1, kernel.vocab as i64])?.slice_mut::<f32>();
+        let hidden =
+            output(api, ctx, 1, "hidden_states", &[1, 1, kernel.hidden as i64])?.slice_mut::<f32>();
+        let mut scratch = kernel
+            .scratch
+            .lock()
+            .map_err(|_| OpError("scratch buffer poisoned by an earlier failure".into()))?;
+        decode_head(
+            &OrtParallel { api, ctx },
+            h,
+            norm,
+            kernel.eps,
+            &lm_head,
+            hidden,
+            logits,
+            &mut scratch,
+        )?;
+        Ok(())
+    }
+
+    fn api(kernel: &HeadKernel) -> &'static OrtApi {
+        kernel.api
+    }
+}
