@@ -147,5 +147,6 @@ def ptv3_indices(
     """
 
 def q4_fast_path() -> bool:
-    """Whether the 4-bit decode matmul gondola.cpu::MatMulQ4 (this library's onnxruntime custom
-    op, see gondola_rt/planner/q4_kernel.py) runs its AVX-512 VNNI path on this CPU."""
+    """Whether the int4 decode kernels (this library's onnxruntime custom ops gondola.cpu::MatMulQ4,
+    DecodeLayerQ4 and DecodeHeadQ4, see gondola_rt/planner/q4_kernel.py) run their AVX-512 VNNI
+    path on this CPU."""

@@ -534,8 +534,8 @@ class Bundle:
     manifest: Manifest
     sessions: dict[str, Any]  # graph name -> onnxruntime.InferenceSession
     providers: ProviderChoice
-    # graph name -> MatMulNBits nodes running gondola.cpu::MatMulQ4 (gondola_rt/planner/q4_kernel.py)
-    cpu_kernels: dict[str, int] = field(default_factory=dict)
+    # graph name -> {Rust op: nodes} run in place of onnxruntime's (gondola_rt/planner/q4_kernel.py)
+    cpu_kernels: dict[str, dict[str, int]] = field(default_factory=dict)
 
     def session(self, graph: str) -> Any:
         try:
@@ -578,12 +578,13 @@ def load_bundle(
     providers: str | Sequence[str] | None = None,
     num_threads: int | None = None,
     graphs: Sequence[str] | None = None,
-    cpu_kernels: bool | None = None,
+    cpu_kernels: bool | str | None = None,
 ) -> Bundle:
     """Check the bundle at `path` (module docstring), then create one session per graph
-    (all listed graphs, or just `graphs`). On the CPU execution provider an int4 graph's
-    MatMulNBits nodes run the Rust kernel (gondola_rt/planner/q4_kernel.py) unless `cpu_kernels`
-    is False or GONDOLA_CPU_KERNELS=off; None: wherever this CPU has its fast path."""
+    (all listed graphs, or just `graphs`). On the CPU execution provider an int4 graph's decode
+    runs the Rust kernels (gondola_rt/planner/q4_kernel.py) at the level `cpu_kernels` names
+    (True: layers, False: off, or "layers" / "matmul" / "off"); None: GONDOLA_CPU_KERNELS's level
+    wherever this CPU has the kernels' fast path, off elsewhere."""
     root = Path(path)
     m = read_manifest(root)
     verify_files(root, m)
@@ -596,19 +597,17 @@ def load_bundle(
 
     from gondola_rt.planner import q4_kernel
 
-    if cpu_kernels is None:
-        cpu_kernels = q4_kernel.env_enabled() and q4_kernel.available()
-    swap_here = bool(cpu_kernels) and choice.providers[0] == CPU_PROVIDER
+    level = q4_kernel.level_of(cpu_kernels) if choice.providers[0] == CPU_PROVIDER else "off"
     sessions: dict[str, Any] = {}
-    swapped: dict[str, int] = {}
+    swapped: dict[str, dict[str, int]] = {}
     for g in wanted:
         spec = m.graphs[g]
         so = session_options(num_threads, mem_arena=g not in NO_ARENA_GRAPHS)
         source: str | bytes = str(root / spec.file)
-        if swap_here and spec.precision == "int4":
-            sg = q4_kernel.swapped_graph(root / spec.file)
+        if level != "off" and spec.precision == "int4":
+            sg = q4_kernel.swapped_graph(root / spec.file, level)
             if sg is not None:
-                source, swapped[g] = sg.model, sg.swapped
+                source, swapped[g] = sg.model, sg.ops
                 q4_kernel.register(so)
             del sg
         try:

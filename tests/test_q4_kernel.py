@@ -1,4 +1,4 @@
-"""gondola.cpu::MatMulQ4 (rust_core/src/ort_op.rs) inside real onnxruntime sessions, against
+"""gondola.cpu::MatMulQ4 (rust_core/src/ort_op/matmul_q4.rs) inside real onnxruntime sessions, against
 onnxruntime's own MatMulNBits on weights its quantiser made, and the in-memory swap that puts
 it into a graph (gondola_rt/planner/q4_kernel.py)."""
 
@@ -106,12 +106,15 @@ def test_swapped_graph_reads_external_data_in(tmp_path):
     onnx.save(model, str(path), save_as_external_data=True, all_tensors_to_one_file=True, location="g.onnx.data",
               size_threshold=0)
     sg = q4_kernel.swapped_graph(path)
-    assert sg is not None and sg.swapped == 1
+    assert sg is not None and sg.ops == {q4_kernel.OP: 1}
     so = ort.SessionOptions()
     q4_kernel.register(so)
     got = ort.InferenceSession(sg.model, so, providers=CPU).run(None, {"A": a})[0]
     assert float(np.abs(got - want).max()) <= 1e-5 * float(np.abs(want).max())
     assert q4_kernel.swapped_graph(_save(tmp_path / "plain.onnx", _plain_model())) is None
+    assert q4_kernel.swapped_graph(path, "off") is None
+    with pytest.raises(ValueError, match="level 'fast'"):
+        q4_kernel.swapped_graph(path, "fast")
 
 
 def _plain_model() -> onnx.ModelProto:
@@ -149,9 +152,15 @@ def test_bad_inputs_and_attributes_give_the_ops_message():
     assert y.shape == (1, 8) and np.allclose(y, -8 * a.sum(), rtol=1e-2)
 
 
-def test_env_switch():
-    assert q4_kernel.env_enabled({}) and q4_kernel.env_enabled({q4_kernel.ENV_VAR: "on"})
-    assert not q4_kernel.env_enabled({q4_kernel.ENV_VAR: "off"})
-    with pytest.raises(ValueError, match=r"GONDOLA_CPU_KERNELS='fast': expected on or off"):
-        q4_kernel.env_enabled({q4_kernel.ENV_VAR: "fast"})
+def test_env_switch_and_levels():
+    env = q4_kernel.ENV_VAR
+    assert q4_kernel.env_level({}) == q4_kernel.env_level({env: "on"}) == q4_kernel.env_level({env: "Layers"}) == "layers"
+    assert q4_kernel.env_level({env: "matmul"}) == "matmul"
+    assert q4_kernel.env_level({env: "off"}) == q4_kernel.env_level({env: "0"}) == "off"
+    with pytest.raises(ValueError, match=r"GONDOLA_CPU_KERNELS='fast': expected on, layers, matmul or off"):
+        q4_kernel.env_level({env: "fast"})
+    assert q4_kernel.level_of(True) == "layers" and q4_kernel.level_of(False) == "off"
+    assert q4_kernel.level_of("matmul") == "matmul"
+    with pytest.raises(ValueError, match=r"cpu_kernels='fast'"):
+        q4_kernel.level_of("fast")
     assert isinstance(_core.q4_fast_path(), bool)

@@ -54,7 +54,7 @@ class OnnxPlanner:
     """`Planner` over a model bundle directory. Sessions are created once, here."""
 
     def __init__(self, bundle_path: str | Path, *, max_new_tokens: int = 64, providers: str | Sequence[str] | None = None,
-                 num_threads: int | None = None, cpu_kernels: bool | None = None) -> None:
+                 num_threads: int | None = None, cpu_kernels: bool | str | None = None) -> None:
         if max_new_tokens < 1:
             raise ValueError(f"max_new_tokens must be >= 1, got {max_new_tokens}")
         self.max_new_tokens = int(max_new_tokens)

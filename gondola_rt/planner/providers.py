@@ -42,13 +42,13 @@ class ProviderReport:
     requested: tuple[str, ...]
     source: str
     sessions: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
-    # graph -> MatMulNBits nodes swapped for the Rust kernel gondola.cpu::MatMulQ4
-    cpu_kernels: Mapping[str, int] = field(default_factory=dict)
+    # graph -> {Rust op (gondola.cpu::...): nodes} run in place of onnxruntime's
+    cpu_kernels: Mapping[str, Mapping[str, int]] = field(default_factory=dict)
 
     def __str__(self) -> str:
         def one(g: str, s: tuple[str, ...]) -> str:
-            k = self.cpu_kernels.get(g)
-            return f"{g}: {s[0] if s else '?'}" + (f" + {k} gondola.cpu::MatMulQ4" if k else "")
+            ops = ", ".join(f"{n} gondola.cpu::{op}" for op, n in (self.cpu_kernels.get(g) or {}).items())
+            return f"{g}: {s[0] if s else '?'}" + (f" + {ops}" if ops else "")
 
         per = ", ".join(one(g, s) for g, s in self.sessions.items())
         return f"execution providers ({self.source}: {', '.join(self.requested)}): {per}"

@@ -1,6 +1,8 @@
-"""The int4 bundle's `llm` on the Rust decode kernel (gondola.cpu::MatMulQ4) against the same
-bundle on onnxruntime's MatMulNBits: same logits within float summation order, same greedy
-tokens, and the provider report says which graph runs it (gondola_rt/planner/q4_kernel.py)."""
+"""The int4 bundle's `llm` on the Rust decode kernels against the same bundle on onnxruntime's
+MatMulNBits, at both levels (gondola_rt/planner/q4_kernel.py): the decode branch fused to one
+gondola.cpu::DecodeLayerQ4 per layer (gondola_rt/planner/decode_fusion.py), and each MatMulNBits
+as gondola.cpu::MatMulQ4. Same logits within float summation order, same greedy tokens, and the
+provider report says what runs."""
 
 from __future__ import annotations
 
@@ -39,13 +41,18 @@ def _decode_logits(bundle) -> np.ndarray:
     return np.stack(out)
 
 
-def test_int4_llm_on_the_rust_kernel_matches_matmulnbits(tiny_bundle):
-    path = tiny_bundle("tiny-a", "int4")
-    ours = load_bundle(path, num_threads=1, graphs=["llm", "embed_tokens"], cpu_kernels=True)
+@pytest.mark.parametrize("preset", ["tiny-a", "tiny-b"])
+@pytest.mark.parametrize("level", ["layers", "matmul"])
+def test_int4_llm_on_the_rust_kernels_matches_matmulnbits(tiny_bundle, preset, level):
+    path = tiny_bundle(preset, "int4")
+    ours = load_bundle(path, num_threads=1, graphs=["llm", "embed_tokens"], cpu_kernels=level)
     ort_k = load_bundle(path, num_threads=1, graphs=["llm", "embed_tokens"], cpu_kernels=False)
     n_nbits = op_counts(onnx.load(str(path / "llm.onnx"), load_external_data=False))["MatMulNBits"]
-    assert ours.cpu_kernels == {"llm": n_nbits} and n_nbits > 0 and ort_k.cpu_kernels == {}
-    assert f"llm: CPUExecutionProvider + {n_nbits} gondola.cpu::MatMulQ4" in str(ours.provider_report())
+    layers = ours.manifest.llm.num_layers
+    want_ops = {"DecodeLayerQ4": layers, "DecodeHeadQ4": 1} if level == "layers" else {"MatMulQ4": n_nbits}
+    assert ours.cpu_kernels == {"llm": want_ops} and n_nbits == 7 * layers + 1 and ort_k.cpu_kernels == {}
+    report = ", ".join(f"{n} gondola.cpu::{op}" for op, n in want_ops.items())
+    assert f"llm: CPUExecutionProvider + {report}" in str(ours.provider_report())
     got, want = _decode_logits(ours), _decode_logits(ort_k)
     scale = float(np.abs(want).max())
     np.testing.assert_allclose(got[0], want[0], atol=1e-6 * scale)  # prefill: the int8 branch, identical
@@ -53,17 +60,20 @@ def test_int4_llm_on_the_rust_kernel_matches_matmulnbits(tiny_bundle):
     assert (got.argmax(-1) == want.argmax(-1)).all()
 
 
-def test_planner_tokens_are_the_same_on_either_kernel(tiny_bundle):
+def test_planner_tokens_are_the_same_on_every_kernel(tiny_bundle):
     path = tiny_bundle("tiny-a", "int4")
     runs = {k: OnnxPlanner(path, max_new_tokens=16, num_threads=1, cpu_kernels=k).generate(
-        "put the red cube in the blue bowl", [], _obs(3)) for k in (True, False)}
-    assert runs[True].token_ids == runs[False].token_ids and runs[True].new_tokens >= 1
+        "put the red cube in the blue bowl", [], _obs(3)) for k in ("layers", "matmul", "off")}
+    assert runs["layers"].token_ids == runs["off"].token_ids == runs["matmul"].token_ids
+    assert runs["layers"].new_tokens >= 1
 
 
 def test_default_follows_the_cpu_and_the_env_switch(tiny_bundle, monkeypatch):
     path = tiny_bundle("tiny-a", "int4")
     default = load_bundle(path, num_threads=1, graphs=["llm"])
     assert bool(default.cpu_kernels) == q4_kernel.available()
+    monkeypatch.setenv(q4_kernel.ENV_VAR, "matmul")
+    assert set(load_bundle(path, num_threads=1, graphs=["llm"]).cpu_kernels.get("llm", {})) <= {"MatMulQ4"}
     monkeypatch.setenv(q4_kernel.ENV_VAR, "off")
     assert load_bundle(path, num_threads=1, graphs=["llm"]).cpu_kernels == {}
     # other precisions have no MatMulNBits: nothing is parsed or swapped
@@ -71,3 +81,5 @@ def test_default_follows_the_cpu_and_the_env_switch(tiny_bundle, monkeypatch):
     monkeypatch.setenv(q4_kernel.ENV_VAR, "sometimes")
     with pytest.raises(ValueError, match="GONDOLA_CPU_KERNELS='sometimes'"):
         load_bundle(path, num_threads=1, graphs=["llm"])
+    with pytest.raises(ValueError, match="cpu_kernels='fast'"):
+        load_bundle(path, num_threads=1, graphs=["llm"], cpu_kernels="fast")
