@@ -30,12 +30,16 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 PRESET = "sa2va-1b"
 QUANTS = ("fp32", "int8", "int4")
-# int4-mlas: the int4 bundle with onnxruntime's own MatMulNBits kernel (GONDOLA_CPU_KERNELS=off);
-# int4: as the runtime runs it on this CPU, MatMulNBits swapped for gondola.cpu::MatMulQ4
-ENGINES = ("torch", "fp32", "int8", "int4-mlas", "int4")
-BUNDLE_OF = {"fp32": "fp32", "int8": "int8", "int4-mlas": "int4", "int4": "int4"}
+# The int4 bundle three ways (gondola_rt/planner/q4_kernel.py): int4-mlas, onnxruntime's own
+# MatMulNBits (GONDOLA_CPU_KERNELS=off); int4-matmul, each MatMulNBits as gondola.cpu::MatMulQ4;
+# int4, as the runtime runs it on this CPU (the decode branch fused to gondola.cpu::DecodeLayerQ4).
+ENGINES = ("torch", "fp32", "int8", "int4-mlas", "int4-matmul", "int4")
+# all six together would peak near this VM's 23.6 GiB: the default leaves int4-matmul out
+DEFAULT_ENGINES = ("torch", "fp32", "int8", "int4-mlas", "int4")
+BUNDLE_OF = {"fp32": "fp32", "int8": "int8", "int4-mlas": "int4", "int4-matmul": "int4", "int4": "int4"}
+CPU_KERNELS = {"int4-mlas": "off", "int4-matmul": "matmul"}  # the others: the runtime's default
 LABELS = {"torch": "torch eager fp32", "fp32": "ORT fp32", "int8": "ORT int8", "int4-mlas": "ORT int4 (MLAS MatMulNBits)",
-          "int4": "ORT int4 (Rust MatMulQ4)"}
+          "int4-matmul": "ORT int4 (Rust MatMulQ4)", "int4": "ORT int4 (Rust DecodeLayerQ4)"}
 VIEWS, HEIGHT, WIDTH = 3, 480, 640
 PHRASES = 2  # [SEG] phrases segmented in the planning step (object + location)
 WARM_TOKENS = 2  # decode tokens of each step left out of the per-token figure
@@ -210,7 +214,7 @@ class OrtEngine:
 
         self.name = name
         self.planner = OnnxPlanner(bundle, num_threads=threads, providers="cpu",
-                                   cpu_kernels=False if name == "int4-mlas" else None)
+                                   cpu_kernels=CPU_KERNELS.get(name))
         self.cpu_kernels = dict(self.planner.bundle.cpu_kernels)
         self.llm_path = Path(bundle) / self.planner.manifest.graphs["llm"].file
         self.weight_bytes = onnx_weight_bytes(self.llm_path)
@@ -566,8 +570,9 @@ def report(machine: dict, results: list[dict], load_start: str, load_end: str) -
             lines.append(f"| {LABELS[n]} | {wb / 1e9:.3f} GB | {bound:.1f} | {tok:.1f} | {1e3 / tok:.1f} | "
                          f"{100 * bound / tok:.0f} % | {100 * rbound / tok:.0f} % | {x} |")
         swapped = {n: e[n].get("cpu_kernels") for n in names if e[n].get("cpu_kernels")}
-        lines += ["", "Rust kernel: " + ("; ".join(f"{LABELS[n]}: {', '.join(f'{g} {k} MatMulNBits → MatMulQ4' for g, k in v.items())}"
-                                                for n, v in swapped.items()) or "not used (no AVX-512 VNNI here)")]
+        lines += ["", "Rust kernels: " + ("; ".join(
+            f"{LABELS[n]}: " + ", ".join(f"{g} " + " + ".join(f"{k} {op}" for op, k in ops.items()) for g, ops in v.items())
+            for n, v in swapped.items()) or "not used (no AVX-512 VNNI here)")]
         if res["agreement"]:
             lines += ["", "| vs torch (warm-up round) | vision cosine | prefill logits cosine | top-1 agree | "
                       "[SEG] hidden cosine | mask IoU (min) |", "|---|---|---|---|---|---|"]
@@ -621,7 +626,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="thread counts, one run each (default 1 2)")
     ap.add_argument("--tokens", type=int, default=16, help="teacher-forced decode tokens per step (default 16)")
     ap.add_argument("--repeats", type=int, default=2, help="timed rounds after the warm-up round (default 2)")
-    ap.add_argument("--engines", default=",".join(ENGINES), help=f"comma-separated subset of {','.join(ENGINES)}")
+    ap.add_argument("--engines", default=",".join(DEFAULT_ENGINES),
+                    help=f"comma-separated subset of {','.join(ENGINES)} (default {','.join(DEFAULT_ENGINES)})")
     ap.add_argument("--out", type=Path, default=ROOT / "results" / "bench_planner.json", help="JSON results")
     ap.add_argument("--markdown", type=Path, help="also write the report here")
     ap.add_argument("--prepare-only", action="store_true", help="build the checkpoint and bundles, measure nothing")
