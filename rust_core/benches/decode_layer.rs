@@ -3,11 +3,13 @@
 //! positions: the difference is the attention over the cache. Compare the weight bytes with the
 //! machine's bandwidth (`python bench/planner.py` measures the whole step against its baselines).
 
+mod common;
+
+use common::Weight;
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use gondola_core::decode_layer::{
     decode_layer, LayerCache, LayerDims, LayerWeights, Rope, Scratch, Serial,
 };
-use gondola_core::q4_matmul::{Q4Weights, BLOCK};
 use std::hint::black_box;
 
 const HIDDEN: usize = 896;
@@ -17,38 +19,6 @@ const HEAD_DIM: usize = 64;
 const MLP: usize = 4864;
 const LAYERS: usize = 24;
 const CAPACITY: usize = 1024;
-
-struct Weight {
-    packed: Vec<u8>,
-    scales: Vec<f32>,
-    n: usize,
-    k: usize,
-}
-
-impl Weight {
-    fn new(k: usize, n: usize, seed: u64) -> Self {
-        let blocks = k.div_ceil(BLOCK);
-        let mut s = seed;
-        let packed = (0..n * blocks * BLOCK / 2)
-            .map(|_| {
-                s = s
-                    .wrapping_mul(6364136223846793005)
-                    .wrapping_add(1442695040888963407);
-                (s >> 56) as u8
-            })
-            .collect();
-        Self {
-            packed,
-            scales: vec![0.002; n * blocks],
-            n,
-            k,
-        }
-    }
-
-    fn view(&self) -> Q4Weights<'_> {
-        Q4Weights::new(&self.packed, &self.scales, self.n, self.k).expect("weight")
-    }
-}
 
 fn bench(c: &mut Criterion) {
     let d = LayerDims {
@@ -64,21 +34,17 @@ fn bench(c: &mut Criterion) {
         .map(|l| {
             let s = l * 8;
             [
-                Weight::new(HIDDEN, q_w, s),
-                Weight::new(HIDDEN, kv_w, s + 1),
-                Weight::new(HIDDEN, kv_w, s + 2),
-                Weight::new(q_w, HIDDEN, s + 3),
-                Weight::new(HIDDEN, MLP, s + 4),
-                Weight::new(HIDDEN, MLP, s + 5),
-                Weight::new(MLP, HIDDEN, s + 6),
+                Weight::new(HIDDEN, q_w, s, 0.002),
+                Weight::new(HIDDEN, kv_w, s + 1, 0.002),
+                Weight::new(HIDDEN, kv_w, s + 2, 0.002),
+                Weight::new(q_w, HIDDEN, s + 3, 0.002),
+                Weight::new(HIDDEN, MLP, s + 4, 0.002),
+                Weight::new(HIDDEN, MLP, s + 5, 0.002),
+                Weight::new(MLP, HIDDEN, s + 6, 0.002),
             ]
         })
         .collect();
-    let bytes: usize = layers
-        .iter()
-        .flatten()
-        .map(|w| w.packed.len() + 4 * w.scales.len())
-        .sum();
+    let bytes: usize = layers.iter().flatten().map(Weight::bytes).sum();
     let ones = vec![1f32; HIDDEN];
     let bias = vec![0.01f32; q_w];
     let positions = 4096;

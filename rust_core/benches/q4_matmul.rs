@@ -4,39 +4,16 @@
 //! machine's copy bandwidth (`python bench/planner.py` measures both in one run).
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
-use gondola_core::q4_matmul::{gemv_columns, Q4Weights, QuantizedRow, BLOCK};
+mod common;
+
+use common::Weight;
+use gondola_core::q4_matmul::{gemv_columns, QuantizedRow};
 use std::hint::black_box;
 
 const HIDDEN: usize = 896;
 const KV: usize = 128;
 const MLP: usize = 4864;
 const VOCAB: usize = 151936;
-
-struct Weight {
-    packed: Vec<u8>,
-    scales: Vec<f32>,
-    n: usize,
-    k: usize,
-}
-
-fn weight(n: usize, k: usize, seed: u64) -> Weight {
-    let blocks = k.div_ceil(BLOCK);
-    let mut s = seed;
-    let packed = (0..n * blocks * BLOCK / 2)
-        .map(|_| {
-            s = s
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (s >> 56) as u8
-        })
-        .collect();
-    Weight {
-        packed,
-        scales: vec![0.01; n * blocks],
-        n,
-        k,
-    }
-}
 
 fn bench(c: &mut Criterion) {
     let mut weights = Vec::new();
@@ -53,14 +30,11 @@ fn bench(c: &mut Criterion) {
         .into_iter()
         .enumerate()
         {
-            weights.push(weight(n, k, layer * 8 + i as u64));
+            weights.push(Weight::new(k, n, layer * 8 + i as u64, 0.01));
         }
     }
-    weights.push(weight(VOCAB, HIDDEN, 999));
-    let bytes: usize = weights
-        .iter()
-        .map(|w| w.packed.len() + 4 * w.scales.len())
-        .sum();
+    weights.push(Weight::new(HIDDEN, VOCAB, 999, 0.01));
+    let bytes: usize = weights.iter().map(Weight::bytes).sum();
     let a_hidden: Vec<f32> = (0..HIDDEN).map(|i| (i as f32 * 0.37).sin()).collect();
     let a_mlp: Vec<f32> = (0..MLP).map(|i| (i as f32 * 0.11).cos()).collect();
     let mut row_h = QuantizedRow::new();
@@ -72,7 +46,7 @@ fn bench(c: &mut Criterion) {
     group.bench_function("decode_token_qwen2.5_0.5b_1_thread", |b| {
         b.iter(|| {
             for w in &weights {
-                let q = Q4Weights::new(&w.packed, &w.scales, w.n, w.k).expect("weight");
+                let q = w.view();
                 let row = if w.k == HIDDEN {
                     row_h.quantize(black_box(&a_hidden));
                     &row_h

@@ -711,6 +711,7 @@ fn exp(x: f32) -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::q4_matmul::tests::Lcg;
     use crate::q4_matmul::BLOCK;
 
     #[test]
@@ -785,17 +786,6 @@ mod tests {
                     );
                 }
             }
-        }
-    }
-
-    struct Lcg(u64);
-    impl Lcg {
-        fn f32(&mut self) -> f32 {
-            self.0 = self
-                .0
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            ((self.0 >> 33) % 20001) as f32 / 10000.0 - 1.0
         }
     }
 

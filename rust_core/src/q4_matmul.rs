@@ -333,19 +333,21 @@ mod avx512 {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
-    struct Lcg(u64);
+    /// A seeded LCG: the tests' inputs, reproducible without a dependency.
+    pub(crate) struct Lcg(pub u64);
     impl Lcg {
-        fn next(&mut self) -> u64 {
+        pub fn next(&mut self) -> u64 {
             self.0 = self
                 .0
                 .wrapping_mul(6364136223846793005)
                 .wrapping_add(1442695040888963407);
             self.0 >> 33
         }
-        fn f32(&mut self) -> f32 {
+        /// Uniform in [-1, 1], in steps of 1e-4.
+        pub fn f32(&mut self) -> f32 {
             (self.next() % 20001) as f32 / 10000.0 - 1.0
         }
     }

@@ -1,0 +1,40 @@
+//! Random MatMulNBits weights for the int4 benches (q4_matmul.rs, decode_layer.rs).
+
+use gondola_core::q4_matmul::{Q4Weights, BLOCK};
+
+/// One [K, N] 4-bit weight in MatMulNBits' layout: seeded nibbles, one scale for every block.
+pub struct Weight {
+    pub packed: Vec<u8>,
+    pub scales: Vec<f32>,
+    pub n: usize,
+    pub k: usize,
+}
+
+impl Weight {
+    pub fn new(k: usize, n: usize, seed: u64, scale: f32) -> Self {
+        let blocks = k.div_ceil(BLOCK);
+        let mut s = seed;
+        let packed = (0..n * blocks * BLOCK / 2)
+            .map(|_| {
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                (s >> 56) as u8
+            })
+            .collect();
+        Self {
+            packed,
+            scales: vec![scale; n * blocks],
+            n,
+            k,
+        }
+    }
+
+    pub fn view(&self) -> Q4Weights<'_> {
+        Q4Weights::new(&self.packed, &self.scales, self.n, self.k).expect("weight")
+    }
+
+    pub fn bytes(&self) -> usize {
+        self.packed.len() + 4 * self.scales.len()
+    }
+}
