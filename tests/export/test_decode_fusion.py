@@ -20,9 +20,9 @@ from gondola_rt.planner import decode_fusion, q4_kernel
 CPU = ["CPUExecutionProvider"]
 
 
-def _session(model: bytes | str, *, kernels: bool) -> ort.InferenceSession:
+def _session(model: bytes | str, *, kernels: bool, threads: int = 1) -> ort.InferenceSession:
     so = ort.SessionOptions()
-    so.intra_op_num_threads = 1
+    so.intra_op_num_threads = threads
     if kernels:
         q4_kernel.register(so)
     return ort.InferenceSession(model, so, providers=CPU)
@@ -41,14 +41,14 @@ def _feeds(m, capacity: int, past: int, rng) -> dict[str, np.ndarray]:
     return feeds
 
 
-@pytest.mark.parametrize("preset", ["tiny-a", "tiny-b"])
-def test_presents_are_the_past_with_one_row_written_when_not_bound_in_place(tiny_bundle, preset):
+@pytest.mark.parametrize("preset,threads", [("tiny-a", 1), ("tiny-b", 1), ("tiny-b", 2)])
+def test_presents_are_the_past_with_one_row_written_when_not_bound_in_place(tiny_bundle, preset, threads):
     path = tiny_bundle(preset, "int4")
     m = read_manifest(path).llm
     fused = q4_kernel.swapped_graph(path / "llm.onnx", "layers")
     assert fused is not None and fused.ops == {"DecodeLayerQ4": m.num_layers, "DecodeHeadQ4": 1}
     feeds = _feeds(m, capacity=12, past=7, rng=np.random.default_rng(1))
-    got = _session(fused.model, kernels=True).run(None, feeds)
+    got = _session(fused.model, kernels=True, threads=threads).run(None, feeds)  # 2: KV heads in parallel
     want = _session(str(path / "llm.onnx"), kernels=False).run(None, feeds)
     scale = float(np.abs(want[0]).max())
     assert float(np.abs(got[0] - want[0]).max()) <= 1e-4 * scale  # logits
