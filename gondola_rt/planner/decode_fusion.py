@@ -18,7 +18,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-DOMAIN = "gondola.cpu"
+from gondola_rt.planner.q4_kernel import DOMAIN, float_initializers, node_attrs, supported
+
 LAYER_OP, HEAD_OP = "DecodeLayerQ4", "DecodeHeadQ4"
 DECODE_BRANCH = "decode"  # export/quantize.py's name for the one-position branch
 ROLES = ("q", "k", "v", "o", "gate", "up", "down")
@@ -28,21 +29,12 @@ class NotFusable(ValueError):
     """The decode branch is not of the form the fused ops compute; says where it differs."""
 
 
-@dataclass(frozen=True)
-class Fused:
-    layers: int
-    heads: int
-    kv_heads: int
-    head_dim: int
-
-
 class _Graph:
     """Producer / consumer / constant lookups over one graph."""
 
     def __init__(self, g: Any) -> None:
         from onnx import numpy_helper
 
-        self.g = g
         self.producer = {o: n for n in g.node for o in n.output}
         self.consumers: dict[str, list[Any]] = {}
         for n in g.node:
@@ -55,8 +47,10 @@ class _Graph:
         self._np = numpy_helper
 
     def const(self, name: str):
+        from onnx import TensorProto
+
         t = self.tensors.get(name)
-        if t is None or t.data_location == 1:  # external data is not read here
+        if t is None or t.data_location == TensorProto.EXTERNAL:  # external data is not read here
             return None
         return self._np.to_array(t)
 
@@ -89,12 +83,6 @@ class _Graph:
         if b in self.tensors and a not in self.tensors:
             return b, a
         raise NotFusable(f"{node.name}: expected exactly one constant input")
-
-
-def _attrs(node: Any) -> dict[str, Any]:
-    import onnx
-
-    return {a.name: onnx.helper.get_attribute_value(a) for a in node.attribute}
 
 
 def _norm(gr: _Graph, name: str) -> tuple[str, float]:
@@ -147,7 +135,7 @@ def _rotary(gr: _Graph, add: Any, rope: _Rope, q_width: int, kv_width: int) -> N
     """Checks the RotaryEmbedding after a q/k bias Add; the first one fixes the tables (and so
     head_dim), every later one must use the same."""
     rot = gr.only_consumer(add.output[0], "RotaryEmbedding")
-    if _attrs(rot).get("interleaved", 0) != 0 or rot.input[1] != "position_ids":
+    if node_attrs(rot).get("interleaved", 0) != 0 or rot.input[1] != "position_ids":
         raise NotFusable(f"{rot.name}: expected rotate-half RoPE at position_ids")
     if not rope.cos:
         table = gr.const(rot.input[2])
@@ -184,10 +172,10 @@ def _layer_weights(gr: _Graph, i: int, mm: list[Any], rope: _Rope, q_width: int,
     return [in_norm, post_norm, *qkv, *rest], eps
 
 
-def fuse(model: Any, supported: Any) -> Fused | None:
-    """Rewrites `model`'s decode branch in place; None when it has none. `supported(node, attrs)`
-    says whether a MatMulNBits node is of the form the Rust kernel reads. Raises NotFusable
-    (the model untouched) when the branch differs from the form in the module docstring. The
+def fuse(model: Any) -> int | None:
+    """Rewrites `model`'s decode branch in place and returns how many layers it fused; None when
+    it has no such branch. Raises NotFusable (the model untouched) when the branch differs from
+    the form in the module docstring, its MatMulNBits included (q4_kernel.supported). The
     residual wiring and the attention between the checked parts are taken as
     export/onnx_graphs.py::LLMGraph writes them; the tests compare the fused graph's outputs
     with the branch's."""
@@ -207,10 +195,12 @@ def fuse(model: Any, supported: Any) -> Fused | None:
     mm = [n for n in attr.g.node if n.op_type == "MatMulNBits"]
     if len(mm) != 7 * layers + 1:
         raise NotFusable(f"{len(mm)} MatMulNBits nodes for {layers} layers: expected {7 * layers + 1}")
-    for n in mm:
-        if not supported(n, _attrs(n)):
+    float_inits = float_initializers(model)
+    mm_attrs = [node_attrs(n) for n in mm]
+    for n, a in zip(mm, mm_attrs):
+        if not supported(n, a, float_inits):
             raise NotFusable(f"{n.name}: a MatMulNBits form the Rust kernel does not read")
-    kn = [(_attrs(n)["K"], _attrs(n)["N"]) for n in mm]
+    kn = [(a["K"], a["N"]) for a in mm_attrs]
     hidden, q_width = kn[0]
     kv_width, inter = kn[1][1], kn[4][1]
     shapes = [(hidden, q_width), (hidden, kv_width), (hidden, kv_width), (q_width, hidden),
@@ -251,4 +241,4 @@ def fuse(model: Any, supported: Any) -> Fused | None:
     attr.g.CopyFrom(helper.make_graph(nodes, DECODE_BRANCH, [], list(attr.g.output), inits))
     if not any(o.domain == DOMAIN for o in model.opset_import):
         model.opset_import.append(onnx.helper.make_opsetid(DOMAIN, 1))
-    return Fused(layers, q_width // rope.head_dim, kv_width // rope.head_dim, rope.head_dim)
+    return layers

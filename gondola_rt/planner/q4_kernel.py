@@ -68,7 +68,7 @@ def library_path() -> str:
     return str(_core.__file__)
 
 
-def _attrs(node: Any) -> dict[str, Any]:
+def node_attrs(node: Any) -> dict[str, Any]:
     import onnx
 
     return {a.name: onnx.helper.get_attribute_value(a) for a in node.attribute}
@@ -86,14 +86,14 @@ def _graphs(graph: Any) -> list[Any]:
     return out
 
 
-def _supported(node: Any, attrs: dict[str, Any], float_inits: set[str]) -> bool:
+def supported(node: Any, attrs: dict[str, Any], float_inits: set[str]) -> bool:
     """A MatMulNBits node of the one form MatMulQ4 computes."""
     extra = [i for i in node.input[3:] if i]
     return (attrs.get("bits", 4) == 4 and attrs.get("block_size") == 32 and not extra and len(node.input) >= 3
             and node.input[2] in float_inits and "K" in attrs and "N" in attrs)
 
 
-def _float_inits(model: Any) -> set[str]:
+def float_initializers(model: Any) -> set[str]:
     import onnx
 
     return {t.name for g in _graphs(model.graph) for t in g.initializer if t.data_type == onnx.TensorProto.FLOAT}
@@ -104,13 +104,13 @@ def swap(model: Any) -> int:
     gondola.cpu::MatMulQ4; returns how many."""
     import onnx
 
-    float_inits = _float_inits(model)
+    float_inits = float_initializers(model)
     n = 0
     for node in (node for g in _graphs(model.graph) for node in g.node):
         if node.op_type != "MatMulNBits" or node.domain != "com.microsoft":
             continue
-        attrs = _attrs(node)
-        if not _supported(node, attrs, float_inits):
+        attrs = node_attrs(node)
+        if not supported(node, attrs, float_inits):
             continue
         inputs = list(node.input[:3])
         del node.input[:]
@@ -129,15 +129,12 @@ def fuse_layers(model: Any, where: Any = "") -> dict[str, int]:
     none, or when it is of another form (logged; the model is then untouched)."""
     from gondola_rt.planner import decode_fusion
 
-    float_inits = _float_inits(model)
     try:
-        fused = decode_fusion.fuse(model, lambda node, attrs: _supported(node, attrs, float_inits))
+        layers = decode_fusion.fuse(model)
     except decode_fusion.NotFusable as e:
         log.warning("%s: the decode branch stays as onnxruntime nodes (%s)", where, e)
         return {}
-    if fused is None:
-        return {}
-    return {decode_fusion.LAYER_OP: fused.layers, decode_fusion.HEAD_OP: 1}
+    return {decode_fusion.LAYER_OP: layers, decode_fusion.HEAD_OP: 1} if layers else {}
 
 
 @dataclass(frozen=True)

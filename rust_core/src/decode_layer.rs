@@ -135,13 +135,7 @@ impl LayerDims {
                 format!("heads must be a multiple of kv_heads and head_dim even: {d:?}"),
             ));
         }
-        if !(d.eps.is_finite() && d.eps >= 0.0) {
-            return Err(CoreError::input(
-                "epsilon",
-                format!("must be finite and >= 0, got {}", d.eps),
-            ));
-        }
-        Ok(())
+        check_eps(d.eps)
     }
 
     fn q_width(&self) -> usize {
@@ -151,6 +145,17 @@ impl LayerDims {
     fn kv_width(&self) -> usize {
         self.kv_heads * self.head_dim
     }
+}
+
+/// RMSNorm's epsilon must be finite and >= 0.
+pub fn check_eps(eps: f32) -> Result<()> {
+    if !(eps.is_finite() && eps >= 0.0) {
+        return Err(CoreError::input(
+            "epsilon",
+            format!("must be finite and >= 0, got {eps}"),
+        ));
+    }
+    Ok(())
 }
 
 /// One layer's weights, borrowed.
@@ -397,14 +402,14 @@ pub fn decode_head(
     lm_head: &Q4Weights,
     hidden: &mut [f32],
     logits: &mut [f32],
-    s: &mut Scratch,
+    row: &mut QuantizedRow,
 ) -> Result<()> {
     expect_len("norm", norm.len(), h.len())?;
     expect_len("hidden_states", hidden.len(), h.len())?;
     expect_shape("lm_head", lm_head, h.len(), logits.len())?;
     rms_norm(h, norm, eps, hidden);
-    s.row.quantize(hidden);
-    gemv(par, &s.row, lm_head, logits)
+    row.quantize(hidden);
+    gemv(par, row, lm_head, logits)
 }
 
 fn project(
@@ -673,7 +678,7 @@ fn silu_mul(gate: &mut [f32], up: &[f32]) {
 }
 
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx2,fma")]
+#[target_feature(enable = "avx512f,fma")]
 unsafe fn silu_mul_wide(gate: &mut [f32], up: &[f32]) {
     silu_mul_body(gate, up);
 }

@@ -825,7 +825,7 @@ fn ptv3_indices<'py>(
     Ok(d)
 }
 
-/// Whether the 4-bit decode matmul (`gondola.cpu::MatMulQ4`) runs its AVX-512 VNNI path here.
+/// Whether the int4 decode kernels (`gondola.cpu::MatMulQ4`, `DecodeLayerQ4`, `DecodeHeadQ4`) run their AVX-512 VNNI path here.
 #[pyfunction]
 fn q4_fast_path() -> bool {
     crate::q4_matmul::fast_path_available()

@@ -71,7 +71,7 @@ def test_a_branch_of_another_form_keeps_its_nodes_and_gets_matmulq4(tiny_bundle,
     next(a for a in rot.attribute if a.name == "interleaved").i = 1
     before = model.SerializeToString()
     with pytest.raises(decode_fusion.NotFusable, match="rotate-half RoPE"):
-        decode_fusion.fuse(model, lambda node, attrs: True)
+        decode_fusion.fuse(model)
     assert model.SerializeToString() == before  # untouched
     onnx.save(model, str(tmp_path / "llm.onnx"))
     with caplog.at_level(logging.WARNING, logger=q4_kernel.__name__):
@@ -83,7 +83,7 @@ def test_a_branch_of_another_form_keeps_its_nodes_and_gets_matmulq4(tiny_bundle,
 def test_graphs_without_a_decode_branch_are_left_alone(tiny_bundle):
     int8 = onnx.load(str(tiny_bundle("tiny-a", "int8") / "llm.onnx"))
     before = int8.SerializeToString()
-    assert decode_fusion.fuse(int8, lambda node, attrs: True) is None
+    assert decode_fusion.fuse(int8) is None
     assert int8.SerializeToString() == before
 
 

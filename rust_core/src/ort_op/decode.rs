@@ -23,9 +23,9 @@ use ort_sys::{ONNXTensorElementDataType, OrtApi, OrtKernelContext, OrtKernelInfo
 
 use super::{attr_f32, attr_size, input, output, OpError, OpKind, OpResult, OrtParallel, Tensor};
 use crate::decode_layer::{
-    decode_head, decode_layer, LayerCache, LayerDims, LayerWeights, Rope, Scratch,
+    check_eps, decode_head, decode_layer, LayerCache, LayerDims, LayerWeights, Rope, Scratch,
 };
-use crate::q4_matmul::{Q4Weights, BLOCK};
+use crate::q4_matmul::{Q4Weights, QuantizedRow, BLOCK};
 
 use ONNXTensorElementDataType::{
     ONNX_TENSOR_ELEMENT_DATA_TYPE_FLOAT as F32, ONNX_TENSOR_ELEMENT_DATA_TYPE_INT64 as I64,
@@ -65,6 +65,27 @@ unsafe fn q4_input<'a>(
     };
     Q4Weights::new(b.slice::<u8>(), scales.slice::<f32>(), n, k)
         .map_err(|e| OpError(format!("{name}: {e}")))
+}
+
+/// Output `index`, the past cache with the new row to be written: one buffer bound as past and
+/// present already holds the past rows; otherwise the past is copied in (and never read through
+/// `past` afterwards, since `present` may alias it).
+unsafe fn present<'a>(
+    api: &OrtApi,
+    ctx: *mut OrtKernelContext,
+    index: usize,
+    name: &str,
+    past: &Tensor,
+) -> OpResult<&'a mut [f32]> {
+    let present = output(api, ctx, index, name, &past.shape)?;
+    if present.data != past.data {
+        std::ptr::copy_nonoverlapping(
+            past.data as *const f32,
+            present.data as *mut f32,
+            past.count,
+        );
+    }
+    Ok(present.slice_mut::<f32>())
 }
 
 unsafe fn floats<'a>(
@@ -175,29 +196,8 @@ impl OpKind for DecodeLayerQ4 {
 
         let h = output(api, ctx, 0, "hidden", &[1, 1, d.hidden as i64])?.slice_mut::<f32>();
         h.copy_from_slice(h_in);
-        let mut caches = [past_k, past_v].into_iter().enumerate().map(|(i, past)| {
-            let present = output(
-                api,
-                ctx,
-                1 + i,
-                ["present_key", "present_value"][i],
-                &past.shape,
-            )?;
-            // One buffer bound as past and present: it already holds the past rows. Otherwise
-            // the past is copied (never read through `past` once `present` may alias it).
-            if present.data != past.data {
-                std::ptr::copy_nonoverlapping(
-                    past.data as *const f32,
-                    present.data as *mut f32,
-                    past.count,
-                );
-            }
-            Ok::<_, OpError>(present.slice_mut::<f32>())
-        });
-        let (key, value) = match (caches.next(), caches.next()) {
-            (Some(k), Some(v)) => (k?, v?),
-            _ => return Err(OpError("internal: two caches expected".into())),
-        };
+        let key = present(api, ctx, 1, "present_key", &past_k)?;
+        let value = present(api, ctx, 2, "present_value", &past_v)?;
         let mut cache = LayerCache {
             key,
             value,
@@ -234,7 +234,7 @@ pub(crate) struct HeadKernel {
     hidden: usize,
     vocab: usize,
     eps: f32,
-    scratch: Mutex<Scratch>,
+    row: Mutex<QuantizedRow>,
 }
 
 impl OpKind for DecodeHeadQ4 {
@@ -245,17 +245,13 @@ impl OpKind for DecodeHeadQ4 {
 
     unsafe fn create(api: &'static OrtApi, info: *const OrtKernelInfo) -> OpResult<HeadKernel> {
         let eps = attr_f32(api, info, c"epsilon")?;
-        if !(eps.is_finite() && eps >= 0.0) {
-            return Err(OpError(format!(
-                "attribute epsilon must be finite and >= 0, got {eps}"
-            )));
-        }
+        check_eps(eps)?;
         Ok(HeadKernel {
             api,
             hidden: attr_size(api, info, c"hidden_size")?,
             vocab: attr_size(api, info, c"vocab_size")?,
             eps,
-            scratch: Mutex::new(Scratch::default()),
+            row: Mutex::new(QuantizedRow::new()),
         })
     }
 
@@ -275,8 +271,8 @@ impl OpKind for DecodeHeadQ4 {
             output(api, ctx, 0, "logits", &[1, 1, kernel.vocab as i64])?.slice_mut::<f32>();
         let hidden =
             output(api, ctx, 1, "hidden_states", &[1, 1, kernel.hidden as i64])?.slice_mut::<f32>();
-        let mut scratch = kernel
-            .scratch
+        let mut row = kernel
+            .row
             .lock()
             .map_err(|_| OpError("scratch buffer poisoned by an earlier failure".into()))?;
         decode_head(
@@ -287,7 +283,7 @@ impl OpKind for DecodeHeadQ4 {
             &lm_head,
             hidden,
             logits,
-            &mut scratch,
+            &mut row,
         )?;
         Ok(())
     }
