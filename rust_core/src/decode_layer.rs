@@ -75,10 +75,15 @@ impl FirstError {
     }
 }
 
-/// Output columns per parallel task of a matmul.
+/// Output columns per parallel task of a matmul, at most.
 pub const CHUNK: usize = 256;
 
-/// y = row · W, the columns split over `par` in chunks of CHUNK.
+/// The task count of a matmul is a multiple of this, the tasks of equal width (a multiple of
+/// four columns), so that 2 or 4 threads get equal shares: 896 columns in 3.5 chunks of 256
+/// left one of two threads idle for a seventh of the matmul (~1 ms a token at 2 threads).
+const TASKS_MULTIPLE: usize = 4;
+
+/// y = row · W, the columns split over `par` in equal tasks of at most CHUNK columns.
 pub fn gemv(par: &dyn Parallel, row: &QuantizedRow, w: &Q4Weights, y: &mut [f32]) -> Result<()> {
     let n = w.n();
     if y.len() != n {
@@ -87,14 +92,15 @@ pub fn gemv(par: &dyn Parallel, row: &QuantizedRow, w: &Q4Weights, y: &mut [f32]
             format!("expected N={n} outputs, got {}", y.len()),
         ));
     }
-    let chunks = n.div_ceil(CHUNK);
+    let width = task_width(n);
+    let chunks = n.div_ceil(width);
     if chunks <= 1 {
         return gemv_columns(row, w, 0..n, y);
     }
     let out = Disjoint::new(y);
     let err = FirstError::default();
     par.run(chunks, &|c| {
-        let cols = c * CHUNK..n.min((c + 1) * CHUNK);
+        let cols = c * width..n.min((c + 1) * width);
         // SAFETY: chunk c owns columns cols, disjoint from every other chunk's.
         let y = unsafe { out.range(cols.clone()) };
         if let Err(e) = gemv_columns(row, w, cols, y) {
@@ -102,6 +108,15 @@ pub fn gemv(par: &dyn Parallel, row: &QuantizedRow, w: &Q4Weights, y: &mut [f32]
         }
     });
     err.result()
+}
+
+/// Columns per task for an N-column matmul: N itself when it fits one chunk.
+fn task_width(n: usize) -> usize {
+    if n <= CHUNK {
+        return n.max(1);
+    }
+    let tasks = n.div_ceil(CHUNK).div_ceil(TASKS_MULTIPLE) * TASKS_MULTIPLE;
+    n.div_ceil(tasks).div_ceil(4) * 4
 }
 
 /// The sizes of one layer; `eps` is RMSNorm's epsilon.
@@ -291,9 +306,9 @@ pub struct Scratch {
 }
 
 fn resized(v: &mut Vec<f32>, n: usize) -> &mut [f32] {
-    v.clear();
+    // not cleared: every caller overwrites all n values (zeroing them cost ~1 % of a token)
     v.resize(n, 0.0);
-    v
+    &mut v[..n]
 }
 
 /// out = x / sqrt(mean(x^2) + eps) * weight, as Qwen2RMSNorm computes it in float32.
@@ -438,7 +453,7 @@ fn wide() -> bool {
 
 /// softmax(q · keys^T * scale) · values for the query heads of one KV head: `qs` and `out` are
 /// [heads, head_dim], `keys` and `values` [rows, head_dim], `scores` [heads, rows] (work space).
-fn attend_group(
+pub fn attend_group(
     qs: &[f32],
     keys: &[f32],
     values: &[f32],
@@ -500,7 +515,7 @@ fn attend_body(
 mod avx512 {
     use std::arch::x86_64::*;
 
-    const LANES: usize = 16;
+    pub const LANES: usize = 16;
 
     /// e^x, 16 lanes: exp's polynomial with the 2^n step done by vscalefps.
     #[inline]
@@ -567,7 +582,32 @@ mod avx512 {
             keys.len() >= rows * hd && values.len() >= rows * hd && out.len() == heads * hd
         );
         let (qp, kp, sp) = (qs.as_ptr(), keys.as_ptr(), scores.as_mut_ptr());
-        for p in 0..rows {
+        let scale_v = _mm512_set1_ps(scale);
+        let blocked = rows / LANES * LANES;
+        for first in (0..blocked).step_by(LANES) {
+            let block = kp.add(first * hd);
+            for h in 0..heads {
+                let q = qp.add(h * hd);
+                let mut qv = [_mm512_setzero_ps(); C];
+                for (c, v) in qv.iter_mut().enumerate() {
+                    *v = _mm512_loadu_ps(q.add(c * LANES));
+                }
+                let mut dots = [_mm512_setzero_ps(); LANES];
+                for (r, dot) in dots.iter_mut().enumerate() {
+                    let row = block.add(r * hd);
+                    let mut acc = _mm512_mul_ps(qv[0], _mm512_loadu_ps(row));
+                    for (c, v) in qv.iter().enumerate().skip(1) {
+                        acc = _mm512_fmadd_ps(*v, _mm512_loadu_ps(row.add(c * LANES)), acc);
+                    }
+                    *dot = acc;
+                }
+                _mm512_storeu_ps(
+                    sp.add(h * rows + first),
+                    _mm512_mul_ps(sums16(&dots), scale_v),
+                );
+            }
+        }
+        for p in blocked..rows {
             let row = kp.add(p * hd);
             let mut k = [_mm512_setzero_ps(); C];
             for (c, v) in k.iter_mut().enumerate() {
@@ -582,25 +622,138 @@ mod avx512 {
                 *sp.add(h * rows + p) = _mm512_reduce_add_ps(acc) * scale;
             }
         }
-        let mut inv = [0f32; 4];
-        let mut h = 0;
-        while h < heads {
-            let batch = match heads - h {
-                1 => 1,
-                2 | 3 => 2,
-                _ => 4,
-            };
+        // values: every head of the batch in one pass over the rows, 32 (or 16) dims at a time
+        let mut inv = [0f32; MAX_HEADS];
+        for h0 in (0..heads).step_by(MAX_HEADS) {
+            let batch = MAX_HEADS.min(heads - h0);
             for (b, slot) in inv.iter_mut().enumerate().take(batch) {
-                *slot = 1.0 / softmax(&mut scores[(h + b) * rows..(h + b + 1) * rows]);
+                *slot = 1.0 / softmax(&mut scores[(h0 + b) * rows..(h0 + b + 1) * rows]);
             }
-            let outp = out.as_mut_ptr().add(h * hd);
-            let srow = scores.as_ptr().add(h * rows);
-            match batch {
-                4 => values_c::<C, 4>(values.as_ptr(), rows, srow, &inv, outp),
-                2 => values_c::<C, 2>(values.as_ptr(), rows, srow, &inv, outp),
-                _ => values_c::<C, 1>(values.as_ptr(), rows, srow, &inv, outp),
+            let (vp, srow) = (values.as_ptr(), scores.as_ptr().add(h0 * rows));
+            let outp = out.as_mut_ptr().add(h0 * hd);
+            if C.is_multiple_of(2) {
+                values_batch::<2>(vp, hd, rows, srow, batch, &inv, outp);
+            } else {
+                values_batch::<1>(vp, hd, rows, srow, batch, &inv, outp);
             }
-            h += batch;
+        }
+    }
+
+    /// Heads per pass of the values loop: 8 heads x 2 vectors of accumulators fill half the
+    /// registers, leaving room for the value rows.
+    const MAX_HEADS: usize = 8;
+
+    #[inline]
+    #[target_feature(enable = "avx512f,fma")]
+    unsafe fn values_batch<const W: usize>(
+        values: *const f32,
+        hd: usize,
+        rows: usize,
+        scores: *const f32,
+        batch: usize,
+        inv: &[f32; MAX_HEADS],
+        out: *mut f32,
+    ) {
+        match batch {
+            1 => values_w::<W, 1>(values, hd, rows, scores, inv, out),
+            2 => values_w::<W, 2>(values, hd, rows, scores, inv, out),
+            3 => values_w::<W, 3>(values, hd, rows, scores, inv, out),
+            4 => values_w::<W, 4>(values, hd, rows, scores, inv, out),
+            5 => values_w::<W, 5>(values, hd, rows, scores, inv, out),
+            6 => values_w::<W, 6>(values, hd, rows, scores, inv, out),
+            7 => values_w::<W, 7>(values, hd, rows, scores, inv, out),
+            _ => values_w::<W, 8>(values, hd, rows, scores, inv, out),
+        }
+    }
+
+    /// out[b] = inv[b] * sum_p scores[b][p] * values[p] for B heads (score rows `rows` apart),
+    /// W vectors of dims at a time, so each value row is read once for all B heads.
+    #[inline]
+    #[target_feature(enable = "avx512f,fma")]
+    unsafe fn values_w<const W: usize, const B: usize>(
+        values: *const f32,
+        hd: usize,
+        rows: usize,
+        scores: *const f32,
+        inv: &[f32; MAX_HEADS],
+        out: *mut f32,
+    ) {
+        for d0 in (0..hd).step_by(W * LANES) {
+            let mut acc = [[_mm512_setzero_ps(); W]; B];
+            for p in 0..rows {
+                let row = values.add(p * hd + d0);
+                let mut v = [_mm512_setzero_ps(); W];
+                for (c, x) in v.iter_mut().enumerate() {
+                    *x = _mm512_loadu_ps(row.add(c * LANES));
+                }
+                for (b, a) in acc.iter_mut().enumerate() {
+                    let w = _mm512_set1_ps(*scores.add(b * rows + p));
+                    for (c, x) in a.iter_mut().enumerate() {
+                        *x = _mm512_fmadd_ps(w, v[c], *x);
+                    }
+                }
+            }
+            for (b, a) in acc.iter().enumerate() {
+                let s = _mm512_set1_ps(inv[b]);
+                for (c, x) in a.iter().enumerate() {
+                    _mm512_storeu_ps(out.add(b * hd + d0 + c * LANES), _mm512_mul_ps(*x, s));
+                }
+            }
+        }
+    }
+
+    /// Lane i = the sum of the 16 lanes of v[i]: a shuffle tree halving the vectors each level.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn sums16(v: &[__m512; LANES]) -> __m512 {
+        let mut halves = [_mm512_setzero_ps(); 8];
+        for (i, z) in halves.iter_mut().enumerate() {
+            let (x, y) = (v[2 * i], v[2 * i + 1]);
+            // 256-bit halves of x then y, each the sum of its vector's two halves
+            *z = _mm512_add_ps(
+                _mm512_shuffle_f32x4::<0x44>(x, y),
+                _mm512_shuffle_f32x4::<0xEE>(x, y),
+            );
+        }
+        let mut quarters = [_mm512_setzero_ps(); 4];
+        for (j, t) in quarters.iter_mut().enumerate() {
+            let (x, y) = (halves[2 * j], halves[2 * j + 1]);
+            // 128-bit chunk c holds four partial sums of vector 4j + c
+            *t = _mm512_add_ps(
+                _mm512_shuffle_f32x4::<0x88>(x, y),
+                _mm512_shuffle_f32x4::<0xDD>(x, y),
+            );
+        }
+        let mut pairs = [_mm512_setzero_ps(); 2];
+        for (m, p) in pairs.iter_mut().enumerate() {
+            let (x, y) = (quarters[2 * m], quarters[2 * m + 1]);
+            *p = _mm512_add_ps(
+                _mm512_shuffle_ps::<0x44>(x, y),
+                _mm512_shuffle_ps::<0xEE>(x, y),
+            );
+        }
+        let (x, y) = (pairs[0], pairs[1]);
+        let sums = _mm512_add_ps(
+            _mm512_shuffle_ps::<0x88>(x, y),
+            _mm512_shuffle_ps::<0xDD>(x, y),
+        );
+        // lane 4c + j of `sums` is vector 4j + c
+        let order = _mm512_set_epi32(15, 11, 7, 3, 14, 10, 6, 2, 13, 9, 5, 1, 12, 8, 4, 0);
+        _mm512_permutexvar_ps(order, sums)
+    }
+
+    /// gate = gate / (1 + e^-gate) * up, 16 at a time (both lengths a multiple of 16).
+    #[target_feature(enable = "avx512f,fma")]
+    pub unsafe fn silu_mul(gate: &mut [f32], up: &[f32]) {
+        let one = _mm512_set1_ps(1.0);
+        for (g, u) in gate.chunks_exact_mut(LANES).zip(up.chunks_exact(LANES)) {
+            let x = _mm512_loadu_ps(g.as_ptr());
+            let e = exp16(_mm512_sub_ps(_mm512_setzero_ps(), x));
+            let y = _mm512_mul_ps(
+                _mm512_div_ps(x, _mm512_add_ps(one, e)),
+                _mm512_loadu_ps(u.as_ptr()),
+            );
+            _mm512_storeu_ps(g.as_mut_ptr(), y);
         }
     }
 
@@ -631,39 +784,6 @@ mod avx512 {
         }
         total
     }
-
-    /// out[b] = inv[b] * sum_p scores[b][p] * values[p] for B heads (score rows `rows` apart).
-    #[inline]
-    #[target_feature(enable = "avx512f,fma")]
-    unsafe fn values_c<const C: usize, const B: usize>(
-        values: *const f32,
-        rows: usize,
-        scores: *const f32,
-        inv: &[f32; 4],
-        out: *mut f32,
-    ) {
-        let hd = C * LANES;
-        let mut acc = [[_mm512_setzero_ps(); C]; B];
-        for p in 0..rows {
-            let row = values.add(p * hd);
-            let mut v = [_mm512_setzero_ps(); C];
-            for (c, x) in v.iter_mut().enumerate() {
-                *x = _mm512_loadu_ps(row.add(c * LANES));
-            }
-            for (b, a) in acc.iter_mut().enumerate() {
-                let w = _mm512_set1_ps(*scores.add(b * rows + p));
-                for (c, x) in a.iter_mut().enumerate() {
-                    *x = _mm512_fmadd_ps(w, v[c], *x);
-                }
-            }
-        }
-        for (b, a) in acc.iter().enumerate() {
-            let s = _mm512_set1_ps(inv[b]);
-            for (c, x) in a.iter().enumerate() {
-                _mm512_storeu_ps(out.add(b * hd + c * LANES), _mm512_mul_ps(*x, s));
-            }
-        }
-    }
 }
 
 /// gate = silu(gate) * up.
@@ -680,7 +800,9 @@ fn silu_mul(gate: &mut [f32], up: &[f32]) {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
 unsafe fn silu_mul_wide(gate: &mut [f32], up: &[f32]) {
-    silu_mul_body(gate, up);
+    let full = gate.len().min(up.len()) / avx512::LANES * avx512::LANES;
+    avx512::silu_mul(&mut gate[..full], &up[..full]);
+    silu_mul_body(&mut gate[full..], &up[full..]);
 }
 
 #[inline(always)]
@@ -758,8 +880,9 @@ mod tests {
 
     #[test]
     fn grouped_attention_matches_a_plain_softmax_per_head() {
-        // head_dim 64 / 32 / 16 take the AVX-512 path where it exists (every batch size of the
-        // values pass: 7 = 4 + 2 + 1 heads), 8 and 20 the portable one
+        // head_dim 128 / 64 / 32 / 16 take the AVX-512 path where it exists (rows in 16-row
+        // blocks and a remainder; 9 heads = a values pass of 8 and one of 1), 8 and 20 the
+        // portable one
         for (hd, heads, rows) in [
             (64, 7, 37),
             (64, 7, 300),
@@ -768,6 +891,8 @@ mod tests {
             (8, 1, 5),
             (20, 3, 19),
             (64, 1, 16),
+            (128, 2, 33),
+            (32, 9, 40),
         ] {
             let qs: Vec<f32> = (0..heads * hd).map(|i| (i as f32 * 0.7).sin()).collect();
             let keys: Vec<f32> = (0..rows * hd)
@@ -791,6 +916,46 @@ mod tests {
                     );
                 }
             }
+        }
+    }
+
+    #[test]
+    fn matmul_tasks_are_equal_and_cover_the_columns() {
+        for n in [1, 128, 256, 257, 896, 1000, 4864, 151936] {
+            let width = task_width(n);
+            let tasks = n.div_ceil(width);
+            assert!(
+                width <= CHUNK && tasks * width >= n,
+                "N={n}: {tasks} x {width}"
+            );
+            if n > CHUNK {
+                assert_eq!(width % 4, 0, "N={n}");
+                // the busiest of 2 or 4 threads has at most ~6 % more than its share
+                for threads in [2, 4] {
+                    let busiest = tasks.div_ceil(threads) * width;
+                    assert!(
+                        busiest as f64 <= 1.06 * n as f64 / threads as f64,
+                        "N={n}, {threads} threads: {tasks} x {width}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn silu_mul_matches_the_scalar_definition() {
+        let gate: Vec<f32> = (0..4864 + 5)
+            .map(|i| (i as f32 * 0.013).sin() * 12.0)
+            .collect();
+        let up: Vec<f32> = (0..gate.len()).map(|i| (i as f32 * 0.07).cos()).collect();
+        let mut got = gate.clone();
+        silu_mul(&mut got, &up);
+        for (i, ((&g, &u), &y)) in gate.iter().zip(&up).zip(&got).enumerate() {
+            let want = f64::from(g) / (1.0 + (-f64::from(g)).exp()) * f64::from(u);
+            assert!(
+                (f64::from(y) - want).abs() < 1e-5 * (1.0 + want.abs()),
+                "[{i}] {y} vs {want}"
+            );
         }
     }
 

@@ -108,40 +108,75 @@ impl QuantizedRow {
         Self::default()
     }
 
-    /// Quantises `a` (length K) for a weight with ceil(K/32) blocks.
+    /// Quantises `a` (length K) for a weight with ceil(K/32) blocks. Every element of the
+    /// buffers is written, so they are only resized, not cleared, between rows.
     pub fn quantize(&mut self, a: &[f32]) {
         let blocks = a.len().div_ceil(BLOCK);
         self.blocks = blocks;
-        self.q.clear();
         self.q.resize(blocks * BLOCK, 0);
-        self.scale.clear();
         self.scale.resize(blocks, 0.0);
-        self.lane_offset.clear();
         self.lane_offset.resize(blocks * BLOB / 4, 0);
-        let mut block = [0f32; BLOCK];
+        let mut padded = [0f32; BLOCK];
         for b in 0..blocks {
             let src = &a[b * BLOCK..a.len().min((b + 1) * BLOCK)];
-            block.fill(0.0);
-            block[..src.len()].copy_from_slice(src);
-            let amax = block.iter().fold(0f32, |m, v| m.max(v.abs()));
-            let scale = amax / 127.0;
-            let inv = if scale > 0.0 { 1.0 / scale } else { 0.0 };
-            self.scale[b] = scale;
+            let x: &[f32; BLOCK] = match src.try_into() {
+                Ok(full) => full,
+                Err(_) => {
+                    padded[..src.len()].copy_from_slice(src);
+                    &padded
+                }
+            };
             let (first, size) = group_of(b, blocks);
             let even_at = first * BLOCK + (b - first) * BLOB;
-            let odd_at = even_at + size * BLOB;
-            for j in 0..BLOB {
-                let (e, o) = (
-                    (block[2 * j] * inv).round() as i8,
-                    (block[2 * j + 1] * inv).round() as i8,
-                );
-                self.q[even_at + j] = e;
-                self.q[odd_at + j] = o;
-                self.lane_offset[b * BLOB / 4 + j / 4] -=
-                    ZERO_POINT * (i32::from(e) + i32::from(o));
+            let (head, tail) = self.q.split_at_mut(even_at + size * BLOB);
+            let (even, odd) = (&mut head[even_at..], &mut tail[..BLOB]);
+            let (scale, sums) = quantize_block_fast(x, even, odd);
+            self.scale[b] = scale;
+            for (slot, sum) in self.lane_offset[b * BLOB / 4..][..BLOB / 4]
+                .iter_mut()
+                .zip(sums)
+            {
+                *slot = -ZERO_POINT * sum;
             }
         }
     }
+}
+
+fn quantize_block_fast(
+    x: &[f32; BLOCK],
+    even: &mut [i8],
+    odd: &mut [i8],
+) -> (f32, [i32; BLOB / 4]) {
+    #[cfg(target_arch = "x86_64")]
+    if fast_path_available() {
+        // SAFETY: the features were detected just above; `even` and `odd` hold at least BLOB
+        // bytes each (the caller's slices of the row).
+        return unsafe { avx512::quantize_block(x, even, odd) };
+    }
+    quantize_block(x, even, odd)
+}
+
+/// One block: its scale (amax / 127), the even-indexed values rounded (ties to even, as the
+/// AVX-512 conversion does) into `even`, the odd ones into `odd`, and per 4-value lane the sum
+/// of its even and odd values.
+fn quantize_block(x: &[f32; BLOCK], even: &mut [i8], odd: &mut [i8]) -> (f32, [i32; BLOB / 4]) {
+    let amax = x.iter().fold(0f32, |m, v| m.max(v.abs()));
+    let (scale, inv) = scale_of(amax);
+    let mut sums = [0i32; BLOB / 4];
+    for j in 0..BLOB {
+        let e = (x[2 * j] * inv).round_ties_even() as i8;
+        let o = (x[2 * j + 1] * inv).round_ties_even() as i8;
+        even[j] = e;
+        odd[j] = o;
+        sums[j / 4] += i32::from(e) + i32::from(o);
+    }
+    (scale, sums)
+}
+
+/// (scale, 1 / scale) of a block whose largest magnitude is `amax`; 0 for an all-zero block.
+fn scale_of(amax: f32) -> (f32, f32) {
+    let scale = amax / 127.0;
+    (scale, if scale > 0.0 { 1.0 / scale } else { 0.0 })
 }
 
 /// Whether this CPU runs the AVX-512 VNNI kernel; otherwise the portable one runs (correct, slow).
@@ -251,6 +286,37 @@ mod avx512 {
     /// best on the target VM (2 KiB: -15 %, 16 KiB: -25 %, none: -55 % on a 151936 x 896 weight).
     const PREFETCH_BYTES: usize = 8192;
 
+    /// As super::quantize_block, 16 lanes at a time; the same products and the same rounding
+    /// (vcvtps2dq under the default round-to-nearest-even), so the same bytes.
+    #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
+    pub unsafe fn quantize_block(
+        x: &[f32; BLOCK],
+        even: &mut [i8],
+        odd: &mut [i8],
+    ) -> (f32, [i32; BLOB / 4]) {
+        debug_assert!(even.len() >= BLOB && odd.len() >= BLOB);
+        let (x0, x1) = (
+            _mm512_loadu_ps(x.as_ptr()),
+            _mm512_loadu_ps(x.as_ptr().add(16)),
+        );
+        let amax = _mm512_reduce_max_ps(_mm512_max_ps(_mm512_abs_ps(x0), _mm512_abs_ps(x1)));
+        let (scale, inv) = super::scale_of(amax);
+        let inv = _mm512_set1_ps(inv);
+        let evens = _mm512_set_epi32(30, 28, 26, 24, 22, 20, 18, 16, 14, 12, 10, 8, 6, 4, 2, 0);
+        let odds = _mm512_set_epi32(31, 29, 27, 25, 23, 21, 19, 17, 15, 13, 11, 9, 7, 5, 3, 1);
+        let e = _mm512_cvtps_epi32(_mm512_mul_ps(_mm512_permutex2var_ps(x0, evens, x1), inv));
+        let o = _mm512_cvtps_epi32(_mm512_mul_ps(_mm512_permutex2var_ps(x0, odds, x1), inv));
+        _mm_storeu_si128(even.as_mut_ptr() as *mut _, _mm512_cvtepi32_epi8(e));
+        _mm_storeu_si128(odd.as_mut_ptr() as *mut _, _mm512_cvtepi32_epi8(o));
+        let mut lanes = [0i32; 16];
+        _mm512_storeu_si512(lanes.as_mut_ptr() as *mut _, _mm512_add_epi32(e, o));
+        let mut sums = [0i32; BLOB / 4];
+        for (j, s) in sums.iter_mut().enumerate() {
+            *s = lanes[4 * j..4 * j + 4].iter().sum();
+        }
+        (scale, sums)
+    }
+
     /// Per group of four blocks and column: one 64-byte load gives the even (low nibble) and odd
     /// (high nibble) weights of all four blocks, whose two dot products land in the same int32
     /// lanes (lanes 4g..4g+3 belong to block g), so one scale vector serves both.
@@ -325,7 +391,11 @@ mod avx512 {
                     sums[t] += _mm_cvtss_f32(v) * (*sp[t].add(b) * *asc.add(b));
                 }
             }
-            y[out..out + tile].copy_from_slice(&sums[..tile]);
+            // element by element: a slice copy of a runtime length is a memcpy call, ~1 ms per
+            // token over the 456k columns of a decode step
+            for (t, &v) in sums.iter().enumerate().take(tile) {
+                y[out + t] = v;
+            }
             c += tile;
             out += tile;
         }
@@ -459,6 +529,34 @@ pub(crate) mod tests {
         let mut part = vec![0f32; 6];
         gemv_columns(&row, &w, 3..9, &mut part).expect("part");
         assert_eq!(&whole[3..9], &part[..]);
+    }
+
+    #[test]
+    fn the_avx512_quantisation_writes_the_portable_bytes() {
+        if !fast_path_available() {
+            return;
+        }
+        let mut rng = Lcg(11);
+        for case in 0..200 {
+            let mut x = [0f32; BLOCK];
+            for v in x.iter_mut() {
+                *v = rng.f32() * 10.0;
+            }
+            if case % 3 == 0 {
+                // exact halves after scaling: the rounding mode decides them
+                x[0] = 127.0;
+                for (j, v) in x.iter_mut().enumerate().skip(1) {
+                    *v = (j as f32 - 16.0) + 0.5;
+                }
+            }
+            let (mut e0, mut o0, mut e1, mut o1) =
+                ([0i8; BLOB], [0i8; BLOB], [0i8; BLOB], [0i8; BLOB]);
+            let portable = quantize_block(&x, &mut e0, &mut o0);
+            // SAFETY: the features were checked above.
+            let wide = unsafe { avx512::quantize_block(&x, &mut e1, &mut o1) };
+            assert_eq!(portable, wide, "case {case}");
+            assert_eq!((e0, o0), (e1, o1), "case {case}");
+        }
     }
 
     #[test]
