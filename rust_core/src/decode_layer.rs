@@ -453,7 +453,7 @@ fn wide() -> bool {
 
 /// softmax(q · keys^T * scale) · values for the query heads of one KV head: `qs` and `out` are
 /// [heads, head_dim], `keys` and `values` [rows, head_dim], `scores` [heads, rows] (work space).
-pub fn attend_group(
+fn attend_group(
     qs: &[f32],
     keys: &[f32],
     values: &[f32],
