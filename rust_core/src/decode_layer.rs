@@ -85,26 +85,54 @@ const TASKS_MULTIPLE: usize = 4;
 
 /// y = row · W, the columns split over `par` in equal tasks of at most CHUNK columns.
 pub fn gemv(par: &dyn Parallel, row: &QuantizedRow, w: &Q4Weights, y: &mut [f32]) -> Result<()> {
-    let n = w.n();
-    if y.len() != n {
-        return Err(CoreError::input(
-            "Y",
-            format!("expected N={n} outputs, got {}", y.len()),
-        ));
+    gemv_group(par, row, &mut [(w, y)])
+}
+
+/// y_i = row · W_i for weights that share one activation row (q/k/v, gate/up) as one parallel
+/// region: their columns laid end to end and cut into equal tasks, so that a thread does not
+/// wait at the end of each small matrix for the other's share.
+pub fn gemv_group(
+    par: &dyn Parallel,
+    row: &QuantizedRow,
+    parts: &mut [(&Q4Weights, &mut [f32])],
+) -> Result<()> {
+    let mut total = 0;
+    for (w, y) in parts.iter() {
+        if y.len() != w.n() {
+            return Err(CoreError::input(
+                "Y",
+                format!("expected N={} outputs, got {}", w.n(), y.len()),
+            ));
+        }
+        total += w.n();
     }
-    let width = task_width(n);
-    let chunks = n.div_ceil(width);
-    if chunks <= 1 {
-        return gemv_columns(row, w, 0..n, y);
+    let width = task_width(total);
+    let tasks = total.div_ceil(width);
+    if tasks <= 1 {
+        for (w, y) in parts.iter_mut() {
+            gemv_columns(row, w, 0..w.n(), y)?;
+        }
+        return Ok(());
     }
-    let out = Disjoint::new(y);
+    let mut outs = Vec::with_capacity(parts.len());
+    let mut start = 0;
+    for (w, y) in parts.iter_mut() {
+        outs.push((**w, Disjoint::new(y), start));
+        start += w.n();
+    }
     let err = FirstError::default();
-    par.run(chunks, &|c| {
-        let cols = c * width..n.min((c + 1) * width);
-        // SAFETY: chunk c owns columns cols, disjoint from every other chunk's.
-        let y = unsafe { out.range(cols.clone()) };
-        if let Err(e) = gemv_columns(row, w, cols, y) {
-            err.set(e);
+    par.run(tasks, &|t| {
+        let span = t * width..total.min((t + 1) * width);
+        for (w, out, first) in &outs {
+            let (lo, hi) = (span.start.max(*first), span.end.min(first + w.n()));
+            if lo < hi {
+                let cols = lo - first..hi - first;
+                // SAFETY: task t owns the columns of its span, disjoint from every other task's.
+                let y = unsafe { out.range(cols.clone()) };
+                if let Err(e) = gemv_columns(row, w, cols, y) {
+                    err.set(e);
+                }
+            }
         }
     });
     err.result()
@@ -354,9 +382,18 @@ pub fn decode_layer(
 
     rms_norm(h, w.input_norm, d.eps, resized(&mut s.x, d.hidden));
     s.row.quantize(&s.x);
-    project(par, &s.row, &w.q, w.q_bias, resized(&mut s.q, d.q_width()))?;
-    project(par, &s.row, &w.k, w.k_bias, resized(&mut s.k, d.kv_width()))?;
-    project(par, &s.row, &w.v, w.v_bias, resized(&mut s.v, d.kv_width()))?;
+    gemv_group(
+        par,
+        &s.row,
+        &mut [
+            (&w.q, resized(&mut s.q, d.q_width())),
+            (&w.k, resized(&mut s.k, d.kv_width())),
+            (&w.v, resized(&mut s.v, d.kv_width())),
+        ],
+    )?;
+    add_into(&mut s.q, w.q_bias);
+    add_into(&mut s.k, w.k_bias);
+    add_into(&mut s.v, w.v_bias);
     rope.rotate(&mut s.q, position)?;
     rope.rotate(&mut s.k, position)?;
     let at = visible - 1;
@@ -398,8 +435,14 @@ pub fn decode_layer(
 
     rms_norm(h, w.post_norm, d.eps, resized(&mut s.x, d.hidden));
     s.row.quantize(&s.x);
-    gemv(par, &s.row, &w.gate, resized(&mut s.gate, d.intermediate))?;
-    gemv(par, &s.row, &w.up, resized(&mut s.up, d.intermediate))?;
+    gemv_group(
+        par,
+        &s.row,
+        &mut [
+            (&w.gate, resized(&mut s.gate, d.intermediate)),
+            (&w.up, resized(&mut s.up, d.intermediate)),
+        ],
+    )?;
     silu_mul(&mut s.gate, &s.up);
     s.row.quantize(&s.gate);
     gemv(par, &s.row, &w.down, resized(&mut s.proj, d.hidden))?;
@@ -425,18 +468,6 @@ pub fn decode_head(
     rms_norm(h, norm, eps, hidden);
     row.quantize(hidden);
     gemv(par, row, lm_head, logits)
-}
-
-fn project(
-    par: &dyn Parallel,
-    row: &QuantizedRow,
-    w: &Q4Weights,
-    bias: &[f32],
-    y: &mut [f32],
-) -> Result<()> {
-    gemv(par, row, w, y)?;
-    add_into(y, bias);
-    Ok(())
 }
 
 fn add_into(y: &mut [f32], x: &[f32]) {
@@ -1005,6 +1036,23 @@ mod tests {
         gemv(&Reverse, &row, &w.w(), &mut y2).expect("reverse");
         assert_eq!(y1, y2);
         assert!(gemv(&Serial, &row, &w.w(), &mut y1[..999]).is_err());
+
+        // a group whose tasks straddle the matrices' ends gives each matrix's own product
+        let (q, k) = (Owned::new(&mut rng, 96, 300), Owned::new(&mut rng, 96, 130));
+        let (mut yq, mut yk) = (vec![0f32; 300], vec![0f32; 130]);
+        gemv_group(
+            &Reverse,
+            &row,
+            &mut [(&w.w(), &mut y2), (&q.w(), &mut yq), (&k.w(), &mut yk)],
+        )
+        .expect("group");
+        assert_eq!(y1, y2);
+        let (mut q1, mut k1) = (vec![0f32; 300], vec![0f32; 130]);
+        gemv(&Serial, &row, &q.w(), &mut q1).expect("q");
+        gemv(&Serial, &row, &k.w(), &mut k1).expect("k");
+        assert_eq!((q1, k1), (yq, yk));
+        let err = gemv_group(&Serial, &row, &mut [(&q.w(), &mut y1[..299])]);
+        assert!(err.is_err_and(|e| e.to_string().contains("N=300")));
     }
 
     #[test]
