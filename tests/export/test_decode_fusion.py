@@ -128,3 +128,35 @@ def test_the_layer_op_names_what_is_wrong(tiny_bundle):
         run(position=1_000_000)
     with pytest.raises(Exception, match=r"input past_key must be \[1, 1, capacity, 8\]"):
         run(cache=np.zeros((1, 2, 4, m.head_dim), np.float32))
+
+
+def test_the_layer_op_reads_constant_weights_once_and_others_per_run_alike(tiny_bundle):
+    """Initializer weights are read when the session is made; weights fed as graph inputs are read
+    on every run (rust_core/src/ort_op/decode.rs `constants`): the same layer either way."""
+    model, m = _one_layer_model(tiny_bundle("tiny-a", "int4"))
+    fed = onnx.ModelProto()
+    fed.CopyFrom(model)
+    weights = {t.name: onnx.numpy_helper.to_array(t) for t in fed.graph.initializer}
+    fed.graph.input.extend(helper.make_tensor_value_info(n, helper.np_dtype_to_tensor_dtype(a.dtype), a.shape)
+                           for n, a in weights.items())
+    del fed.graph.initializer[:]
+    rng = np.random.default_rng(1)
+    past = np.zeros((1, m.num_kv_heads, 6, m.head_dim), np.float32)
+    past[:, :, :4] = rng.standard_normal(past[:, :, :4].shape)
+    feeds = {"inputs_embeds": rng.standard_normal((1, 1, m.hidden_size)).astype(np.float32),
+             "attention_mask": np.ones((1, 5), np.int64), "position_ids": np.array([[4]], np.int64),
+             "past_key_values.0.key": past, "past_key_values.0.value": past.copy()}
+    once = _session(model.SerializeToString(), kernels=True).run(None, feeds)
+    per_run = _session(fed.SerializeToString(), kernels=True).run(None, {**feeds, **weights})
+    assert np.abs(once[0]).max() > 0
+    for a, b in zip(once, per_run):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_a_bad_constant_weight_fails_when_the_session_is_made(tiny_bundle):
+    model, m = _one_layer_model(tiny_bundle("tiny-a", "int4"))
+    bias = next(t for t in model.graph.initializer if t.name == model.graph.node[0].input[9])  # q's bias
+    short = onnx.numpy_helper.to_array(bias)[:-1]
+    bias.CopyFrom(onnx.numpy_helper.from_array(short, bias.name))
+    with pytest.raises(Exception, match=r"initialization: gondola.cpu::DecodeLayerQ4: q_bias: expected 32 floats, got 31"):
+        _session(model.SerializeToString(), kernels=True)

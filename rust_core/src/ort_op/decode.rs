@@ -21,7 +21,10 @@ use std::sync::Mutex;
 
 use ort_sys::{ONNXTensorElementDataType, OrtApi, OrtKernelContext, OrtKernelInfo};
 
-use super::{attr_f32, attr_size, input, output, OpError, OpKind, OpResult, OrtParallel, Tensor};
+use super::{
+    attr_f32, attr_size, constant_input, input, is_constant, output, OpError, OpKind, OpResult,
+    OrtParallel, Tensor,
+};
 use crate::decode_layer::{
     check_eps, decode_head, decode_layer, LayerCache, LayerDims, LayerWeights, Rope, Scratch,
 };
@@ -44,16 +47,19 @@ unsafe fn one_token(api: &OrtApi, ctx: *mut OrtKernelContext, hidden: usize) -> 
     Ok(t)
 }
 
+/// Reads input `index`, named `name`, of the given type: per run from the kernel context, or
+/// once at kernel creation from the constant initialisers.
+type Fetch<'f> = dyn Fn(usize, &str, ONNXTensorElementDataType) -> OpResult<Tensor> + 'f;
+
 /// MatMulNBits weight `name` (B at `index`, scales at index + 1) with K = `k`; N from B's shape.
 unsafe fn q4_input<'a>(
-    api: &OrtApi,
-    ctx: *mut OrtKernelContext,
+    fetch: &Fetch,
     index: usize,
     name: &str,
     k: usize,
 ) -> OpResult<Q4Weights<'a>> {
-    let b = input(api, ctx, index, &format!("{name}.B"), U8)?;
-    let scales = input(api, ctx, index + 1, &format!("{name}.scales"), F32)?;
+    let b = fetch(index, &format!("{name}.B"), U8)?;
+    let scales = fetch(index + 1, &format!("{name}.scales"), F32)?;
     let blocks = k.div_ceil(BLOCK) as i64;
     let n = match b.shape.as_slice() {
         [n, b1, 16] if *b1 == blocks && *n > 0 => *n as usize,
@@ -88,13 +94,60 @@ unsafe fn present<'a>(
     Ok(present.slice_mut::<f32>())
 }
 
-unsafe fn floats<'a>(
+unsafe fn floats<'a>(fetch: &Fetch, index: usize, name: &str) -> OpResult<&'a [f32]> {
+    Ok(fetch(index, name, F32)?.slice::<f32>())
+}
+
+/// A layer's inputs from the norms on (weights and RoPE tables), the same on every run.
+struct LayerInputs<'a> {
+    weights: LayerWeights<'a>,
+    rope: Rope<'a>,
+}
+
+/// Input index of the first of LayerInputs (input_norm).
+const FIRST_WEIGHT: usize = 5;
+
+unsafe fn layer_inputs<'a>(fetch: &Fetch, d: &LayerDims) -> OpResult<LayerInputs<'a>> {
+    let q_width = d.heads * d.head_dim;
+    let weights = LayerWeights {
+        input_norm: floats(fetch, 5, "input_norm")?,
+        post_norm: floats(fetch, 6, "post_norm")?,
+        q: q4_input(fetch, 7, "q", d.hidden)?,
+        q_bias: floats(fetch, 9, "q.bias")?,
+        k: q4_input(fetch, 10, "k", d.hidden)?,
+        k_bias: floats(fetch, 12, "k.bias")?,
+        v: q4_input(fetch, 13, "v", d.hidden)?,
+        v_bias: floats(fetch, 15, "v.bias")?,
+        o: q4_input(fetch, 16, "o", q_width)?,
+        gate: q4_input(fetch, 18, "gate", d.hidden)?,
+        up: q4_input(fetch, 20, "up", d.hidden)?,
+        down: q4_input(fetch, 22, "down", d.intermediate)?,
+    };
+    weights.check(d)?;
+    let rope = Rope::new(
+        floats(fetch, 24, "cos")?,
+        floats(fetch, 25, "sin")?,
+        d.head_dim,
+    )?;
+    Ok(LayerInputs { weights, rope })
+}
+
+/// The inputs `first..` read once at kernel creation when they are all constant initialisers
+/// (each run then reads only the hidden state, mask, position and cache, ~30 µs less per layer
+/// than describing 28 tensors); None when any is computed, and each run reads them all.
+unsafe fn constants<T>(
     api: &OrtApi,
-    ctx: *mut OrtKernelContext,
-    index: usize,
-    name: &str,
-) -> OpResult<&'a [f32]> {
-    Ok(input(api, ctx, index, name, F32)?.slice::<f32>())
+    info: *const OrtKernelInfo,
+    first: usize,
+    count: usize,
+    read: impl FnOnce(&Fetch) -> OpResult<T>,
+) -> OpResult<Option<T>> {
+    for i in first..count {
+        if !is_constant(api, info, i)? {
+            return Ok(None);
+        }
+    }
+    read(&|i, name, want| constant_input(api, info, i, name, want)).map(Some)
 }
 
 pub(crate) struct DecodeLayerQ4;
@@ -102,6 +155,8 @@ pub(crate) struct DecodeLayerQ4;
 pub(crate) struct LayerKernel {
     api: &'static OrtApi,
     dims: LayerDims,
+    // 'static: the session's initialisers, which outlive its kernels (`constants`)
+    fixed: Option<LayerInputs<'static>>,
     scratch: Mutex<Scratch>,
 }
 
@@ -126,9 +181,13 @@ impl OpKind for DecodeLayerQ4 {
             eps: attr_f32(api, info, c"epsilon")?,
         };
         dims.check()?;
+        let fixed = constants(api, info, FIRST_WEIGHT, Self::INPUTS.len(), |f| {
+            layer_inputs(f, &dims)
+        })?;
         Ok(LayerKernel {
             api,
             dims,
+            fixed,
             scratch: Mutex::new(Scratch::default()),
         })
     }
@@ -173,27 +232,14 @@ impl OpKind for DecodeLayerQ4 {
                 "input attention_mask sums to {visible}: expected 1..={cap} (the cache's capacity)"
             )));
         }
-        let (hd, q_width) = (d.head_dim, d.heads * d.head_dim);
-        let w = LayerWeights {
-            input_norm: floats(api, ctx, 5, "input_norm")?,
-            post_norm: floats(api, ctx, 6, "post_norm")?,
-            q: q4_input(api, ctx, 7, "q", d.hidden)?,
-            q_bias: floats(api, ctx, 9, "q.bias")?,
-            k: q4_input(api, ctx, 10, "k", d.hidden)?,
-            k_bias: floats(api, ctx, 12, "k.bias")?,
-            v: q4_input(api, ctx, 13, "v", d.hidden)?,
-            v_bias: floats(api, ctx, 15, "v.bias")?,
-            o: q4_input(api, ctx, 16, "o", q_width)?,
-            gate: q4_input(api, ctx, 18, "gate", d.hidden)?,
-            up: q4_input(api, ctx, 20, "up", d.hidden)?,
-            down: q4_input(api, ctx, 22, "down", d.intermediate)?,
+        let per_run;
+        let LayerInputs { weights, rope } = match &kernel.fixed {
+            Some(fixed) => fixed,
+            None => {
+                per_run = layer_inputs(&|i, name, want| input(api, ctx, i, name, want), d)?;
+                &per_run
+            }
         };
-        let rope = Rope::new(
-            floats(api, ctx, 24, "cos")?,
-            floats(api, ctx, 25, "sin")?,
-            hd,
-        )?;
-
         let h = output(api, ctx, 0, "hidden", &[1, 1, d.hidden as i64])?.slice_mut::<f32>();
         h.copy_from_slice(h_in);
         let key = present(api, ctx, 1, "present_key", &past_k)?;
@@ -211,8 +257,8 @@ impl OpKind for DecodeLayerQ4 {
         decode_layer(
             &par,
             d,
-            &w,
-            &rope,
+            weights,
+            rope,
             position,
             visible as usize,
             h,
@@ -234,7 +280,27 @@ pub(crate) struct HeadKernel {
     hidden: usize,
     vocab: usize,
     eps: f32,
+    // 'static: as LayerKernel::fixed
+    fixed: Option<HeadInputs<'static>>,
     row: Mutex<QuantizedRow>,
+}
+
+/// The head's norm weight and lm_head.
+struct HeadInputs<'a> {
+    norm: &'a [f32],
+    lm_head: Q4Weights<'a>,
+}
+
+unsafe fn head_inputs<'a>(fetch: &Fetch, hidden: usize, vocab: usize) -> OpResult<HeadInputs<'a>> {
+    let norm = floats(fetch, 1, "norm")?;
+    let lm_head = q4_input(fetch, 2, "lm_head", hidden)?;
+    if lm_head.n() != vocab {
+        return Err(OpError(format!(
+            "input lm_head.B has N={}, vocab_size is {vocab}",
+            lm_head.n()
+        )));
+    }
+    Ok(HeadInputs { norm, lm_head })
 }
 
 impl OpKind for DecodeHeadQ4 {
@@ -246,11 +312,17 @@ impl OpKind for DecodeHeadQ4 {
     unsafe fn create(api: &'static OrtApi, info: *const OrtKernelInfo) -> OpResult<HeadKernel> {
         let eps = attr_f32(api, info, c"epsilon")?;
         check_eps(eps)?;
+        let hidden = attr_size(api, info, c"hidden_size")?;
+        let vocab = attr_size(api, info, c"vocab_size")?;
+        let fixed = constants(api, info, 1, Self::INPUTS.len(), |f| {
+            head_inputs(f, hidden, vocab)
+        })?;
         Ok(HeadKernel {
             api,
-            hidden: attr_size(api, info, c"hidden_size")?,
-            vocab: attr_size(api, info, c"vocab_size")?,
+            hidden,
+            vocab,
             eps,
+            fixed,
             row: Mutex::new(QuantizedRow::new()),
         })
     }
@@ -258,15 +330,15 @@ impl OpKind for DecodeHeadQ4 {
     unsafe fn compute(kernel: &HeadKernel, ctx: *mut OrtKernelContext) -> OpResult<()> {
         let api = kernel.api;
         let h = one_token(api, ctx, kernel.hidden)?.slice::<f32>();
-        let norm = floats(api, ctx, 1, "norm")?;
-        let lm_head = q4_input(api, ctx, 2, "lm_head", kernel.hidden)?;
-        if lm_head.n() != kernel.vocab {
-            return Err(OpError(format!(
-                "input lm_head.B has N={}, vocab_size is {}",
-                lm_head.n(),
-                kernel.vocab
-            )));
-        }
+        let per_run;
+        let HeadInputs { norm, lm_head } = match &kernel.fixed {
+            Some(fixed) => fixed,
+            None => {
+                let fetch = |i, name: &str, want| input(api, ctx, i, name, want);
+                per_run = head_inputs(&fetch, kernel.hidden, kernel.vocab)?;
+                &per_run
+            }
+        };
         let logits =
             output(api, ctx, 0, "logits", &[1, 1, kernel.vocab as i64])?.slice_mut::<f32>();
         let hidden =
@@ -280,7 +352,7 @@ impl OpKind for DecodeHeadQ4 {
             h,
             norm,
             kernel.eps,
-            &lm_head,
+            lm_head,
             hidden,
             logits,
             &mut row,

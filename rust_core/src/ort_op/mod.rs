@@ -176,6 +176,15 @@ pub(crate) unsafe fn input(
     if value.is_null() {
         return Err(OpError(format!("input {name} is missing")));
     }
+    typed(api, value, name, want)
+}
+
+unsafe fn typed(
+    api: &OrtApi,
+    value: *const OrtValue,
+    name: &str,
+    want: ONNXTensorElementDataType,
+) -> OpResult<Tensor> {
     let (dtype, t) = describe(api, value, &format!("input {name}"))?;
     if dtype != want {
         return Err(OpError(format!(
@@ -183,6 +192,46 @@ pub(crate) unsafe fn input(
         )));
     }
     Ok(t)
+}
+
+/// Whether input `index` is a constant initialiser, known at kernel creation.
+pub(crate) unsafe fn is_constant(
+    api: &OrtApi,
+    info: *const OrtKernelInfo,
+    index: usize,
+) -> OpResult<bool> {
+    Ok(constant_value(api, info, index)?.is_some())
+}
+
+unsafe fn constant_value(
+    api: &OrtApi,
+    info: *const OrtKernelInfo,
+    index: usize,
+) -> OpResult<Option<*const OrtValue>> {
+    let (mut constant, mut value) = (0, std::ptr::null::<OrtValue>());
+    check(
+        api,
+        (api.KernelInfoGetConstantInput_tensor)(info, index, &mut constant, &mut value),
+        "KernelInfoGetConstantInput_tensor",
+    )?;
+    Ok((constant != 0 && !value.is_null()).then_some(value))
+}
+
+/// Constant input `index` of type `want`, read at kernel creation: the tensor is the session's
+/// initialiser, which outlives the session's kernels.
+pub(crate) unsafe fn constant_input(
+    api: &OrtApi,
+    info: *const OrtKernelInfo,
+    index: usize,
+    name: &str,
+    want: ONNXTensorElementDataType,
+) -> OpResult<Tensor> {
+    match constant_value(api, info, index)? {
+        Some(value) => typed(api, value, name, want),
+        None => Err(OpError(format!(
+            "input {name} is not a constant initialiser"
+        ))),
+    }
 }
 
 /// Output `index` allocated (or bound by the caller) with `shape`.
