@@ -154,7 +154,7 @@ def test_the_layer_op_reads_constant_weights_once_and_others_per_run_alike(tiny_
 
 
 def test_a_bad_constant_weight_fails_when_the_session_is_made(tiny_bundle):
-    model, m = _one_layer_model(tiny_bundle("tiny-a", "int4"))
+    model, _ = _one_layer_model(tiny_bundle("tiny-a", "int4"))
     bias = next(t for t in model.graph.initializer if t.name == model.graph.node[0].input[9])  # q's bias
     short = onnx.numpy_helper.to_array(bias)[:-1]
     bias.CopyFrom(onnx.numpy_helper.from_array(short, bias.name))

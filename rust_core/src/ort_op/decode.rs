@@ -133,8 +133,8 @@ unsafe fn layer_inputs<'a>(fetch: &Fetch, d: &LayerDims) -> OpResult<LayerInputs
 }
 
 /// The inputs `first..` read once at kernel creation when they are all constant initialisers
-/// (each run then reads only the hidden state, mask, position and cache, ~30 µs less per layer
-/// than describing 28 tensors); None when any is computed, and each run reads them all.
+/// (each run then reads only the hidden state, mask, position and cache: ~16 µs less per layer
+/// than describing 28 tensors, docs/benchmarks.md); None when any is computed, and each run reads them all.
 unsafe fn constants<T>(
     api: &OrtApi,
     info: *const OrtKernelInfo,
