@@ -19,9 +19,11 @@ The dashboard checks only run when the dashboard answered. Every network wait is
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import socket
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any, Iterator, Sequence
 
 from gondola_rt.cell import Cell
 
@@ -132,25 +134,39 @@ def _dashboard_checks(host: str, port: int, timeout_s: float, cell: Cell) -> lis
     return out
 
 
+@contextlib.contextmanager
+def _quiet_logger(name: str) -> Iterator[None]:
+    """Drop the named library logger's records (all levels) for the duration of a probe."""
+    logger = logging.getLogger(name)
+    level = logger.level
+    logger.setLevel(logging.CRITICAL + 1)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
+
+
 def _gripper_check(cell: Cell, host: str | None, port: int | None, timeout_s: float) -> CheckResult:
     from gondola_rt.drivers.rg6 import RG6Error, RG6Gripper
 
     g = cell.gripper
     where = f"{host or g.host}:{port or g.port} (unit {g.unit})"
-    try:
-        grip = RG6Gripper(g, host=host, port=port, timeout_s=timeout_s)
-    except RG6Error as e:
-        return CheckResult("gripper", False, e.what, e.fix or "check the Compute Box and gripper.host/port")
-    try:
-        st = grip.status()
-        width = grip.width()
-    except RG6Error as e:
-        return CheckResult(
-            "gripper", False, f"the Compute Box at {where} does not answer Modbus reads: {e}",
-            f"check gripper.unit in {_where(cell)} is 65 (the Compute Box's Modbus unit) and the RG6 is plugged into the box",
-        )
-    finally:
-        grip.close()
+    with _quiet_logger("pymodbus"):  # its own log lines would repeat what the check reports
+        try:
+            grip = RG6Gripper(g, host=host, port=port, timeout_s=timeout_s)
+        except RG6Error as e:
+            return CheckResult("gripper", False, e.what, e.fix or "check the Compute Box and gripper.host/port")
+        try:
+            st = grip.status()
+            width = grip.width()
+        except RG6Error as e:
+            return CheckResult(
+                "gripper", False, f"the Compute Box at {where} does not answer Modbus reads: {e}",
+                f"check gripper.unit in {_where(cell)} is 65 (the Compute Box's Modbus unit) and the RG6 is plugged "
+                "into the box",
+            )
+        finally:
+            grip.close()
     if st.safety_error or not st.safety_ok:
         return CheckResult("gripper", False, f"RG6 at {where} reports a safety problem ({st.describe()})",
                            "free the fingers and check the tool cable, then power-cycle the Compute Box")
@@ -158,16 +174,14 @@ def _gripper_check(cell: Cell, host: str | None, port: int | None, timeout_s: fl
 
 
 def _camera_checks(cell: Cell, names: Sequence[str] | None, rs_context: Any) -> list[CheckResult]:
-    from gondola_rt.drivers.realsense import CameraError, connected_serials
+    from gondola_rt.drivers.realsense import CameraError, RealSenseImportError, connected_serials, import_rs
 
     specs = cell.cameras if names is None else tuple(cell.camera(n) for n in names)
     try:
-        import pyrealsense2 as rs
-
+        rs = import_rs()
         devices = connected_serials(rs_context if rs_context is not None else rs.context())
-    except ImportError:
-        return [CheckResult("cameras", False, "pyrealsense2 is not installed",
-                            "pip install pyrealsense2 (needs the system libusb-1.0), or pip install 'gondola-rt[robot]'")]
+    except RealSenseImportError as e:
+        return [CheckResult("cameras", False, e.what, e.fix)]
     except (CameraError, RuntimeError) as e:
         return [CheckResult("cameras", False, f"pyrealsense2 cannot enumerate devices: {e}",
                             "check libusb-1.0 is installed and this user may open USB devices (udev rules)")]

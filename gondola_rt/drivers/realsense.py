@@ -25,6 +25,7 @@ from __future__ import annotations
 import collections
 import logging
 import math
+import re
 import time
 from dataclasses import dataclass
 from typing import Any, Callable, Protocol, Sequence
@@ -46,14 +47,45 @@ class CameraConfigError(CameraError):
     """The device disagrees with the cell file (intrinsics, size, depth scale)."""
 
 
+class RealSenseImportError(CameraError):
+    """pyrealsense2 cannot be imported: `what` is the real cause, `fix` what to do about it."""
+
+    def __init__(self, what: str, fix: str) -> None:
+        super().__init__(f"{what}: {fix}")
+        self.what, self.fix = what, fix
+
+
+# system libraries pyrealsense2's extension links against, and the Debian/Ubuntu package of each
+_SYSTEM_LIBRARIES = {"libusb-1.0": "libusb-1.0-0", "libudev": "libudev1"}
+
+
+def rs_import_problem(e: BaseException) -> RealSenseImportError:
+    """Why `import pyrealsense2` failed, told apart: not installed, a system library it cannot load,
+    or a broken install."""
+    if isinstance(e, ModuleNotFoundError) and (e.name or "").split(".")[0] == "pyrealsense2":
+        return RealSenseImportError(
+            "pyrealsense2 is not installed",
+            "pip install pyrealsense2 (wheels for CPython 3.11-3.14 on x86-64 Linux; it also needs the system "
+            "libusb-1.0) or pip install 'gondola-rt[robot]'")
+    text = str(e)
+    m = re.search(r"(lib[\w.+-]*?\.so(?:\.\d+)*)", text)
+    if m is not None and ("cannot open shared object" in text or "No such file" in text):
+        lib = m.group(1)
+        pkg = next((v for k, v in _SYSTEM_LIBRARIES.items() if lib.startswith(k + ".so")), None)
+        fix = (f"install it with `sudo apt-get install {pkg}`" if pkg is not None
+               else f"install the system package that provides {lib} (Debian/Ubuntu: apt-file search {lib})")
+        return RealSenseImportError(f"pyrealsense2 is installed but cannot load {lib} ({text})", fix)
+    return RealSenseImportError(
+        f"pyrealsense2 is installed but does not import ({type(e).__name__}: {text})",
+        "reinstall it for this Python: pip install --force-reinstall pyrealsense2")
+
+
 def import_rs() -> Any:
+    """pyrealsense2, or RealSenseImportError saying why not (the driver and preflight both use it)."""
     try:
         import pyrealsense2 as rs
-    except ImportError as e:
-        raise CameraError(
-            "the RealSense driver needs pyrealsense2: pip install pyrealsense2 (wheels for CPython 3.11-3.14 "
-            "on x86-64 Linux; it also needs the system libusb-1.0) or pip install 'gondola-rt[robot]'"
-        ) from e
+    except (ImportError, OSError) as e:
+        raise rs_import_problem(e) from e
     return rs
 
 
