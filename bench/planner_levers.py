@@ -73,15 +73,15 @@ def save(model, dst: Path):
 
 
 def int8_dynamic(src: Path, dst: Path, ops=("MatMul",), const_b_only: bool = True):
-    from onnxruntime.quantization import QuantType, quantize_dynamic
+    """The bundles' int8 recipe (7-bit per-channel weights, export.quantize) on the ops `ops`."""
+    from export.quantize import quantize_dynamic_int8
 
     dst.parent.mkdir(parents=True, exist_ok=True)
     for f in (dst, dst.with_name(dst.name + ".data")):
         f.unlink(missing_ok=True)
-    quantize_dynamic(str(src), str(dst), op_types_to_quantize=list(ops), weight_type=QuantType.QInt8,
-                     use_external_data_format=True,
-                     # DefaultTensorType: the optimizer's fused ops (com.microsoft) defeat ONNX shape inference
-                     extra_options={"MatMulConstBOnly": const_b_only, "DefaultTensorType": 1})
+    # DefaultTensorType: the optimizer's fused ops (com.microsoft) defeat ONNX shape inference
+    quantize_dynamic_int8(src, dst, tuple(ops), use_external_data_format=True,
+                          extra_options={"MatMulConstBOnly": const_b_only, "DefaultTensorType": 1})
 
 
 def transformer_opt(src: Path, dst: Path, model_type: str, heads: int, hidden: int):

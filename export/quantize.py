@@ -5,7 +5,8 @@ Recipes as measured in shared/reference/onnx_export_facts.md (section 3 and 4) a
   The `llm` graph holds it for decode only: an If on the sequence length runs the int8 graph for
   any call with more than one position (prefill), where MatMulNBits is no faster than fp32 (see
   `prefill_switch`).
-- int8: dynamic QInt8 on MatMul only (Conv stays fp32: better mask IoU and faster on the SAM2 encoder).
+- int8: dynamic QInt8 on MatMul only (Conv stays fp32: better mask IoU and faster on the SAM2 encoder),
+  with 7-bit weights so that no CPU's integer kernel can saturate (`quantize_dynamic_int8`).
 - fp16: onnxruntime's float16 converter with fp32 I/O, for GPU targets.
 Each quantised graph is checked to hold the quantised op; none is an error, never a silent fp32 file.
 """
@@ -39,8 +40,64 @@ INT4_BLOCK_SIZE = 32
 INT4_ACCURACY_LEVEL = 4
 
 
+# Int8 weights are quantised to 7 bits, |q| <= 64 (onnxruntime's `reduce_range`). ONNX Runtime's
+# u8 x s8 GEMM on x86-64 CPUs without VNNI (AVX2's vpmaddubsw) adds each pair of adjacent products
+# into a saturating 16-bit lane: 255 * (|w0| + |w1|) stays within 32767 for every activation only
+# when |w| <= 64. With full 8-bit weights the pair sums clip on AVX2 (logits off by a third of their
+# scale on the policy) while AVX-512 VNNI and AMX, which accumulate in 32 bits, never clip: the same
+# bundle would give different results on different CPUs. Per-output-channel scales win back most of
+# the bit that the smaller range gives up.
+INT8_WEIGHT_MAX = 64
+INT8_PAIR_LIMIT = 32767  # the int16 lane that AVX2's vpmaddubsw saturates at
+INT8_PER_CHANNEL = True
+
+
 class QuantizationError(RuntimeError):
     """A quantiser ran but did not produce the quantised graph it should have."""
+
+
+def quantize_dynamic_int8(src: Path, dst: Path, op_types: tuple[str, ...] = ("MatMul",), **options) -> None:
+    """Dynamic int8 of the `op_types` nodes in `src` (the bundles: MatMul only), written to `dst`: u8
+    activations quantised per call, 7-bit signed per-channel weights (see INT8_WEIGHT_MAX).
+    `options` go to onnxruntime's quantize_dynamic."""
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    level = logging.getLogger().level
+    logging.getLogger().setLevel(logging.ERROR)  # the quantiser logs every skipped node at INFO
+    try:
+        quantize_dynamic(str(src), str(dst), op_types_to_quantize=list(op_types), weight_type=QuantType.QInt8,
+                         reduce_range=True, per_channel=INT8_PER_CHANNEL, **options)
+    finally:
+        logging.getLogger().setLevel(level)
+
+
+def int8_weight_magnitude(model: onnx.ModelProto | onnx.GraphProto) -> int:
+    """The largest |q| over the constant int8 weights of every MatMulInteger (subgraphs included);
+    0 when there are none."""
+    from onnx import numpy_helper
+
+    graph = model.graph if isinstance(model, onnx.ModelProto) else model
+    consts = {t.name: t for t in graph.initializer}
+    largest = 0
+    for node in graph.node:
+        if node.op_type == "MatMulInteger" and len(node.input) > 1 and node.input[1] in consts:
+            w = numpy_helper.to_array(consts[node.input[1]]).astype("int32")
+            if w.size:
+                largest = max(largest, int(abs(w).max()))
+        for attr in node.attribute:
+            for sub in ([attr.g] if attr.type == onnx.AttributeProto.GRAPH else list(attr.graphs)):
+                largest = max(largest, int8_weight_magnitude(sub))
+    return largest
+
+
+def check_int8_weights(name: str, model: onnx.ModelProto) -> None:
+    """Refuse an int8 graph whose weights could saturate a 16-bit pair sum on AVX2 CPUs."""
+    q = int8_weight_magnitude(model)
+    if q > INT8_WEIGHT_MAX:
+        raise QuantizationError(
+            f"{name}: an int8 weight has |q| = {q} > {INT8_WEIGHT_MAX}; on CPUs without VNNI the u8 x s8 pair sum "
+            f"255 * {2 * q} would saturate int16 ({INT8_PAIR_LIMIT}), so the graph would compute differently "
+            "there; quantise with quantize_dynamic_int8 (7-bit weights)")
 
 
 def precision_plan(quant: str) -> dict[str, str]:
@@ -99,17 +156,17 @@ def _verify(name: str, precision: str, model: onnx.ModelProto) -> dict[str, int]
                 f"ops: {sorted(ops)}); refusing to ship it as {precision}")
     elif precision == "fp16" and count_fp16_initializers(model) == 0:
         raise QuantizationError(f"{name}: fp16 conversion left no float16 initialiser")
+    if ops.get("MatMulInteger"):
+        check_int8_weights(name, model)
     return ops
 
 
 def _int8(src: Path, work: Path) -> onnx.ModelProto:
-    from onnxruntime.quantization import QuantType, quantize_dynamic
-
     dst = work / "int8.onnx"
     # DefaultTensorType: ONNX shape inference cannot type the outputs of com.microsoft ops (the fused
     # MultiHeadAttention of the image encoders), which the quantiser otherwise requires.
-    quantize_dynamic(str(src), str(dst), op_types_to_quantize=["MatMul"], weight_type=QuantType.QInt8,
-                     use_external_data_format=True, extra_options={"DefaultTensorType": onnx.TensorProto.FLOAT})
+    quantize_dynamic_int8(src, dst, use_external_data_format=True,
+                          extra_options={"DefaultTensorType": onnx.TensorProto.FLOAT})
     return onnx.load(str(dst), load_external_data=True)
 
 

@@ -235,7 +235,8 @@ def check_pose_diversity(base_from_tool: Sequence[ArrayLike], what: str = "the c
     w, v = np.linalg.eigh(m)  # ascending
     spread = math.sqrt(max(w[1], 0.0) / w[2])
     if spread < min_axis_spread:
-        axis = v[:, 2] * np.sign(v[np.argmax(np.abs(v[:, 2])), 2])
+        # sign fixed by the largest component; rounded and + 0.0 so a tiny negative prints as 0.00, not -0.00
+        axis = np.round(v[:, 2] * np.sign(v[np.argmax(np.abs(v[:, 2])), 2]), 2) + 0.0
         raise CalibrationError(
             f"{what}: degenerate pose set: every rotation between the {len(rots)} poses is about one axis "
             f"(~[{axis[0]:.2f} {axis[1]:.2f} {axis[2]:.2f}] in the base frame, axis spread {spread:.3f} < "

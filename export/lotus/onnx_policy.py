@@ -153,28 +153,23 @@ def gemm_to_matmul(model: onnx.ModelProto) -> int:
 
 
 def quantize_int8(src: Path, dst: Path) -> dict[str, int]:
-    """Dynamic QInt8 of every constant-weight MatMul; returns the op counts (MatMulInteger > 0 or error)."""
-    import logging
+    """Dynamic int8 of every constant-weight MatMul (7-bit weights, see export.quantize); returns the op
+    counts (MatMulInteger > 0 or error)."""
     import tempfile
 
-    from onnxruntime.quantization import QuantType, quantize_dynamic
+    from export.quantize import check_int8_weights, op_counts, quantize_dynamic_int8
 
     model = onnx.load(str(src))
     gemm_to_matmul(model)
     with tempfile.TemporaryDirectory() as tmp:
         pre = Path(tmp) / "matmul.onnx"
         onnx.save_model(model, str(pre))
-        level = logging.getLogger().level
-        logging.getLogger().setLevel(logging.ERROR)
-        try:
-            quantize_dynamic(str(pre), str(dst), op_types_to_quantize=["MatMul"], weight_type=QuantType.QInt8)
-        finally:
-            logging.getLogger().setLevel(level)
-    ops: dict[str, int] = {}
-    for n in onnx.load(str(dst)).graph.node:
-        ops[n.op_type] = ops.get(n.op_type, 0) + 1
+        quantize_dynamic_int8(pre, dst)
+    quantized = onnx.load(str(dst))
+    ops = op_counts(quantized)
     if not ops.get("MatMulInteger"):
         raise PolicyExportError(f"policy: int8 quantisation produced no MatMulInteger ({ops.get('MatMul', 0)} MatMul left)")
+    check_int8_weights("policy", quantized)
     return ops
 
 
