@@ -150,3 +150,8 @@ def q4_fast_path() -> bool:
     """Whether the int4 decode kernels (this library's onnxruntime custom ops gondola.cpu::MatMulQ4,
     DecodeLayerQ4 and DecodeHeadQ4, see gondola_rt/planner/q4_kernel.py) run their AVX-512 VNNI
     path on this CPU."""
+
+def set_portable_kernels(on: bool) -> None:
+    """Run only the portable int4 decode kernels (True) or the fastest this CPU has (False, the
+    default), from the next call on: a CPU with AVX-512 VNNI can test the path other CPUs take.
+    While set, q4_fast_path() is False."""

@@ -14,6 +14,31 @@ while [ $# -gt 0 ]; do
   esac
 done
 command -v cargo >/dev/null || { echo "setup: cargo not found; install Rust (https://rustup.rs) first" >&2; exit 1; }
+
+# System libraries that the extras' wheels load at import time (pip cannot install them):
+# pyrealsense2 (robot) and open3d (bench) link libusb-1.0; open3d also needs libGL and libgomp.
+has_lib() { { ldconfig -p 2>/dev/null || /sbin/ldconfig -p 2>/dev/null; } | grep -q "$1"; }
+missing=()
+case ",$extras," in *,robot,*|*,bench,*) has_lib 'libusb-1\.0\.so\.0' || missing+=(libusb-1.0-0) ;; esac
+case ",$extras," in *,bench,*)
+  has_lib 'libGL\.so\.1' || missing+=(libgl1)
+  has_lib 'libgomp\.so\.1' || missing+=(libgomp1) ;;
+esac
+if [ ${#missing[@]} -gt 0 ]; then
+  install=(apt-get install -y -qq "${missing[@]}")
+  if command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
+    echo "setup: installing system libraries: ${missing[*]}"
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive "${install[@]}" >/dev/null
+  elif command -v apt-get >/dev/null && command -v sudo >/dev/null && sudo -n true 2>/dev/null; then
+    echo "setup: installing system libraries with sudo: ${missing[*]}"
+    sudo apt-get update -qq && sudo DEBIAN_FRONTEND=noninteractive "${install[@]}" >/dev/null
+  else
+    echo "setup: the extras [$extras] need system libraries that are missing: ${missing[*]}" >&2
+    echo "setup: install them, then run setup again: sudo apt-get install -y ${missing[*]}" >&2
+    echo "setup: (other distributions: their libusb-1.0 / libGL / libgomp packages)" >&2
+    exit 1
+  fi
+fi
 if [ ! -x .venv/bin/python ]; then
   echo "setup: creating .venv"
   python3 -m venv .venv

@@ -25,6 +25,27 @@ def core():
     return core
 
 
+def _int4_kernel_paths() -> list[str]:
+    """The int4 kernel paths this CPU can run: the portable one everywhere, AVX-512 VNNI where present."""
+    import gondola_rt._core as core
+
+    core.set_portable_kernels(False)
+    return (["avx512-vnni"] if core.q4_fast_path() else []) + ["portable"]
+
+
+@pytest.fixture(params=_int4_kernel_paths())
+def int4_kernel_path(request):
+    """Runs the test once per int4 kernel path of this CPU, the portable one always (so a machine
+    with AVX-512 VNNI also tests what every other machine runs)."""
+    import gondola_rt._core as core
+
+    core.set_portable_kernels(request.param == "portable")
+    try:
+        yield request.param
+    finally:
+        core.set_portable_kernels(False)
+
+
 @pytest.fixture(scope="session")
 def scene():
     return cached_scene

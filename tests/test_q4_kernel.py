@@ -52,7 +52,7 @@ def _swapped(model: onnx.ModelProto) -> onnx.ModelProto:
     (896, 1000, 1, 2),   # Qwen2.5-0.5B's hidden size: seven groups of four blocks
     (160, 9, 2, 1),      # five blocks: one group and a lone block
 ])
-def test_matmul_q4_equals_onnxruntimes_matmulnbits(k, n, rows, threads):
+def test_matmul_q4_equals_onnxruntimes_matmulnbits(k, n, rows, threads, int4_kernel_path):
     model = _matmul_model(k, n, seed=k + n)
     a = np.random.default_rng(1).standard_normal((1, rows, k)).astype(np.float32) * 2
     want = _session(model, kernel=False).run(None, {"A": a})[0]
@@ -164,3 +164,14 @@ def test_env_switch_and_levels():
     with pytest.raises(ValueError, match=r"cpu_kernels='fast'"):
         q4_kernel.level_of("fast")
     assert isinstance(_core.q4_fast_path(), bool)
+
+
+def test_portable_kernels_switch_turns_the_fast_path_off():
+    native = _core.q4_fast_path()
+    _core.set_portable_kernels(True)
+    try:
+        assert _core.q4_fast_path() is False
+        assert q4_kernel.level_of(None) == "off"  # the default follows the fast path: MLAS then
+    finally:
+        _core.set_portable_kernels(False)
+    assert _core.q4_fast_path() is native

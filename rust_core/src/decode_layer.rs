@@ -479,7 +479,9 @@ fn add_into(y: &mut [f32], x: &[f32]) {
 /// Whether the AVX-512 versions of the float loops run here.
 #[cfg(target_arch = "x86_64")]
 fn wide() -> bool {
-    std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("fma")
+    !crate::q4_matmul::portable_only()
+        && std::arch::is_x86_feature_detected!("avx512f")
+        && std::arch::is_x86_feature_detected!("fma")
 }
 
 /// softmax(q · keys^T * scale) · values for the query heads of one KV head: `qs` and `out` are

@@ -831,6 +831,12 @@ fn q4_fast_path() -> bool {
     crate::q4_matmul::fast_path_available()
 }
 
+/// Run only the portable int4 kernels (true) or the fastest this CPU has (false, the default).
+#[pyfunction]
+fn set_portable_kernels(on: bool) {
+    crate::q4_matmul::set_portable_only(on);
+}
+
 #[pymodule(gil_used = true)]
 #[pyo3(name = "_core")]
 fn core_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
@@ -848,5 +854,6 @@ fn core_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(policy_features, m)?)?;
     m.add_function(wrap_pyfunction!(ptv3_indices, m)?)?;
     m.add_function(wrap_pyfunction!(q4_fast_path, m)?)?;
+    m.add_function(wrap_pyfunction!(set_portable_kernels, m)?)?;
     Ok(())
 }

@@ -12,6 +12,7 @@
 //! block's padding nibbles are never multiplied by anything but zero activations.
 
 use std::ops::Range;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use crate::error::{CoreError, Result};
 
@@ -179,11 +180,27 @@ fn scale_of(amax: f32) -> (f32, f32) {
     (scale, if scale > 0.0 { 1.0 / scale } else { 0.0 })
 }
 
-/// Whether this CPU runs the AVX-512 VNNI kernel; otherwise the portable one runs (correct, slow).
+/// Set: the portable kernels run even where the CPU has AVX-512, so that a machine with it can
+/// test the path every other machine takes.
+static PORTABLE_ONLY: AtomicBool = AtomicBool::new(false);
+
+/// Run only the portable kernels (`true`) or the fastest the CPU has (`false`, the default), for
+/// the int4 matmul and the decode layer alike, from the next call on.
+pub fn set_portable_only(on: bool) {
+    PORTABLE_ONLY.store(on, Ordering::Relaxed);
+}
+
+/// Whether only the portable kernels run (see `set_portable_only`).
+pub fn portable_only() -> bool {
+    PORTABLE_ONLY.load(Ordering::Relaxed)
+}
+
+/// Whether the AVX-512 VNNI kernel runs here; otherwise the portable one runs (correct, slow).
 pub fn fast_path_available() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
-        std::arch::is_x86_feature_detected!("avx512f")
+        !portable_only()
+            && std::arch::is_x86_feature_detected!("avx512f")
             && std::arch::is_x86_feature_detected!("avx512bw")
             && std::arch::is_x86_feature_detected!("avx512vl")
             && std::arch::is_x86_feature_detected!("avx512vnni")
@@ -557,6 +574,14 @@ pub(crate) mod tests {
             assert_eq!(portable, wide, "case {case}");
             assert_eq!((e0, o0), (e1, o1), "case {case}");
         }
+    }
+
+    #[test]
+    fn portable_only_turns_the_fast_path_off() {
+        set_portable_only(true);
+        let forced = fast_path_available();
+        set_portable_only(false);
+        assert!(!forced);
     }
 
     #[test]

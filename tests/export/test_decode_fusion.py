@@ -42,7 +42,8 @@ def _feeds(m, capacity: int, past: int, rng) -> dict[str, np.ndarray]:
 
 
 @pytest.mark.parametrize("preset,threads", [("tiny-a", 1), ("tiny-b", 1), ("tiny-b", 2)])
-def test_presents_are_the_past_with_one_row_written_when_not_bound_in_place(tiny_bundle, preset, threads):
+def test_presents_are_the_past_with_one_row_written_when_not_bound_in_place(tiny_bundle, preset, threads,
+                                                                           int4_kernel_path):
     path = tiny_bundle(preset, "int4")
     m = read_manifest(path).llm
     fused = q4_kernel.swapped_graph(path / "llm.onnx", "layers")

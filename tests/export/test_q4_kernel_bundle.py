@@ -43,7 +43,7 @@ def _decode_logits(bundle) -> np.ndarray:
 
 @pytest.mark.parametrize("preset", ["tiny-a", "tiny-b"])
 @pytest.mark.parametrize("level", ["layers", "matmul"])
-def test_int4_llm_on_the_rust_kernels_matches_matmulnbits(tiny_bundle, preset, level):
+def test_int4_llm_on_the_rust_kernels_matches_matmulnbits(tiny_bundle, preset, level, int4_kernel_path):
     path = tiny_bundle(preset, "int4")
     ours = load_bundle(path, num_threads=1, graphs=["llm", "embed_tokens"], cpu_kernels=level)
     ort_k = load_bundle(path, num_threads=1, graphs=["llm", "embed_tokens"], cpu_kernels=False)
@@ -60,7 +60,7 @@ def test_int4_llm_on_the_rust_kernels_matches_matmulnbits(tiny_bundle, preset, l
     assert (got.argmax(-1) == want.argmax(-1)).all()
 
 
-def test_planner_tokens_are_the_same_on_every_kernel(tiny_bundle):
+def test_planner_tokens_are_the_same_on_every_kernel(tiny_bundle, int4_kernel_path):
     path = tiny_bundle("tiny-a", "int4")
     runs = {k: OnnxPlanner(path, max_new_tokens=16, num_threads=1, cpu_kernels=k).generate(
         "put the red cube in the blue bowl", [], _obs(3)) for k in ("layers", "matmul", "off")}
