@@ -57,8 +57,9 @@ def reference(s: sb.Synthetic, obs: Observation, history: str, gen: list[int]) -
     for p in range(P):
         low, iou = sb.np_sam2_decoder(d, e, s0, s1, np.repeat(prompts[p][None, None], K, axis=0))
         best = low[np.arange(K), iou.argmax(1)]
-        logits[p] = F.interpolate(torch.from_numpy(best[:, None].astype(np.float32)), size=(H, W), mode="bilinear",
-                                  align_corners=False)[:, 0].numpy()
+        up = F.interpolate(torch.from_numpy(best[:, None].astype(np.float32)), size=(d.J, d.J), mode="bilinear",
+                           align_corners=False)  # Sa2VA: to the SAM2 image size first, then to the camera
+        logits[p] = F.interpolate(up, size=(H, W), mode="bilinear", align_corners=False)[:, 0].numpy()
     return {"hidden": hidden, "logits": logits, "prompt_len": S}
 
 

@@ -11,11 +11,9 @@ Follows Sa2VA's `predict_forward` video path, with the views as frames:
 - [SEG] hidden state = the last-layer (post-norm) state computed when [SEG] is the *input*
   token (`get_seg_hidden_states`), then `text_hidden_fcs`;
 - SAM2: each view encoded once; each phrase decoded on every view as an initial conditioning
-  frame (image encoder + mask decoder, no memory), 3 masks, the best by predicted IoU.
-
-One difference from Sa2VA, by the bundle contract (docs/bundle.md): the best low-res mask is
-resized bilinearly straight to the camera size and thresholded at logit > 0; Sa2VA goes
-through the 1024 px SAM2 resolution first (two bilinear steps; `sigmoid > 0.5` is the same test).
+  frame (image encoder + mask decoder, no memory), 3 masks, the best by predicted IoU;
+- masks: the best low-res logits bilinearly (align_corners=False) to the SAM2 image size J x J
+  (the video predictor's frame size), then bilinearly to the camera size, `sigmoid > 0.5`.
 """
 
 from __future__ import annotations
@@ -113,12 +111,19 @@ def seg_hidden_states(last_hidden: torch.Tensor, output_ids: torch.Tensor, seg_i
     return last_hidden[-n_out:][seg_mask]
 
 
-def best_masks(low_res: torch.Tensor, iou: torch.Tensor, height: int, width: int) -> torch.Tensor:
-    """[B,3,m,m] logits, [B,3] IoU -> [B,H,W] bool: best-IoU mask, bilinear (align_corners=False), > 0."""
+def upsample_masks(logits: torch.Tensor, sam2_size: int, height: int, width: int) -> torch.Tensor:
+    """[B,m,m] logits -> [B,H,W] bool as Sa2VA: bilinear (align_corners=False) to J x J, then to
+    H x W, `sigmoid > 0.5`."""
+    up = F.interpolate(logits[:, None].float(), size=(sam2_size, sam2_size), mode="bilinear", align_corners=False)
+    up = F.interpolate(up, size=(height, width), mode="bilinear", align_corners=False)[:, 0]
+    return up.sigmoid() > 0.5
+
+
+def best_masks(low_res: torch.Tensor, iou: torch.Tensor, height: int, width: int, *, sam2_size: int) -> torch.Tensor:
+    """[B,3,m,m] logits, [B,3] IoU -> [B,H,W] bool: the best-IoU mask through `upsample_masks`."""
     best = iou.argmax(dim=-1)
     chosen = low_res[torch.arange(low_res.shape[0]), best]
-    up = F.interpolate(chosen[:, None], size=(height, width), mode="bilinear", align_corners=False)[:, 0]
-    return up > 0
+    return upsample_masks(chosen, sam2_size, height, width)
 
 
 @torch.no_grad()
@@ -175,7 +180,7 @@ def torch_plan_step(
         lr, iou = model.sam2_decode(image_embed, feat_s0, feat_s1, pe.reshape(1, 1, -1).expand(num_views, 1, -1))
         low.append(lr)
         ious.append(iou)
-        masks.append(best_masks(lr, iou, height, width))
+        masks.append(best_masks(lr, iou, height, width, sam2_size=cfg.sam2_config.image_size))
     m = cfg.sam2_config.mask_size
     new_ids = sequence.tolist()
     return TorchPlanStep(

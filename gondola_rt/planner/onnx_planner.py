@@ -6,7 +6,8 @@ views → tokens (the bundle's tokenizer, no extra special tokens) → `vision` 
 greedy decoding (`generate.GreedyDecoder`) → text (special tokens kept, stop token dropped) →
 `plan_text.parse_plan` → for each [SEG]: its hidden state → `seg_proj` → `sam2_decoder` on every
 view's `sam2_encoder` features (all phrases × views in one batch) → the best-IoU mask, bilinear to
-the camera resolution, logit > 0. Text that does not parse, or whose phrases do not match the
+the SAM2 image size and then to the camera resolution (Sa2VA's two resizes, composed: `masks.py`),
+logit > 0. Text that does not parse, or whose phrases do not match the
 [SEG] hidden states, raises PlanParseError (the loop re-plans, then stops safely).
 
 `generate` (text, tokens, [SEG] hidden states, no parsing) and `segment` (hidden states -> masks)
@@ -29,7 +30,8 @@ from gondola_rt.bundle import PLANNER_GRAPHS, Bundle, BundleError, load_bundle
 from gondola_rt.interfaces import Observation, Plan
 from gondola_rt.plan_text import LOCATION_LABEL, OBJECT_LABEL, SEG_TOKEN, ParsedPlan, PlanParseError, format_history, parse_plan
 from gondola_rt.planner.generate import Generation, GreedyDecoder
-from gondola_rt.planner.preprocess import check_observation, check_rgb, resize_bilinear, sam2_pixels, vision_pixels
+from gondola_rt.planner.masks import masks_from_logits
+from gondola_rt.planner.preprocess import check_observation, check_rgb, sam2_pixels, vision_pixels
 from gondola_rt.planner.prompt import IMG_CONTEXT, build_prompt
 from gondola_rt.planner.providers import ProviderReport, device_of
 
@@ -144,7 +146,8 @@ class OnnxPlanner:
     def decode_masks(self, feats: tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32]],
                      seg_hidden: Sequence[NDArray[np.float32]], size: tuple[int, int]) -> NDArray[np.bool_]:
         """(P,K,H,W) bool: `seg_proj` of P hidden states, `sam2_decoder` on the K views' features (one
-        batch, phrase-major), the best-IoU mask of each, bilinear to `size` = (H, W), logit > 0."""
+        batch, phrase-major), the best-IoU mask of each, bilinear to `sam2.image_size` and on to
+        `size` = (H, W) (`masks.masks_from_logits`), logit > 0."""
         emb, s0, s1 = feats
         K, P = emb.shape[0], len(seg_hidden)
         prompts = self.bundle.session("seg_proj").run(["prompt_embeds"], {"hidden_states": np.stack(seg_hidden)})[0]
@@ -155,7 +158,7 @@ class OnnxPlanner:
         })
         best = np.argmax(iou, axis=1)
         logits = low[np.arange(P * K), best]  # (P*K, M, M)
-        return (resize_bilinear(logits, size) > 0).reshape(P, K, *size)
+        return masks_from_logits(logits, self.manifest.sam2.image_size, size).reshape(P, K, *size)
 
     def segment(self, rgb: NDArray[np.uint8], seg_hidden: NDArray[np.float32],
                 timings: dict[str, float] | None = None) -> NDArray[np.bool_]:

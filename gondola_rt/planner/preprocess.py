@@ -1,11 +1,12 @@
-"""Image preprocessing for the planner's two image branches, and the mask resize back to the camera.
+"""Image preprocessing for the planner's two image branches, and torch's bilinear resize in numpy.
 
 - vision (InternViT): each view resized to I×I with PIL bicubic (what torchvision's
   `T.Resize((I, I), BICUBIC)` does to a PIL image), then /255 and the ImageNet mean/std.
 - SAM2: each view resized to J×J with PIL's default filter for RGB (bicubic; Sa2VA's
   `DirectResize`), then /255, minus mean, over std with the manifest's (bfloat16-rounded) values.
-- masks: SAM2's low-resolution logits resized bilinearly with half-pixel centres (torch's
-  `F.interpolate(mode="bilinear", align_corners=False)`), vectorised in numpy.
+- bilinear resizes with half-pixel centres (torch's `F.interpolate(mode="bilinear",
+  align_corners=False)`): `resize_bilinear` on an array, `bilinear_matrix` as one axis's weight
+  matrix (the mask post-processing in `masks.py` composes two of them per axis).
 
 All outputs are float32 NCHW; the arithmetic is float32 in the same order as torch's.
 """
@@ -86,6 +87,19 @@ def _bilinear_axis(n_in: int, n_out: int) -> tuple[NDArray[np.intp], NDArray[np.
     i1 = np.minimum(i0 + 1, n_in - 1)
     lam = (src - i0.astype(np.float32)).astype(np.float32)
     return i0, i1, lam
+
+
+def bilinear_matrix(n_in: int, n_out: int) -> NDArray[np.float64]:
+    """(n_out, n_in) matrix R with R @ v = `resize_bilinear` of v along one axis: row i holds output
+    i's two taps. The weights are torch's float32 ones, held in float64, where their products are exact."""
+    if int(n_in) < 1 or int(n_out) < 1:
+        raise ValueError(f"bilinear_matrix: sizes must be positive, got n_in={n_in}, n_out={n_out}")
+    i0, i1, lam = _bilinear_axis(int(n_in), int(n_out))
+    m = np.zeros((int(n_out), int(n_in)), np.float64)
+    rows = np.arange(int(n_out))
+    np.add.at(m, (rows, i0), (np.float32(1) - lam).astype(np.float64))  # add.at: i0 == i1 at the edges
+    np.add.at(m, (rows, i1), lam.astype(np.float64))
+    return m
 
 
 def resize_bilinear(x: NDArray[np.floating], size: tuple[int, int]) -> NDArray[np.float32]:

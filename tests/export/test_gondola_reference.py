@@ -58,7 +58,8 @@ def test_plan_step_shapes_and_masks(k, ckpt, steps):
     assert step.prompt_embeds.shape == (n_seg, ckpt.config.sam2_config.hidden_dim)
     assert step.low_res_masks.shape == (n_seg, k, 3, m, m) and step.iou.shape == (n_seg, k, 3)
     assert step.masks.shape == (n_seg, k, H, W) and step.masks.dtype == bool
-    want = best_masks(torch.from_numpy(step.low_res_masks.reshape(-1, 3, m, m)), torch.from_numpy(step.iou.reshape(-1, 3)), H, W)
+    want = best_masks(torch.from_numpy(step.low_res_masks.reshape(-1, 3, m, m)), torch.from_numpy(step.iou.reshape(-1, 3)), H, W,
+                      sam2_size=ckpt.config.sam2_config.image_size)
     np.testing.assert_array_equal(step.masks, want.numpy().reshape(n_seg, k, H, W))
     assert 0 < step.masks.mean() < 1  # not degenerate
     assert step.prompt.count(IMG_START) == k and step.prompt_ids.count(ckpt.special_token_ids[IMG_CONTEXT]) == 256 * k

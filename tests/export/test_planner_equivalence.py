@@ -2,8 +2,9 @@
 (export.gondola.reference.torch_plan_step) on exported tiny checkpoints.
 
 fp32: the same generated token ids, the same text, the [SEG] hidden states within float error, and
-masks with IoU >= 0.99 per (phrase, view), on tiny-a and tiny-b with K=3 and K=4 (and K=6: only
-5 views reach the LLM). The random models rarely emit [SEG], so the checkpoints here are patched
+the same masks (both sides post-process them as Sa2VA: two bilinear resizes, via J×J): at most
+1e-4 of the pixels differ (measured: 1 of 138,240 on tiny-a K=3, none elsewhere) and IoU >= 0.995
+per (phrase, view), on tiny-a and tiny-b with K=3 and K=4 (and K=6: only 5 views reach the LLM). The random models rarely emit [SEG], so the checkpoints here are patched
 first (as tests/export/test_gondola_reference.py does in memory): [SEG] takes the input row of the
 token the model emits most and a 5% larger output row, so greedy decoding emits [SEG] there.
 int8 / int4 (tiny-a): the quantised bundles run end to end and give well-formed results.
@@ -112,7 +113,8 @@ def test_fp32_planner_matches_torch(preset, k, seg_model):
     masks = planner.segment(rgb, st.seg_hidden)
     assert masks.shape == ref.masks.shape == (n_seg, k, H, W)
     ious = [_iou(masks[p, v], ref.masks[p, v]) for p in range(n_seg) for v in range(k)]
-    assert min(ious) >= 0.99, ious
+    assert float((masks != ref.masks).mean()) <= 1e-4, int((masks != ref.masks).sum())
+    assert min(ious) >= 0.995, ious  # one resize straight to H×W gives 0.93 on tiny-a
     assert 0 < ref.masks.mean() < 1
 
 
