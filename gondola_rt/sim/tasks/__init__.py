@@ -1,5 +1,8 @@
 """The simulated task suite. `all_tasks()` imports every level module and lists their variations.
 
+`training_tasks()` is the training split (level 1's variations plus `train_variations`), kept
+apart from the test levels 2–4.
+
 Shared pieces for the level modules: `base` (Task, PlanStep, register), `colors` (the paper's 20
 colour names, name cleaning), `objects` (placements, bowl, target pad, pull drawer, state checks).
 """
@@ -25,4 +28,12 @@ def tasks_at_level(level: int) -> dict[str, type[Task]]:
     return {n: t for n, t in all_tasks().items() if t.level == level}
 
 
-__all__ = ["PlanStep", "Task", "register", "registry", "all_tasks", "tasks_at_level"]
+def training_tasks() -> dict[str, type[Task]]:
+    """The training split: every level-1 variation, then the training-only variations of
+    `train_variations` (not in `all_tasks()`), by name."""
+    from gondola_rt.sim.tasks.train_variations import train_registry
+
+    return {**tasks_at_level(1), **train_registry()}
+
+
+__all__ = ["PlanStep", "Task", "register", "registry", "all_tasks", "tasks_at_level", "training_tasks"]
