@@ -11,7 +11,14 @@ appended; every line is flushed and fsync'ed. So whatever is in `episode.jsonl` 
 its arrays, and an interrupted run (Ctrl-C, crash, power loss) loses at most the step in flight.
 A torn last line is skipped by `load_episode` (`truncated=True`).
 
-`export_rerun` writes a rerun `.rrd` for visual inspection when `rerun-sdk` is installed.
+The begin line holds the instruction and the recorder's `meta` (task, seed, cell: what the runs
+that create a recorder know), the loop's action chunk and limits. `find_episodes` lists the
+episodes under a directory (`--record DIR` writes `DIR/<task>/seed<S>_ac<AC>/`).
+
+`export_rerun` writes a rerun `.rrd` for visual inspection when `rerun-sdk` is installed: per step
+the plan, the K views (colour, depth, label images, one segmentation image per plan phrase), the
+fused cloud and the key poses with the gripper's orientation. `gondola-rt view` (PNG frames, MP4,
+rerun) reads recordings through this module.
 """
 
 from __future__ import annotations
@@ -64,8 +71,10 @@ def _fsync_dir(path: Path) -> None:
 class EpisodeRecorder:
     """Writes one episode into `directory` (created; must not already hold an episode)."""
 
-    def __init__(self, directory: str | os.PathLike, *, save_images: bool = True, compress: bool = True) -> None:
+    def __init__(self, directory: str | os.PathLike, *, save_images: bool = True, compress: bool = True,
+                 meta: dict[str, Any] | None = None) -> None:
         self.directory = Path(directory)
+        self.meta = dict(meta or {})  # written into the begin line (task, seed, cell, ...)
         self.directory.mkdir(parents=True, exist_ok=True)
         path = self.directory / JSONL
         if path.exists() and path.stat().st_size > 0:
@@ -88,7 +97,7 @@ class EpisodeRecorder:
         os.fsync(self._file.fileno())
 
     def begin(self, instruction: str, **meta: Any) -> None:
-        self._line({"type": "begin", "instruction": instruction, "wall_time": time.time(), **meta})
+        self._line({"type": "begin", "instruction": instruction, "wall_time": time.time(), **self.meta, **meta})
 
     def record_step(
         self,
@@ -109,6 +118,9 @@ class EpisodeRecorder:
                 v = _get(obs, name)
                 if v is not None:
                     arrays[name] = np.asarray(v)
+            names = _get(obs, "camera_names")
+            if names:
+                arrays["camera_names"] = np.asarray([str(n) for n in names])  # unicode, loads without pickle
             if self.save_images:
                 for name in ("rgb", "depth"):
                     v = _get(obs, name)
@@ -200,6 +212,29 @@ class RecordedEpisode:
     def complete(self) -> bool:
         return self.end is not None
 
+    @property
+    def meta(self) -> dict[str, Any]:
+        """The begin line without its bookkeeping: instruction, task, seed, cell, action_chunk, ..."""
+        return {k: v for k, v in (self.begin or {}).items() if k not in ("type", "wall_time")}
+
+    @property
+    def status(self) -> str:
+        if self.end is not None:
+            return str(self.end.get("status", "ended"))
+        return "truncated" if self.truncated else "incomplete (no end line)"
+
+    def title(self) -> str:
+        """One line naming the episode: task, seed, action chunk and cell where recorded, else the folder."""
+        m = self.meta
+        parts = [str(m["task"]) if m.get("task") else self.directory.name]
+        if m.get("seed") is not None:
+            parts.append(f"seed {m['seed']}")
+        if m.get("action_chunk") is not None:
+            parts.append(f"AC={m['action_chunk']}")
+        if m.get("cell"):
+            parts.append(f"cell {m['cell']}")
+        return " ".join(parts)
+
 
 def load_episode(directory: str | os.PathLike) -> RecordedEpisode:
     directory = Path(directory)
@@ -232,56 +267,149 @@ def load_episode(directory: str | os.PathLike) -> RecordedEpisode:
     return ep
 
 
+def find_episodes(root: str | os.PathLike) -> list[Path]:
+    """The episode directories at or under `root` (one episode, or a `--record` tree), sorted.
+    FileNotFoundError saying what was looked for when there is none."""
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"{root}: no such directory (give a recording: a directory with {JSONL}, or "
+                                "the --record DIR of a run)")
+    if (root / JSONL).is_file():
+        return [root]
+    found = sorted(p.parent for p in root.rglob(JSONL) if p.is_file())
+    if not found:
+        raise FileNotFoundError(f"{root} holds no recording: no {JSONL} in it or below it (record one with "
+                                "gondola-rt --sim --record DIR)")
+    return found
+
+
 # ---------------------------------------------------------------------------------------------
 # rerun export (optional)
 
+# label ids of the label images and the fused cloud (gondola_rt.loop: object 2 over location 3)
+LABEL_COLORS = {1: (120, 120, 120), 2: (255, 90, 0), 3: (0, 140, 255)}
+MAX_KEY_POSES = 5  # interfaces.KeyPoses
 
-def export_rerun(directory: str | os.PathLike, out_path: str | os.PathLike | None = None) -> Path:
-    """Write `<directory>/episode.rrd` (or `out_path`) for `rerun episode.rrd`. Needs rerun-sdk."""
+
+def _unit_quats(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(T,4) xyzw normalised, identity where a row is zero or non-finite, and the (T,) validity."""
+    n = np.linalg.norm(q, axis=1)
+    ok = np.isfinite(n) & (n > 1e-9)
+    out = np.tile([0.0, 0.0, 0.0, 1.0], (len(q), 1))
+    out[ok] = q[ok] / n[ok, None]
+    return out, ok
+
+
+def _tool_z(q: np.ndarray) -> np.ndarray:
+    """(T,3) the tool z axis (the approach direction) of unit xyzw quaternions: R[:, :, 2]."""
+    x, y, z, w = q.T
+    return np.stack([2 * (x * z + y * w), 2 * (y * z - x * w), 1 - 2 * (x * x + y * y)], axis=1)
+
+
+def export_rerun(directory: str | os.PathLike, out_path: str | os.PathLike | None = None, *,
+                 progress: Any = None) -> Path:
+    """Write `<directory>/episode.rrd` (or `out_path`) for `rerun episode.rrd`. Needs rerun-sdk.
+    `progress(done, total)` is called after each step."""
     try:
         import rerun as rr  # lazy: optional dependency
     except ImportError as e:
-        raise ImportError("export_rerun needs the rerun SDK: pip install rerun-sdk") from e
+        raise ImportError("export_rerun needs the rerun SDK: pip install rerun-sdk (or gondola-rt[viz])") from e
     ep = load_episode(directory)
     out = Path(out_path) if out_path is not None else Path(directory) / "episode.rrd"
-    instruction = (ep.begin or {}).get("instruction", "")
-    rr.init("gondola_rt_episode", spawn=False)
-    rr.save(str(out))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    rec = rr.RecordingStream("gondola_rt_episode")
+    rec.save(str(out))
 
     def set_step(i: int) -> None:
-        if hasattr(rr, "set_time"):
-            rr.set_time("step", sequence=i)
+        if hasattr(rec, "set_time"):
+            rec.set_time("step", sequence=i)
         else:  # rerun < 0.23
-            rr.set_time_sequence("step", i)
+            rr.set_time_sequence("step", i, recording=rec)
 
-    for st in ep.steps:
+    meta = ep.meta
+    doc = [f"# {ep.title()}", "", f"instruction: {meta.get('instruction', '')}", f"status: {ep.status}"]
+    doc += [f"{k}: {v}" for k, v in meta.items() if k != "instruction"]
+    rec.log("episode", rr.TextDocument("\n".join(doc), media_type="text/markdown"), static=True)
+    axes = getattr(rr, "TransformAxes3D", None)  # rerun >= 0.24; before, Transform3D(axis_length=)
+    for n, st in enumerate(ep.steps):
         set_step(st.index)
         a = st.arrays()
         text = f"[{st.index}] {st.info.get('plan_text') or ''}"
         if st.info.get("failure"):
             text += f"  FAILED: {st.info['failure']}"
-        rr.log("plan", rr.TextLog(text))
+        rec.log("plan", rr.TextLog(text))
+        phrases = {2: st.info.get("object_phrase"), 3: st.info.get("location_phrase")}
+        rec.log("world", rr.AnnotationContext([
+            rr.AnnotationInfo(id=i, label=(f"{w}: {phrases[i]}" if phrases.get(i) else w), color=LABEL_COLORS[i])
+            for i, w in ((1, "robot"), (2, "object"), (3, "location"))]))
         if "cloud_xyz" in a:
-            rr.log(
+            rec.log(
                 "world/cloud",
                 rr.Points3D(a["cloud_xyz"], colors=a.get("cloud_rgb"), class_ids=a.get("cloud_label"), radii=0.004),
             )
+        kp_shown: set[int] = set()
         if "key_poses" in a and len(a["key_poses"]):
-            kp = a["key_poses"]
-            rr.log("world/key_poses", rr.Points3D(kp[:, :3], radii=0.01, colors=[255, 0, 255]))
+            kp = np.asarray(a["key_poses"], dtype=np.float64).reshape(-1, 9)
+            quats, valid = _unit_quats(kp[:, 3:7])
+            opened = kp[:, 7] >= 0.5
+            colors = np.where(opened[:, None], [40, 200, 40], [220, 40, 40])
+            labels = [f"{i} {'open' if o else 'closed'}{' stop' if s > 0.5 else ''}"
+                      for i, (o, s) in enumerate(zip(opened, kp[:, 8]))]
+            rec.log("world/key_poses", rr.Points3D(kp[:, :3], radii=0.01, colors=colors, labels=labels))
+            if valid.any():
+                rec.log("world/key_poses/approach", rr.Arrows3D(origins=kp[valid, :3], vectors=0.08 * _tool_z(quats[valid]),
+                                                               colors=colors[valid]))
+            for i in np.nonzero(valid)[0]:
+                kp_shown.add(int(i))
+                path = f"world/key_poses/{i}"
+                if axes is not None:
+                    rec.log(path, rr.Transform3D(translation=kp[i, :3], quaternion=rr.Quaternion(xyzw=quats[i])))
+                    rec.log(path, axes(axis_length=0.05))
+                else:
+                    rec.log(path, rr.Transform3D(translation=kp[i, :3], quaternion=rr.Quaternion(xyzw=quats[i]),
+                                                 axis_length=0.05))
+        else:
+            rec.log("world/key_poses", rr.Clear(recursive=False))
+            rec.log("world/key_poses/approach", rr.Clear(recursive=False))
+        for i in set(range(MAX_KEY_POSES)) - kp_shown:  # a shorter chunk than the step before
+            rec.log(f"world/key_poses/{i}", rr.Clear(recursive=False))
+        if "executed_poses" in a and len(a["executed_poses"]):
+            rec.log("world/executed", rr.Points3D(np.asarray(a["executed_poses"])[:, :3], radii=0.006,
+                                                  colors=[255, 0, 255]))
+        else:
+            rec.log("world/executed", rr.Clear(recursive=False))
+        names = [str(x) for x in a["camera_names"]] if "camera_names" in a else []
         for k in range(len(a.get("world_from_camera", []))):
-            cam = f"world/cam{k}"
+            cam = f"world/{names[k] if k < len(names) else f'cam{k}'}"
             t = a["world_from_camera"][k]
-            rr.log(cam, rr.Transform3D(translation=t[:3, 3], mat3x3=t[:3, :3]))
-            if "intrinsics" in a and "rgb" in a:
+            rec.log(cam, rr.Transform3D(translation=t[:3, 3], mat3x3=t[:3, :3]))
+            size = next((a[n].shape[1:3] for n in ("rgb", "depth") if n in a), None)
+            if "intrinsics" in a and size is not None:
                 fx, fy, cx, cy = a["intrinsics"][k]
-                h, w = a["rgb"].shape[1:3]
-                rr.log(cam, rr.Pinhole(focal_length=[fx, fy], principal_point=[cx, cy], width=w, height=h))
+                h, w = size
+                rec.log(cam, rr.Pinhole(focal_length=[fx, fy], principal_point=[cx, cy], width=w, height=h))
             if "rgb" in a:
-                rr.log(f"{cam}/rgb", rr.Image(a["rgb"][k]))
+                rec.log(f"{cam}/rgb", rr.Image(a["rgb"][k]))
+            if "depth" in a:
+                d = a["depth"][k]
+                if np.issubdtype(d.dtype, np.integer) and "depth_scale" in a:
+                    meter = 1.0 / float(np.ravel(a["depth_scale"])[min(k, np.size(a["depth_scale"]) - 1)])
+                else:
+                    meter = 1.0  # float depth is metres
+                rec.log(f"{cam}/depth", rr.DepthImage(d, meter=meter))
             if "label_images" in a:
-                rr.log(f"{cam}/labels", rr.SegmentationImage(a["label_images"][k]))
-    rr.log("episode", rr.TextLog(f"{instruction}: {(ep.end or {}).get('status', 'incomplete')}"))
-    if hasattr(rr, "disconnect"):
-        rr.disconnect()  # flushes and closes the .rrd
+                rec.log(f"{cam}/labels", rr.SegmentationImage(a["label_images"][k]))
+            for name, cid in (("object", 2), ("location", 3)):
+                masks = a.get(f"{name}_masks")
+                if masks is not None and k < len(masks):
+                    rec.log(f"{cam}/mask/{name}", rr.SegmentationImage(masks[k].astype(np.uint8) * cid))
+                else:
+                    rec.log(f"{cam}/mask/{name}", rr.Clear(recursive=False))
+        if progress is not None:
+            progress(n + 1, len(ep.steps))
+    rec.log("episode/result", rr.TextLog(f"{meta.get('instruction', '')}: {ep.status}"))
+    if hasattr(rec, "disconnect"):
+        rec.disconnect()  # flushes and closes the .rrd
+    else:
+        rec.flush()
     return out

@@ -260,7 +260,8 @@ def _episode(r: RobotRun, instruction: str, planner: Any, arm: Any, gripper: Any
     from gondola_rt.record import EpisodeRecorder
     from gondola_rt.safety import SafetyEnvelope
 
-    recorder = EpisodeRecorder(r.record) if r.record is not None else None
+    meta = {"task": r.task, "seed": seed, "cell": r.cell.name, "dry_run": r.dry_run}
+    recorder = EpisodeRecorder(r.record, meta=meta) if r.record is not None else None
     try:
         return run_episode(
             instruction, planner, GeometricPolicy(table_height=r.cell.table_height),

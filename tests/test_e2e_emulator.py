@@ -126,6 +126,7 @@ def test_an_l1_task_completes_with_the_arm_driven_through_ur_rtde(emu, gripper, 
     ep = load_episode(_episode_dir(tmp_path))
     assert ep.complete and ep.end["status"] == "success" and len(ep.steps) == 2
     assert ep.begin["instruction"] and ep.steps[0].info["action"] == "grasp"
+    assert (ep.meta["task"], ep.meta["seed"], ep.meta["cell"], ep.meta["dry_run"]) == (TASK, 0, load_cell(CELL).name, False)
     executed = np.concatenate([s.arrays()["executed_poses"] for s in ep.steps])
     assert len(executed) == len(moves)
     for pose, mv in zip(executed, moves):

@@ -120,3 +120,63 @@ def test_rerun_export(tmp_path):
         rec.end(status="success")
     out = export_rerun(tmp_path)
     assert out == tmp_path / "episode.rrd" and out.stat().st_size > 0
+
+
+def _rrd(path):
+    """(entity path, component) -> the values logged, read back from the .rrd."""
+    import rerun as rr
+
+    out = {}
+    for chunk in rr.chunk.RrdReader(path).stream():
+        batch = chunk.to_record_batch()
+        for name in batch.schema.names:
+            if ":" not in name or name.startswith("rerun."):
+                continue  # row ids and timelines
+            rows = batch.column(name).to_pylist()  # one list of instances per row
+            out.setdefault((chunk.entity_path, name), []).extend(v for row in rows for v in (row or []))
+    return out
+
+
+def test_metadata_from_the_recorder_goes_into_the_begin_line(tmp_path):
+    with EpisodeRecorder(tmp_path, meta={"task": "pick_cube+0", "seed": 3, "cell": "d435x3"}) as rec:
+        rec.begin("pick up the red cube", action_chunk=5)
+        rec.record_step({"index": 0}, obs=SimpleNamespace(**vars(obs()), camera_names=("front_left", "overhead")))
+        rec.end(status="success")
+    ep = load_episode(tmp_path)
+    assert ep.meta["task"] == "pick_cube+0" and ep.meta["seed"] == 3 and ep.meta["cell"] == "d435x3"
+    assert ep.meta["instruction"] == "pick up the red cube" and ep.title() == "pick_cube+0 seed 3 AC=5 cell d435x3"
+    assert ep.steps[0].arrays()["camera_names"].tolist() == ["front_left", "overhead"]
+
+
+def test_rerun_export_has_depth_masks_orientation_and_metadata(tmp_path):
+    o = SimpleNamespace(**vars(obs()), camera_names=("front_left", "overhead"))
+    obj = np.zeros((2, 4, 5), bool)
+    obj[0, 1, 1] = True
+    loc = np.zeros((2, 4, 5), bool)
+    loc[1, 2, 3] = True
+    plan = Plan("put", "red cube", "bowl", "Put the <p> red cube </p>[SEG] in the <p> bowl </p>[SEG].",
+                object_masks=obj, location_masks=loc)
+    kp = np.zeros((2, 9), np.float32)
+    kp[:, :3] = [[0.4, 0.0, 0.3], [0.4, 0.1, 0.2]]
+    kp[0, 3:7] = [0, 0, 0, 1]
+    kp[1, 3:7] = [1, 0, 0, 0]  # 180 deg about x: the tool z points down
+    kp[1, 8] = 1
+    with EpisodeRecorder(tmp_path, meta={"task": "put_cube_in_bowl+0", "seed": 7, "cell": "d435x3"}) as rec:
+        rec.begin("put the red cube in the bowl")
+        rec.record_step({"index": 0, "object_phrase": "red cube", "location_phrase": "bowl"}, obs=o, plan=plan,
+                        key_poses=kp)
+        rec.end(status="success")
+    got = _rrd(export_rerun(tmp_path))
+    assert got[("/world/front_left/depth", "DepthImage:meter")] == [pytest.approx(1000.0)]  # depth_scale 0.001
+    assert ("/world/overhead/depth", "DepthImage:buffer") in got
+    for cam in ("front_left", "overhead"):
+        for phrase in ("object", "location"):
+            assert (f"/world/{cam}/mask/{phrase}", "SegmentationImage:buffer") in got
+    assert got[("/world/key_poses/1", "Transform3D:quaternion")] == [pytest.approx([1, 0, 0, 0])]
+    vectors = got[("/world/key_poses/approach", "Arrows3D:vectors")]
+    assert np.allclose(vectors, [[0, 0, 0.08], [0, 0, -0.08]], atol=1e-6)
+    context = str(got[("/world", "AnnotationContext:context")])
+    assert "object: red cube" in context and "location: bowl" in context
+    (doc,) = got[("/episode", "TextDocument:text")]
+    for text in ("put_cube_in_bowl+0", "seed 7", "cell d435x3", "put the red cube in the bowl", "success"):
+        assert text in doc

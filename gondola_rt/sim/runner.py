@@ -152,7 +152,7 @@ class SimContext:
             policy = self.lotus_policy or GeometricPolicy(table_height=self.cell.table_height)
             out.setup_ms = (time.perf_counter() - t0) * 1e3
             if rec_dir is not None:
-                recorder = EpisodeRecorder(rec_dir)
+                recorder = EpisodeRecorder(rec_dir, meta={"task": spec.task, "seed": spec.seed, "cell": self.cell.name})
             fusion, seed = self.fusion, spec.seed
 
             def fuse(obs, labels):
