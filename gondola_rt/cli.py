@@ -120,6 +120,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--seed", type=int, default=0, help="scene and sampling seed (default: %(default)s)")
     demo.set_defaults(func=_fusion_demo)
     _add_calibrate(sub)
+    _add_view(sub)
     return p
 
 
@@ -158,6 +159,39 @@ def _add_calibrate(sub: "argparse._SubParsersAction") -> None:
     cal.add_argument("--max-rms", dest="cal_max_rms", type=float, default=1.0, metavar="PX",
                      help="do not write when a camera's reprojection RMS is above this (default: %(default)s px)")
     cal.set_defaults(func=lambda args: _calibrate(cal, args))
+
+
+def _add_view(sub: "argparse._SubParsersAction") -> None:
+    # dests are prefixed like calibrate's: the top level has options of its own
+    view = sub.add_parser(
+        "view",
+        help="look at a recording of --record DIR: a summary, PNG frames, an MP4 or a rerun recording",
+        description="DIR is one episode (a directory with episode.jsonl) or a --record tree of them "
+        "(DIR/<task>/seed<S>_ac<AC>/). Without an option: each episode's task, seed, cell, instruction, status "
+        "and plan per step. With several episodes the --png, --mp4 and --rerun FILE paths are folders, one entry "
+        "per episode at its path below DIR. Give DIR first (--rerun takes an optional value). Exit status: 0 "
+        "done, 1 an export failed, 2 bad options or no recording in DIR.",
+    )
+    view.add_argument("view_dir", metavar="DIR", help="an episode directory or the --record DIR of a run")
+    view.add_argument("--png", dest="view_png", metavar="OUT",
+                      help="write one PNG per step: the views side by side, the masks overlaid, the plan as text")
+    view.add_argument("--mp4", dest="view_mp4", metavar="FILE",
+                      help="write those frames as an MP4 video (needs opencv-python-headless: the robot extra)")
+    view.add_argument("--fps", dest="view_fps", type=float, default=2.0, metavar="N",
+                      help="MP4 frames (steps) per second (default: %(default)s)")
+    view.add_argument("--rerun", dest="view_rerun", nargs="?", const="", metavar="FILE",
+                      help="write a rerun recording (needs rerun-sdk: the viz extra) to FILE; without FILE to "
+                      "<episode>/episode.rrd, then open it in the rerun viewer when one is installed and a display is there")
+
+    def run(args: argparse.Namespace) -> int:
+        from gondola_rt.commands import view as view_command
+
+        try:
+            return view_command.run(args)
+        except view_command.ViewOptionError as e:
+            view.error(str(e))
+
+    view.set_defaults(func=run)
 
 
 def _calibrate(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
