@@ -17,8 +17,12 @@ centred on the TCP; the exact mount is solved). Then:
    is above `--max-rms` px.
 
 `--dry-run` connects read-only, plans the poses and logs the moves it would make; it moves nothing
-and writes nothing. Exit status: 0 written (or dry run done), 1 failed (the message says why),
-2 bad options, 130 interrupted (the arm is stopped and the control script ended).
+and writes nothing. When no robot answers (or ur_rtde is not installed) the dry run goes on
+offline: it plans the poses from the cell's home joints, renders the board on the nominally
+mounted gripper into every calibrated camera where the cell file puts it
+(`gondola_rt.calibration_synthetic`), detects it, solves and prints the same report; still nothing
+is written. Exit status: 0 written (or dry run done), 1 failed (the message says why), 2 bad
+options, 130 interrupted (the arm is stopped and the control script ended).
 """
 
 from __future__ import annotations
@@ -159,17 +163,64 @@ def open_cameras(r: CalibrateRun, arm: Any) -> Any:
     return RealSenseCameras(r.cell, names=r.cameras, arm=arm)
 
 
+def _planned_summary(r: CalibrateRun, planned: Sequence[PlannedPose]) -> str:
+    return (f"calibrate: {len(planned)} capture poses for {', '.join(r.cameras)} with a {r.board.squares_x}x"
+            f"{r.board.squares_y} board ({r.board.square * 1000:g} mm squares, {r.board.dictionary})")
+
+
+def _report(r: CalibrateRun, res: CalibrationResult, say: Callable[[str], None]) -> bool:
+    """Print the result; False when a camera's reprojection RMS is over --max-rms (not to be written)."""
+    say(res.format())
+    worst = max(res.cameras.values(), key=lambda c: c.reprojection_rms_px)
+    if worst.reprojection_rms_px > r.max_rms_px:
+        say(f"calibrate: NOT written: camera {worst.name} has a reprojection RMS of {worst.reprojection_rms_px:.2f} px "
+            f"(> --max-rms {r.max_rms_px:g}); check the board is flat and rigidly mounted, the --board sizes match "
+            "the print, and the cell's intrinsics")
+        return False
+    return True
+
+
+def offline_dry_run(r: CalibrateRun, say: Callable[[str], None] = print) -> tuple[int, CalibrationResult]:
+    """The dry run without a robot: the planned poses reached exactly, the captures rendered
+    (`calibration_synthetic`) from the cell file's cameras, detected, solved and reported; nothing written."""
+    from gondola_rt.calibration_synthetic import BoardCameras, OfflineArm
+
+    arm = OfflineArm(r.cell)
+    q0 = arm.joints()
+    planned = plan_poses(r.cell, r.poses, r.board, cameras=r.cameras, start_joints=q0,
+                         rng=np.random.default_rng(r.seed))
+    say(_planned_summary(r, planned) + " (offline: synthetic images of the board where the cell file puts the "
+        "cameras, mounted nominally on the TCP)")
+    cams = BoardCameras(r.cell, r.cameras, r.board, arm, rng=np.random.default_rng(r.seed))
+    captures = capture(arm, cams, planned, r.board, settle_s=0.0, say=say)
+    back = way_back(r.cell, planned, q0)
+    say(f"calibrate --dry-run: then {len(back)} moves back to the start pose")
+    res, _ = calibrate_cell(r.cell, captures, r.board, r.cameras)
+    ok = _report(r, res, say)
+    say(f"calibrate --dry-run (offline): nothing moved, nothing written; a run on the robot would "
+        f"{'write world_from_camera into' if ok else 'refuse to write'} {r.out}")
+    return EXIT_OK, res
+
+
 def execute(r: CalibrateRun, say: Callable[[str], None] = print) -> int:
     """The whole procedure of the module docstring."""
-    with open_arm(r) as arm:
+    from gondola_rt.drivers.ur5 import URConnectionError
+
+    try:
+        arm_cm = open_arm(r)
+    except (URConnectionError, ImportError) as e:
+        if not r.dry_run:
+            raise
+        say(f"calibrate --dry-run: no robot to read ({e}); rehearsing offline")
+        return offline_dry_run(r, say)[0]
+    with arm_cm as arm:
         if arm.fault is not None:
             say(f"calibrate: the UR5 at {r.host} is not ready: {arm.fault}")
             return EXIT_FAILED
         q0 = arm.joints()
         planned = plan_poses(r.cell, r.poses, r.board, cameras=r.cameras, start_joints=q0,
                              rng=np.random.default_rng(r.seed))
-        say(f"calibrate: {len(planned)} capture poses for {', '.join(r.cameras)} with a {r.board.squares_x}x"
-            f"{r.board.squares_y} board ({r.board.square * 1000:g} mm squares, {r.board.dictionary})")
+        say(_planned_summary(r, planned))
         if r.dry_run:
             for k, p in enumerate(planned):
                 if not arm.move_to(p.tcp_pose()):
@@ -185,12 +236,7 @@ def execute(r: CalibrateRun, say: Callable[[str], None] = print) -> int:
                 say(f"calibrate: could not move back to the start pose: {arm.last_error}")
                 break
     res, new = calibrate_cell(r.cell, captures, r.board, r.cameras)
-    say(res.format())
-    worst = max(res.cameras.values(), key=lambda c: c.reprojection_rms_px)
-    if worst.reprojection_rms_px > r.max_rms_px:
-        say(f"calibrate: NOT written: camera {worst.name} has a reprojection RMS of {worst.reprojection_rms_px:.2f} px "
-            f"(> --max-rms {r.max_rms_px:g}); check the board is flat and rigidly mounted, the --board sizes match "
-            "the print, and the cell's intrinsics")
+    if not _report(r, res, say):
         return EXIT_FAILED
     path = save_cell(new, r.out)
     say(f"calibrate: wrote world_from_camera of {', '.join(res.cameras)} into {path}")

@@ -4,8 +4,9 @@ The ground truth is the cell file's cameras; the board sits on the tool with a m
 not the nominal one. Captures come from the planned poses, as (a) board corners projected
 directly into the cameras plus pixel noise (detection-free), (b) ChArUco images rendered by
 `CharucoBoard.generateImage` and warped into each camera by the homography of its pose (the real
-detector runs on them), and (c) the whole `gondola-rt calibrate` run with the arm moved through
-ur_rtde against the UR emulator and the cameras rendering the board where the emulator's TCP is.
+detector runs on them; `gondola_rt.calibration_synthetic`), (c) the whole `gondola-rt calibrate`
+run with the arm moved through ur_rtde against the UR emulator and the cameras rendering the board
+where the emulator's TCP is, and (d) its dry run offline, with no controller to reach.
 """
 
 from __future__ import annotations
@@ -16,10 +17,10 @@ import sys
 import threading
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 
+from gondola_rt import calibration_synthetic as synthetic
 from gondola_rt import kinematics as kin
 from gondola_rt.calibration import (
     BoardSpec,
@@ -35,7 +36,6 @@ from gondola_rt.calibration import (
     solve_eye_to_hand,
 )
 from gondola_rt.cell import load_cell
-from gondola_rt.interfaces import Observation
 
 
 CELL = load_cell("d435x3")
@@ -74,16 +74,8 @@ def _projected_captures(poses, rng, noise_px=0.2, truth=None):
 
 def render_board(cam, world_from_camera, world_from_board, rng, board_img=None):
     """The board as camera `cam` sees it (grey u8 HxW): generateImage warped by K [r1 r2 t],
-    a mid-grey background, a slight blur and sensor noise."""
-    img, image_from_board = board_img or BOARD.render(80)
-    cfb = kin.inv_rigid(world_from_camera) @ world_from_board
-    out = np.full((cam.height, cam.width), 110, np.uint8)
-    if cfb[2, 2] > 0.1 and np.all((BOARD.outline() @ cfb[:3, :3].T + cfb[:3, 3])[:, 2] > 0.1):
-        h = cam.K @ np.column_stack([cfb[:3, 0], cfb[:3, 1], cfb[:3, 3]]) @ np.linalg.inv(image_from_board)
-        out = cv2.warpPerspective(img, h, (cam.width, cam.height), flags=cv2.INTER_AREA, borderMode=cv2.BORDER_CONSTANT,
-                                  borderValue=110)
-    out = cv2.GaussianBlur(out, (3, 3), 0.6).astype(np.float64) + rng.normal(0, 2.0, out.shape)
-    return np.clip(out, 0, 255).astype(np.uint8)
+    a mid-grey background, a slight blur and sensor noise (the runtime's synthetic capture)."""
+    return synthetic.render_board(BOARD, cam, world_from_camera, world_from_board, rng, board_img)
 
 
 @pytest.fixture(scope="module")
@@ -245,38 +237,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent / "peers"))
 import ur_emulator as emu_mod  # noqa: E402
 
 
-class BoardCameras:
-    """`Cameras` that see the board on the tool where the controller says the TCP is, from the TRUE
-    camera poses (which the cell file only approximates)."""
-
-    def __init__(self, cell, names, truth, arm, rng):
-        self.specs = [cell.camera(n) for n in names]
-        self.truth, self.arm, self.rng = truth, arm, rng
-        self.board_img = BOARD.render(80)
-        self.reads = 0
-
-    def read(self):
-        tool = kin.matrix_from_pose(self.arm.tcp_pose())
-        grey = [render_board(c, self.truth[c.name], tool @ TOOL_FROM_BOARD, self.rng, self.board_img) for c in self.specs]
-        self.reads += 1
-        k = len(self.specs)
-        return Observation(
-            rgb=np.stack([np.repeat(g[..., None], 3, axis=2) for g in grey]),
-            depth=np.zeros((k, *grey[0].shape), np.uint16), intrinsics=np.stack([c.intrinsics for c in self.specs]),
-            world_from_camera=np.stack([np.asarray(c.world_from_camera) for c in self.specs]),
-            world_from_link=np.zeros((0, 4, 4)), joints=self.arm.joints(), gripper_width=float("nan"),
-            timestamp=float(self.reads), camera_names=tuple(c.name for c in self.specs))
-
-    def close(self):
-        pass
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
-
 def test_gondola_rt_calibrate_dry_run_then_run_through_ur_rtde_writes_the_cell(tmp_path, monkeypatch, capsys):
     try:
         import rtde_control  # noqa: F401
@@ -298,7 +258,9 @@ def test_gondola_rt_calibrate_dry_run_then_run_through_ur_rtde_writes_the_cell(t
     seen = {}
 
     def cameras(r, arm):
-        seen["cams"] = BoardCameras(r.cell, r.cameras, truth, arm, np.random.default_rng(8))
+        # the board on the tool where the controller says the TCP is, seen from the TRUE camera poses
+        seen["cams"] = synthetic.BoardCameras(r.cell, r.cameras, BOARD, arm, world_from_camera=truth,
+                                              tool_from_board=TOOL_FROM_BOARD, rng=np.random.default_rng(8))
         return seen["cams"]
 
     monkeypatch.setattr(calibrate_run, "open_cameras", cameras)
@@ -356,3 +318,60 @@ def test_calibrate_option_errors(capsys):
     with pytest.raises(SystemExit) as e:
         main(["calibrate", "--host", "127.0.0.1", "--dict", "DICT_NOPE"])
     assert e.value.code == 2 and "no dictionary 'DICT_NOPE'" in capsys.readouterr().err
+
+
+def test_calibrate_dry_run_without_a_robot_rehearses_offline(tmp_path, capsys):
+    """Nothing listens on the UR ports: the dry run plans, renders, detects, solves and reports."""
+    import re
+
+    from gondola_rt.cli import main
+
+    out_file = tmp_path / "calibrated.json"
+    before = CELL.path.read_bytes()
+    with emu_mod.fixed_ports_lock(timeout=120.0):  # no emulator of another test on the fixed ports
+        emu_mod.wait_ports_free(list(emu_mod.DEFAULT_PORTS.values()), timeout=15.0)
+        rc = main(["calibrate", "--host", "127.0.0.1", "--dry-run", "--poses", "12", "--out", str(out_file)])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    assert "cannot reach the UR controller at 127.0.0.1" in out and "rehearsing offline" in out
+    assert out.count("board seen by") == 12 and "triangulated vs robot" in out
+    assert "nothing moved, nothing written" in out and f"would write world_from_camera into {out_file}" in out
+    assert not out_file.exists() and CELL.path.read_bytes() == before
+    # the solver ran on the detections: it finds the cameras where the synthetic world put them
+    found = dict(re.findall(r"camera (\w+): .* position \[([-\d. ]+)\] m", out))
+    assert set(found) == {c.name for c in STATIC}
+    for cam in STATIC:
+        pos = np.array(found[cam.name].split(), dtype=float)
+        assert np.linalg.norm(pos - np.asarray(cam.world_from_camera)[:3, 3]) < 2e-3, (cam.name, pos)
+
+
+def test_calibrate_without_a_robot_and_without_dry_run_fails(tmp_path, capsys):
+    from gondola_rt.cli import main
+
+    out_file = tmp_path / "calibrated.json"
+    with emu_mod.fixed_ports_lock(timeout=120.0):
+        emu_mod.wait_ports_free(list(emu_mod.DEFAULT_PORTS.values()), timeout=15.0)
+        rc = main(["calibrate", "--host", "127.0.0.1", "--poses", "9", "--out", str(out_file)])
+    captured = capsys.readouterr()
+    assert rc == 1 and "cannot reach the UR controller" in captured.err and "nothing written" in captured.err
+    assert "offline" not in captured.out and not out_file.exists()
+
+
+def test_offline_dry_run_recovers_a_mount_and_refuses_over_max_rms(capsys):
+    """`offline_dry_run` on the calibrate run's own objects; --max-rms applies as on the robot."""
+    import argparse
+
+    from gondola_rt import calibrate_run
+
+    args = argparse.Namespace(cal_cell="d435x3", cal_cameras="front_left,overhead", cal_board="7x5",
+                              cal_square_mm=40.0, cal_marker_mm=30.0, cal_dict="DICT_5X5_100", cal_poses=10,
+                              cal_out=None, cal_host="127.0.0.1", cal_dry_run=True, cal_seed=2, cal_settle=0.5,
+                              cal_max_rms=0.01)
+    r = calibrate_run.resolve(args)
+    lines = []
+    rc, res = calibrate_run.offline_dry_run(r, lines.append)
+    assert rc == 0 and set(res.cameras) == {"front_left", "overhead"}
+    mm, deg = _errors(res.tool_from_board, default_tool_from_board(BOARD))
+    assert mm < 2.0 and deg < 0.2
+    assert any("NOT written: camera" in line and "--max-rms 0.01" in line for line in lines)
+    assert lines[-1].endswith(f"would refuse to write {CELL.path}")
