@@ -159,3 +159,18 @@ def test_progress_rewrites_one_line_on_a_terminal():
     quiet = io.StringIO()
     view.Progress(quiet).step("view: x PNG")(1, 3)  # not a terminal: only the line when an export is done
     assert quiet.getvalue() == ""
+
+
+def test_output_paths_of_the_wrong_kind_are_clear_errors(tree, tmp_path, capsys):
+    a_file = tmp_path / "taken"
+    a_file.write_text("")
+    cases = [
+        (["view", str(_episode(tree)), "--png", str(a_file)], "--png"),  # frames need a folder
+        (["view", str(_episode(tree)), "--mp4", str(tmp_path)], "is a directory; give the file to write"),
+        (["view", str(tree), "--rerun", str(a_file)], "give a directory to write one file per episode of"),
+        (["view", str(_episode(tree)), "--fps", "0", "--mp4", "x.mp4"], "--fps 0: expected frames per second > 0"),
+    ]
+    for argv, message in cases:
+        with pytest.raises(SystemExit) as e:
+            main(argv)
+        assert e.value.code == 2 and message in capsys.readouterr().err, argv

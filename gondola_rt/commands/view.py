@@ -76,12 +76,17 @@ def resolve(args: argparse.Namespace) -> ViewRun:
         raise ViewOptionError(f"--fps {args.view_fps:g}: expected frames per second > 0")
     png = Path(args.view_png) if args.view_png else None
     mp4 = Path(args.view_mp4) if args.view_mp4 else None
-    for opt, p in (("--png", png), ("--mp4", mp4), ("--rerun", Path(args.view_rerun) if args.view_rerun else None)):
-        if p is not None and p.exists() and not p.is_dir() and (opt == "--png" or len(episodes) > 1):
-            raise ViewOptionError(f"{opt} {str(p)!r} is a file; give a directory to write into")
-    if mp4 is not None and len(episodes) == 1 and mp4.is_dir():
-        raise ViewOptionError(f"--mp4 {str(mp4)!r} is a directory; give the video file to write (e.g. episode.mp4)")
-    return ViewRun(root, episodes, args.view_rerun, png, mp4, float(args.view_fps))
+    run = ViewRun(root, episodes, args.view_rerun, png, mp4, float(args.view_fps))
+    rrd = Path(args.view_rerun) if args.view_rerun else None
+    for opt, p, is_file in (("--png", png, False), ("--mp4", mp4, not run.several), ("--rerun", rrd, not run.several)):
+        if p is None or not p.exists():
+            continue
+        if is_file and p.is_dir():
+            raise ViewOptionError(f"{opt} {str(p)!r} is a directory; give the file to write")
+        if not is_file and not p.is_dir():
+            what = "the PNG frames" if opt == "--png" else f"one file per episode of {root}"
+            raise ViewOptionError(f"{opt} {str(p)!r} is a file; give a directory to write {what} into")
+    return run
 
 
 # --- progress ------------------------------------------------------------------------------------------
