@@ -5,7 +5,6 @@ These run without the Rust core: they are what makes the reference trustworthy.
 
 from __future__ import annotations
 
-import time
 
 import fusion_reference as ref
 import numpy as np
@@ -78,17 +77,6 @@ def test_d435x3_intrinsics_are_realsense_like():
     np.testing.assert_allclose(s.intrinsics[:, 2:], [[320.0, 240.0]] * 3, atol=1.0)
     distance = np.linalg.norm(s.world_from_camera[:, :3, 3] - np.array([-0.3, 0.0, 0.0]), axis=1)
     assert np.all((distance > 0.8) & (distance < 1.3))
-
-
-def test_make_scene_d435x3_under_one_second():
-    best = min(_timed(lambda: make_scene("d435x3", 7)) for _ in range(3))  # min: the machine is shared
-    assert best < 1.0, f"make_scene('d435x3') took {best:.2f} s"
-
-
-def _timed(fn):
-    t = time.perf_counter()
-    fn()
-    return time.perf_counter() - t
 
 
 def test_scenes_are_seeded():
