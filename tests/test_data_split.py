@@ -96,6 +96,13 @@ def test_training_plans_are_not_level4_compositions(built):
         assert not skels & l4, f"{name} has a level-4 plan"
 
 
+def test_the_pair_filter_knows_every_level4_composition(built):
+    from gondola_rt.data.long_horizon import level4_skeletons
+
+    test, _ = built
+    assert level4_skeletons() == set().union(*(v[2] for v in test[4].values()))
+
+
 def test_training_placements_differ_from_test_placements():
     a = train_rng("pick_cube+0", 0).random(4)
     b = episode_rng("pick_cube+0", 0).random(4)
