@@ -121,6 +121,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.set_defaults(func=_fusion_demo)
     _add_calibrate(sub)
     _add_view(sub)
+    _add_data(sub)
     return p
 
 
@@ -192,6 +193,60 @@ def _add_view(sub: "argparse._SubParsersAction") -> None:
             view.error(str(e))
 
     view.set_defaults(func=run)
+
+
+def _add_data(sub: "argparse._SubParsersAction") -> None:
+    # dests are prefixed like calibrate's: the top level has --seed/--episodes/--jobs/--out too
+    data = sub.add_parser(
+        "data",
+        help="the Gondola training datasets from the pybullet stand-in: build, validate, stats, show",
+        description="Robot grounded planning, multi-view referring expressions and pseudo long-horizon tasks from "
+        "demonstrations of the scripted expert (oracle planner + geometric policy) on the training split "
+        "(docs/datasets.md). Exit status: 0 done (validate: valid), 1 failed (validate: problems found), 2 bad "
+        "options, 130 interrupted (build: rerun the same command to resume).",
+    )
+    dsub = data.add_subparsers(dest="data_command", metavar="DATA_COMMAND", required=True)
+    b = dsub.add_parser("build", help="generate the datasets into OUT (resumable: rerun to continue)")
+    b.add_argument("data_out", metavar="OUT", help="the dataset folder (created; an existing one is resumed)")
+    b.add_argument("--variations", dest="data_variations", metavar="A,B",
+                   help="training variations (names: `gondola-rt data split`)")
+    b.add_argument("--all", dest="data_all", action="store_true", help="every variation of the training split")
+    b.add_argument("--episodes", dest="data_episodes", type=_positive, default=1, metavar="N",
+                   help="successful episodes per variation (the paper: 100; default: %(default)s)")
+    b.add_argument("--seed", dest="data_seed", type=int, default=0, metavar="S",
+                   help="first scene seed; also seeds the long-horizon pairs (default: %(default)s)")
+    b.add_argument("--cams", dest="data_cams", default="gembench4", metavar="NAME|PATH",
+                   help="camera layout: gembench4, d435x3 or a cell .json (default: %(default)s)")
+    b.add_argument("--views", dest="data_views", metavar="A,B", help="render only these cameras of the layout")
+    b.add_argument("--max-steps", dest="data_max_steps", type=_positive, default=25, metavar="N",
+                   help="loop steps before a demonstration counts as failed (default: %(default)s)")
+    b.add_argument("--jobs", dest="data_jobs", type=_positive, default=1, metavar="N",
+                   help="episodes in N worker processes (default: %(default)s)")
+    b.add_argument("--long-pairs", dest="data_long_pairs", type=int, metavar="N",
+                   help="pseudo long-horizon pairs (default: one per episode)")
+    b.add_argument("--quiet", dest="data_quiet", action="store_true", help="no progress bar")
+    v = dsub.add_parser("validate", help="check a dataset folder; one line per problem naming the file and field")
+    v.add_argument("data_dir", metavar="DIR")
+    st = dsub.add_parser("stats", help="counts per task and level, mask-area and plan-length histograms")
+    st.add_argument("data_dir", metavar="DIR")
+    sh = dsub.add_parser("show", help="a PNG grid of samples with their masks")
+    sh.add_argument("data_dir", metavar="DIR")
+    sh.add_argument("--out", dest="data_png", required=True, metavar="PNG", help="the grid image to write")
+    sh.add_argument("--dataset", dest="data_dataset", default="planning",
+                    choices=["planning", "referring", "long_horizon"], help="which dataset (default: %(default)s)")
+    sh.add_argument("--samples", dest="data_samples", type=_positive, default=6, metavar="N",
+                    help="rows (default: %(default)s)")
+    sh.add_argument("--seed", dest="data_seed", type=int, default=0, metavar="S", help="sample choice (default: 0)")
+    dsub.add_parser("split", help="list the training split's variations")
+    k = dsub.add_parser("keysteps", help="the keystep indices of a recorded episode (--sim --record)")
+    k.add_argument("data_dir", metavar="DIR", help="one episode directory (with episode.jsonl)")
+
+    def run(args: argparse.Namespace) -> int:
+        from gondola_rt.commands import data as data_command
+
+        return data_command.run(data, args)
+
+    data.set_defaults(func=run)
 
 
 def _calibrate(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
