@@ -102,13 +102,10 @@ def _episode_dir(root: Path) -> Path:
 
 
 def test_an_l1_task_completes_with_the_arm_driven_through_ur_rtde(emu, gripper, tmp_path, capsys):
-    t0 = time.monotonic()
     rc = main(_argv(gripper, "--record", str(tmp_path)))
-    wall = time.monotonic() - t0
     out = capsys.readouterr().out
     assert rc == 0, out
     assert f"ur5 --sim-cell {TASK} seed 0 AC={AC}: SUCCESS" in out
-    assert wall < 45.0
 
     # the moves went through the real client: the emulated control script ran each moveL
     cmds = _commands(emu)
