@@ -4,12 +4,71 @@ so `gondola-rt --help` works without pybullet, robot libraries or a built extens
 from __future__ import annotations
 
 import argparse
+import difflib
+import re
 import sys
-from typing import Sequence
+from typing import NoReturn, Sequence
 
-SIM_OPTIONS = ("task", "level", "list_tasks", "episodes", "ac", "cams", "record", "out", "jobs")
+SIM_OPTIONS = ("task", "level", "list_tasks", "episodes", "ac", "record", "out", "jobs", "resume", "overwrite")
 SIM_DEFAULTS = {"seed": 0, "planner": "oracle", "policy": "geometric", "max_steps": 25}
+RUN_OPTIONS = ("cell", "cams", "device")  # --sim and --robot
 DEFAULT_OUT_HELP = "results/sim_results.json"  # gondola_rt.sim_run.DEFAULT_OUT (not imported: --help stays light)
+CELL_NAMES = ("d435x3", "gembench4")  # gondola_rt.cell.BUILTIN_CELLS (not imported: --help stays light)
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with a did-you-mean for a mistyped option or subcommand."""
+
+    def _all_options(self) -> list[str]:
+        opts = [o for a in self._actions for o in a.option_strings if o.startswith("--")]
+        for a in self._actions:
+            if isinstance(a, argparse._SubParsersAction):
+                opts += [o for sp in a.choices.values() for o in _Parser._all_options(sp)]
+        return opts
+
+    def parse_args(self, args=None, namespace=None):  # type: ignore[override]
+        self._argv = list(sys.argv[1:] if args is None else args)
+        return super().parse_args(args, namespace)
+
+    def _unknown_option(self, words: Sequence[str]) -> str:
+        """'unknown option --tsk (did you mean --task?)' for the first option in `words` that no parser knows."""
+        known = self._all_options()
+        for word in words:
+            opt = word.split("=")[0]
+            if opt.startswith("--") and not any(k.startswith(opt) for k in known):
+                hit = difflib.get_close_matches(opt, known, n=1)
+                return f"unknown option {opt}" + (f" (did you mean {hit[0]}?)" if hit else "")
+        return ""
+
+    def error(self, message: str) -> NoReturn:
+        if message.startswith("unrecognized arguments: "):
+            unknown = self._unknown_option(message.split(": ", 1)[1].split())
+            message += f"; {unknown}" if unknown else ""
+        m = re.search(r"invalid choice: '([^']*)' \(choose from (.*)\)", message)
+        if m and getattr(self, "_argv", None):
+            unknown = self._unknown_option(self._argv)  # '--tsk x': a mistyped option's value read as a COMMAND
+            if unknown:
+                super().error(f"{unknown} (so {m.group(1)!r} was read as a COMMAND)")
+        if m:
+            hit = difflib.get_close_matches(m.group(1), re.findall(r"'([^']*)'", m.group(2)), n=1)
+            if hit:
+                message += f" (did you mean {hit[0]!r}?)"
+        super().error(message)
+
+
+class _Version(argparse.Action):
+    def __init__(self, option_strings: Sequence[str], dest: str = argparse.SUPPRESS, **kw) -> None:
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS,
+                         help="print the version (and the git commit when run from a checkout) and exit")
+
+    def __call__(self, parser, namespace, values, option_string=None) -> NoReturn:
+        from gondola_rt.provenance import git_state, version
+
+        git = git_state()
+        where = f" (commit {git['commit'][:12]}{', with uncommitted changes' if git['dirty'] else ''})" \
+            if git["commit"] else ""
+        print(f"gondola-rt {version()}{where}")
+        parser.exit()
 
 
 def _fusion_demo(args: argparse.Namespace) -> int:
@@ -25,6 +84,37 @@ def _positive(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
     if v < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
+    return v
+
+
+def _count(zero: str | None = None):
+    """A thread or process count within gondola_rt.counts' limit (0 = `zero` where given)."""
+    def parse(text: str) -> int:
+        from gondola_rt.counts import problem
+
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {'a positive' if zero is None else 'an'} integer, got {text!r}") \
+                from None
+        why = problem(v, zero=zero)
+        if why is not None:
+            raise argparse.ArgumentTypeError(why)
+        return int(v)
+    return parse
+
+
+def _camera_count(text: str) -> int:
+    if text in CELL_NAMES or text.endswith(".json"):
+        raise argparse.ArgumentTypeError(f"{text!r} is a cell, not a camera count: use --cell {text} (--cams N "
+                                         "uses the first N of the cell's cameras)")
+    return _positive(text)
+
+
+def _port(text: str) -> int:
+    v = _positive(text)
+    if v > 65535:
+        raise argparse.ArgumentTypeError(f"expected a TCP port 1..65535, got {v}")
     return v
 
 
@@ -50,7 +140,7 @@ def _add_sim_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--planner", default=SIM_DEFAULTS["planner"], metavar="oracle|BUNDLE",
                    help="the planner: 'oracle' = the task's ground-truth plan with the simulator's masks; or a "
                    "model bundle directory written by export/to_onnx.py = the ONNX Gondola planner (execution "
-                   "provider: GONDOLA_EP=cpu|cuda|tensorrt, default the best available) (default: oracle)")
+                   "provider: --device) (default: oracle)")
     g.add_argument("--policy", default=SIM_DEFAULTS["policy"], metavar="geometric|BUNDLE",
                    help="the motion policy: 'geometric' = primitives from the labelled cloud; or a model bundle "
                    "directory with a policy graph = the learned 3D-LOTUS++ policy on ONNX (docs/policy.md; random "
@@ -58,17 +148,35 @@ def _add_sim_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--ac", action="append", metavar="1|5",
                    help="action chunk: re-plan after 1 or after up to 5 key poses; '1,5' runs both (default: 1; the "
                    "demo runs both)")
-    g.add_argument("--cams", metavar="d435x3|gembench4",
-                   help="camera layout: the cell's three 640x480 D435s (d435x3, default), GemBench's four "
-                   "256x256 views (gembench4), or a path to a cell .json")
     g.add_argument("--max-steps", type=_positive, default=SIM_DEFAULTS["max_steps"], metavar="N",
                    help="loop steps per episode before it counts as failed (default: %(default)s)")
     g.add_argument("--record", metavar="DIR",
                    help="record every step (images, masks, fused cloud, plan, key poses, timings) under "
                    "DIR/<task>/seed<S>_ac<AC>/ (load with gondola_rt.record.load_episode)")
     g.add_argument("--out", metavar="FILE",
-                   help=f"results JSON (default: DIR/results.json with --record, else {DEFAULT_OUT_HELP})")
-    g.add_argument("--jobs", type=_positive, metavar="N", help="run episodes in N worker processes (default: 1)")
+                   help=f"results JSON (default: DIR/results.json with --record, else {DEFAULT_OUT_HELP}, or the "
+                   "first free sim_results_N.json beside it); each episode also goes into FILE's episode log "
+                   "(results.json -> results.episodes.jsonl) as it finishes")
+    g.add_argument("--overwrite", action="store_true",
+                   help="replace an existing results file and its episode log (without it, an existing one is an error)")
+    g.add_argument("--resume", action="store_true",
+                   help="finish an interrupted run: skip the episodes already in the episode log of --out (the "
+                   "cell, cameras, planner, policy, device and --max-steps must be the same) and run the rest")
+    g.add_argument("--jobs", type=_count(), metavar="N", help="run episodes in N worker processes (default: 1)")
+
+
+def _add_run_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("the cell and the models (--sim and --robot)")
+    g.add_argument("--cell", metavar="NAME|PATH",
+                   help="the cell file: a built-in name (d435x3: the cell's three 640x480 D435s; gembench4: "
+                   "GemBench's four 256x256 views) or a path to a cell .json (default: d435x3)")
+    g.add_argument("--cams", type=_camera_count, metavar="N",
+                   help="use the first N of the cell's cameras (default: all of them)")
+    g.add_argument("--device", metavar="cpu|cuda|tensorrt|openvino|...",
+                   help="the ONNX Runtime execution provider of the bundle planner or policy (directml, coreml too, "
+                   "or a comma list in priority order; overrides GONDOLA_EP); one this onnxruntime build lacks is an "
+                   "error naming the package that has it (default: the best available for the planner, cpu for the "
+                   "policy)")
 
 
 def _add_robot_options(p: argparse.ArgumentParser) -> None:
@@ -78,15 +186,13 @@ def _add_robot_options(p: argparse.ArgumentParser) -> None:
         "(needs the Gondola planner: --planner BUNDLE, a model bundle written by export/to_onnx.py, and "
         "--instruction), also as a --dry-run that logs every command instead of sending it; and --sim-cell, "
         "a sim task with the arm and gripper driven through their real clients against the UR and RG6 "
-        "emulators (tests/peers). --ac, --max-steps, --record and --seed apply; --cams is a camera count.",
+        "emulators (tests/peers). --cell, --cams, --device, --ac, --max-steps, --record and --seed apply.",
     )
     g.add_argument("--robot", metavar="ur5", help="drive the real cell with this arm (only 'ur5')")
     g.add_argument("--host", metavar="IP", help="the robot controller's address (default: the cell file's)")
     g.add_argument("--gripper-host", metavar="IP", help="the RG6 Compute Box's address (default: the cell file's)")
-    g.add_argument("--gripper-port", type=_positive, metavar="PORT",
+    g.add_argument("--gripper-port", type=_port, metavar="PORT",
                    help="the Compute Box's Modbus TCP port (default: the cell file's, 502)")
-    g.add_argument("--cell", default="d435x3", metavar="NAME|PATH",
-                   help="cell file: a built-in name (d435x3, gembench4) or a path (default: %(default)s)")
     g.add_argument("--check", action="store_true",
                    help="preflight: reach the robot, its dashboard state, the gripper and every camera; "
                    "one line each with the fix")
@@ -100,14 +206,16 @@ def _add_robot_options(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="gondola-rt",
         description="Edge runtime for the Gondola grounded VLM planner.",
         epilog="Exit status of --sim: 0 when every episode ran (whether or not it succeeded), 1 when "
         "an episode raised an error, 2 for bad options, 130 when interrupted.",
     )
+    p.add_argument("--version", action=_Version)
     _add_sim_options(p)
     _add_robot_options(p)
+    _add_run_options(p)
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     demo = sub.add_parser(
         "fusion-demo",
@@ -116,7 +224,8 @@ def build_parser() -> argparse.ArgumentParser:
         "fusion core on it and prints the labelled cloud's size, label counts and stage timings.",
     )
     demo.add_argument("--layout", choices=["d435x3", "gembench4"], default="d435x3", help="camera layout (default: %(default)s)")
-    demo.add_argument("--threads", type=int, default=0, help="fusion threads, 0 = all cores (default: %(default)s)")
+    demo.add_argument("--threads", type=_count(zero="all cores"), default=0,
+                      help="fusion threads, 0 = all cores (default: %(default)s)")
     demo.add_argument("--seed", type=int, default=0, help="scene and sampling seed (default: %(default)s)")
     demo.set_defaults(func=_fusion_demo)
     _add_calibrate(sub)
@@ -220,7 +329,7 @@ def _add_data(sub: "argparse._SubParsersAction") -> None:
     b.add_argument("--views", dest="data_views", metavar="A,B", help="render only these cameras of the layout")
     b.add_argument("--max-steps", dest="data_max_steps", type=_positive, default=25, metavar="N",
                    help="loop steps before a demonstration counts as failed (default: %(default)s)")
-    b.add_argument("--jobs", dest="data_jobs", type=_positive, default=1, metavar="N",
+    b.add_argument("--jobs", dest="data_jobs", type=_count(), default=1, metavar="N",
                    help="episodes in N worker processes (default: %(default)s)")
     b.add_argument("--long-pairs", dest="data_long_pairs", type=int, metavar="N",
                    help="pseudo long-horizon pairs (default: one per episode)")
@@ -270,10 +379,34 @@ def _sim(parser: argparse.ArgumentParser, args: argparse.Namespace, argv: Sequen
     return sim_run.run(run, argv)
 
 
+def _given_with_subcommand(parser: argparse.ArgumentParser, args: argparse.Namespace) -> list[str]:
+    """Top-level options given with a subcommand (they do nothing there), e.g. ['--cell']."""
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    own = {a.dest for a in sub.choices[args.command]._actions}
+    return [a.option_strings[0] for a in parser._actions
+            if a.option_strings and a.dest not in own and a.dest not in ("help", "command")
+            and getattr(args, a.dest, a.default) != a.default]
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    from gondola_rt.counts import env_problems
+
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.command is None and args.robot:
+    for problem in env_problems():
+        parser.error(problem)
+    if args.command is not None:
+        if args.sim:
+            parser.error(f"--sim cannot be combined with the {args.command!r} subcommand")
+        given = _given_with_subcommand(parser, args)
+        if given:
+            opt = given[0]
+            sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices[args.command]
+            mine = any(opt in a.option_strings for a in sub._actions)
+            where = f"; {args.command!r} has its own: put it after the subcommand" if mine else ""
+            parser.error(f"{opt} has no effect with the {args.command!r} subcommand{where}")
+        return int(args.func(args))
+    if args.robot:
         if args.sim:
             parser.error("--robot and --sim are exclusive")
         from gondola_rt import robot_run
@@ -285,20 +418,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     for opt in ("check", "host", "gripper_host", "gripper_port", "instruction", "dry_run", "sim_cell"):
         if getattr(args, opt):
             parser.error(f"--{opt.replace('_', '-')} needs --robot")
-    if args.command is None:
-        # the sim options share the top level with the subcommands: they need --sim
-        given = [o for o in SIM_OPTIONS if getattr(args, o, None) not in (None, False)]
-        given += [o for o, d in SIM_DEFAULTS.items() if getattr(args, o) != d]
-        if given and not args.sim:
-            parser.error(f"--{given[0].replace('_', '-')} needs --sim")
-        if args.sim:
-            args.jobs = args.jobs or 1
-            return _sim(parser, args, argv)
-        parser.print_help()
-        return 2
+    # the sim options share the top level with the subcommands: they need --sim
+    given = [o for o in SIM_OPTIONS if getattr(args, o, None) not in (None, False)]
+    given += [o for o, d in SIM_DEFAULTS.items() if getattr(args, o) != d]
+    if given and not args.sim:
+        parser.error(f"--{given[0].replace('_', '-')} needs --sim")
+    shared = [o for o in RUN_OPTIONS if getattr(args, o) is not None]
+    if shared and not args.sim:
+        parser.error(f"--{shared[0]} needs --sim or --robot")
     if args.sim:
-        parser.error(f"--sim cannot be combined with the {args.command!r} subcommand")
-    return int(args.func(args))
+        if args.list_tasks:
+            extra = [o for o in given + shared if o != "list_tasks"]
+            if extra:
+                parser.error(f"--list-tasks only lists the tasks: --{extra[0].replace('_', '-')} has no effect with it")
+        args.jobs = args.jobs or 1
+        return _sim(parser, args, argv)
+    parser.print_help()
+    return 2
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -41,6 +41,15 @@ class FusionParams:
     max_points: int = 4096
     num_threads: int = 0  # 0 = all cores
 
+    def __post_init__(self) -> None:
+        from gondola_rt.counts import check_count
+
+        check_count("FusionParams.num_threads", self.num_threads, zero="all cores")
+        for name in ("max_points", "dbscan_min_points"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"FusionParams.{name}: expected a positive integer, got {v!r}")
+
 
 @dataclass(frozen=True)
 class FusedCloud:

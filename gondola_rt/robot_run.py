@@ -31,13 +31,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from gondola_rt.cell import Cell, CellError, load_cell
+from gondola_rt.cell import Cell
 
 log = logging.getLogger(__name__)
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 LOOPBACK = "127.0.0.1"
-SIM_ONLY = ("level", "list_tasks", "episodes", "jobs", "out")  # --sim options with no meaning here
+SIM_ONLY = ("level", "list_tasks", "episodes", "jobs", "out", "resume", "overwrite")  # --sim options with no meaning here
 NEEDS_BUNDLE = (
     "gondola-rt --robot: the live loop needs the Gondola planner from a model bundle: --planner BUNDLE, "
     "a directory written by `python export/to_onnx.py --checkpoint DIR --out BUNDLE` (see docs/bundle.md). "
@@ -70,19 +70,26 @@ class RobotRun:
     max_steps: int
     record: Path | None  # the episode directory
     instruction: str | None
+    device: str | None = None  # --device: the planner's execution provider (gondola_rt.planner.providers)
 
 
-def camera_names(cell: Cell, cams: str | None) -> tuple[str, ...]:
-    names = cell.camera_names
-    if cams is None:
-        return names
+def _device(device: str | None, bundle: Path | None, check: bool) -> str | None:
+    """--device applies to the bundle planner only; checked against this onnxruntime build."""
+    if device is None:
+        return None
+    if check:
+        raise RobotOptionError(f"--device {device} has no effect with --check (the preflight loads no model)")
+    if bundle is None:
+        raise RobotOptionError(f"--device {device} has no effect without --planner BUNDLE (no ONNX model is loaded)")
     try:
-        n = int(cams)
-    except ValueError:
-        raise RobotOptionError(f"--cams with --robot is a camera count (1..{len(names)}), got {cams!r}") from None
-    if not 1 <= n <= len(names):
-        raise RobotOptionError(f"--cams {n}: the cell {cell.path.name} has {len(names)} cameras {names}")
-    return names[:n]
+        from gondola_rt.planner.providers import ProviderError, choose_providers
+    except ImportError:  # no onnxruntime in this install: load_planner says so
+        return device
+    try:
+        choose_providers(device, source="--device")
+    except ProviderError as e:
+        raise RobotOptionError(f"--device {device}: {e}") from None
+    return device
 
 
 def check_bundle(path: Path) -> None:
@@ -119,16 +126,19 @@ def _action_chunk(values: list[str] | None) -> int:
 
 def resolve(args: argparse.Namespace) -> RobotRun:
     """Check the options of a --robot run (no device is touched)."""
+    from gondola_rt.cell_option import CellOptionError, choose_cell
+    from gondola_rt.suggest import did_you_mean
+
     if args.robot != "ur5":
-        raise RobotOptionError(f"--robot {args.robot!r}: only 'ur5' is supported")
+        raise RobotOptionError(f"--robot {args.robot!r}: only 'ur5' is supported{did_you_mean(args.robot, ['ur5'])}")
     for opt in SIM_ONLY:
         if getattr(args, opt, None) not in (None, False):
             raise RobotOptionError(f"--{opt.replace('_', '-')} is a --sim option; it has no meaning with --robot")
     try:
-        cell = load_cell(args.cell)
-    except CellError as e:
+        chosen = choose_cell(args.cell, args.cams)
+    except CellOptionError as e:
         raise RobotOptionError(str(e)) from None
-    names = camera_names(cell, args.cams)
+    cell, names = chosen.cell, chosen.cameras
     sim_cell = bool(getattr(args, "sim_cell", False))
     policy = getattr(args, "policy", "geometric")
     if policy != "geometric":
@@ -141,7 +151,8 @@ def resolve(args: argparse.Namespace) -> RobotRun:
         if len(tasks) != 1:
             raise RobotOptionError(f"--sim-cell runs one task: give --task NAME (known: {', '.join(registry)})")
         if tasks[0] not in registry:
-            raise RobotOptionError(f"--task {tasks[0]!r}: unknown task (known: {', '.join(registry)})")
+            raise RobotOptionError(f"--task {tasks[0]!r}: unknown task{did_you_mean(tasks[0], registry)} (known: "
+                                   f"{', '.join(registry)})")
         if args.instruction:
             raise RobotOptionError("--instruction with --sim-cell: the instruction is the task's")
     elif tasks:
@@ -151,6 +162,7 @@ def resolve(args: argparse.Namespace) -> RobotRun:
         raise RobotOptionError("the live loop needs --instruction TEXT (what the robot should do)")
     if args.check and (sim_cell or args.dry_run):
         raise RobotOptionError("--check runs the preflight only; drop --dry-run / --sim-cell")
+    device = _device(getattr(args, "device", None), bundle, bool(args.check))
     host, gripper_host = args.host or cell.robot.host, args.gripper_host or cell.gripper.host
     if sim_cell:  # the emulators serve loopback only; a real controller must never get a simulated task
         host, gripper_host = args.host or LOOPBACK, args.gripper_host or LOOPBACK
@@ -177,7 +189,7 @@ def resolve(args: argparse.Namespace) -> RobotRun:
         gripper_port=int(args.gripper_port or cell.gripper.port), dry_run=bool(args.dry_run),
         bundle=bundle, sim_cell=sim_cell, task=tasks[0] if tasks else None,
         seed=int(args.seed), action_chunk=ac, max_steps=int(args.max_steps), record=record,
-        instruction=args.instruction,
+        instruction=args.instruction, device=device,
     )
 
 
@@ -201,15 +213,16 @@ def run(args: argparse.Namespace) -> int:
 # --- the pieces both runs share ---------------------------------------------------------------------
 
 
-def load_planner(bundle: Path) -> Any:
-    """The ONNX Gondola planner of a model bundle (`gondola_rt.planner.onnx_planner.OnnxPlanner`)."""
+def load_planner(bundle: Path, device: str | None = None) -> Any:
+    """The ONNX Gondola planner of a model bundle (`gondola_rt.planner.onnx_planner.OnnxPlanner`) on the
+    execution provider of `device` (default: GONDOLA_EP or the best available)."""
     try:
         from gondola_rt.planner.onnx_planner import OnnxPlanner
     except ImportError as e:
         raise RobotOptionError(
             f"--planner {bundle}: the ONNX planner (gondola_rt.planner.onnx_planner) is not available in this "
             f"install ({e})") from None
-    planner = OnnxPlanner(bundle)
+    planner = OnnxPlanner(bundle, providers=device)
     print(f"planner {bundle}: {planner.provider_report()}", file=sys.stderr, flush=True)
     return planner
 
@@ -320,7 +333,7 @@ def run_live(r: RobotRun) -> int:
 
     assert r.bundle is not None and r.instruction
     try:
-        planner = load_planner(r.bundle)  # before any device: a bad bundle fails first
+        planner = load_planner(r.bundle, r.device)  # before any device: a bad bundle fails first
     except RobotOptionError:
         raise
     except Exception as e:  # the bundle's own checks (manifest, checksums) say what is wrong
@@ -368,7 +381,7 @@ def run_sim_cell(r: RobotRun) -> int:
             task.build(sim)
             sim.settle(0.3)
             cameras = SimCameras(sim, r.cameras)
-            planner = load_planner(r.bundle) if r.bundle is not None else OraclePlanner.for_task(task, cameras)
+            planner = load_planner(r.bundle, r.device) if r.bundle is not None else OraclePlanner.for_task(task, cameras)
             instruction = task.instruction()
             print(f"ur5 --sim-cell {r.task} seed {r.seed} AC={r.action_chunk}: {instruction!r} (UR5 at {r.host}, "
                   f"RG6 at {r.gripper_host}:{r.gripper_port}{', dry run' if r.dry_run else ''})", flush=True)

@@ -1,20 +1,24 @@
 """`gondola-rt --sim`: run task episodes in the pybullet stand-in and report success rates.
 
 Option checking happens here (`resolve`), before pybullet or the Rust core is touched, so a bad
-option is a one-line error. The episodes run in `gondola_rt.sim.runner`.
+option (an unwritable --out, an existing results file, a resume with other settings) is a
+one-line error before the first episode. The episodes run in `gondola_rt.sim.runner`; each one's
+outcome goes into the append-only log beside the results JSON as it finishes
+(`gondola_rt.results_log`), and the results JSON is built from that log.
 """
 
 from __future__ import annotations
 
-import json
-import os
+import dataclasses
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
-RESULTS_FORMAT = "gondola-rt-sim-results/1"
+from gondola_rt.suggest import did_you_mean
+
+RESULTS_FORMAT = "gondola-rt-sim-results/2"
 DEFAULT_OUT = "results/sim_results.json"
 AC_CHOICES = (1, 5)
 
@@ -30,15 +34,21 @@ class SimRun:
     episodes: int
     seed: int
     action_chunks: list[int]
-    cams: str
+    cell: str  # the --cell value (or the default name)
     cell_path: str
+    cameras: tuple[str, ...]
     planner: str
     policy: str
+    device: str | None
     max_steps: int
     jobs: int
     record: str | None
     out: str
     demo: bool
+    log: str = ""  # the episode log beside `out`
+    settings: dict[str, Any] = field(default_factory=dict)  # what the log's episodes were run with
+    done: dict[tuple[str, int, int], dict[str, Any]] = field(default_factory=dict)  # --resume: from the log
+    resume: bool = False
 
 
 def _split(values: Sequence[str] | None) -> list[str]:
@@ -54,8 +64,8 @@ def _policy_option(value: str) -> str:
         return value
     if not Path(value).is_dir():
         raise SimOptionError(f"--policy {value!r}: the learned ONNX policy is a model bundle directory with a policy "
-                             "graph (neither 'geometric' nor a directory; write one with python "
-                             "export/lotus/export_policy.py --policy CKPT --clip DIR --out BUNDLE)")
+                             f"graph (neither 'geometric' nor a directory{did_you_mean(value, ['geometric'])}; write one "
+                             "with python export/lotus/export_policy.py --policy CKPT --clip DIR --out BUNDLE)")
     from gondola_rt.policy.lotus import PolicyBundle, PolicyBundleError
 
     try:
@@ -72,8 +82,9 @@ def _planner_option(value: str) -> str:
     from gondola_rt.bundle import BundleError, read_manifest
 
     if not Path(value).is_dir():
-        raise SimOptionError(f"--planner {value!r}: neither 'oracle' nor a model bundle directory (write one with "
-                             "python export/to_onnx.py --checkpoint DIR --out BUNDLE)")
+        raise SimOptionError(f"--planner {value!r}: neither 'oracle' nor a model bundle directory"
+                             f"{did_you_mean(value, ['oracle'])} (write one with python export/to_onnx.py "
+                             "--checkpoint DIR --out BUNDLE)")
     try:
         read_manifest(value)
     except BundleError as e:
@@ -81,23 +92,121 @@ def _planner_option(value: str) -> str:
     return str(Path(value))
 
 
+def _device_option(device: str | None, planner: str, policy: str) -> str | None:
+    """--device: the execution provider of the bundle planner / policy; checked against this onnxruntime build."""
+    if device is None:
+        return None
+    if planner == "oracle" and policy == "geometric":
+        raise SimOptionError(f"--device {device} has no effect: the oracle planner and the geometric policy run no "
+                             "ONNX model (give --planner BUNDLE or --policy BUNDLE, or drop --device)")
+    from gondola_rt.planner.providers import ProviderError, choose_providers
+
+    try:
+        choose_providers(device, source="--device")
+    except ProviderError as e:
+        raise SimOptionError(f"--device {device}: {e}") from None
+    return device
+
+
+def _settings(cell_path: str, cameras: Sequence[str], planner: str, policy: str, device: str | None,
+              max_steps: int) -> dict[str, Any]:
+    """What decides an episode's outcome besides its task, seed and AC: a resumed run must match."""
+    from gondola_rt.bundle import sha256_file
+    from gondola_rt.provenance import bundle_sha256
+
+    def model(value: str, builtin: str) -> str:
+        return value if value == builtin else f"bundle sha256 {bundle_sha256(value)}"
+
+    return {"cell_sha256": sha256_file(Path(cell_path)), "cameras": list(cameras),
+            "planner": model(planner, "oracle"), "policy": model(policy, "geometric"), "device": device,
+            "max_steps": max_steps}
+
+
+def _free_default(out: Path) -> Path:
+    """The default results file, or the first free `<stem>_N.json` beside it (never overwritten)."""
+    from gondola_rt.results_log import log_path
+
+    n, p = 1, out
+    while p.exists() or log_path(p).exists():
+        n += 1
+        p = out.with_name(f"{out.stem}_{n}{out.suffix}")
+    return p
+
+
+def _outputs(args: Any, specs: Sequence[Any], settings: dict[str, Any]) -> tuple[Path, Path, dict]:
+    """The results file and its log, checked before any episode: writable, never overwritten
+    without --overwrite; with --resume, the log's finished episodes (its settings must match)."""
+    from gondola_rt.results_log import ResultsFileError, check_writable_dir, log_path, read_log, settings_differences
+
+    resume, overwrite = bool(getattr(args, "resume", False)), bool(getattr(args, "overwrite", False))
+    if resume and overwrite:
+        raise SimOptionError("--resume and --overwrite contradict each other: --resume finishes the run in the "
+                             "episode log, --overwrite starts it again")
+    out = Path(args.out or (Path(args.record) / "results.json" if args.record else DEFAULT_OUT))
+    if out.is_dir():
+        raise SimOptionError(f"--out {str(out)!r} is a directory; give a file name such as {out / 'results.json'}")
+    if not args.out and not args.record and not resume and not overwrite:
+        free = _free_default(out)
+        if free != out:
+            print(f"{out} exists: writing the results to {free} (give --out FILE, --overwrite or --resume to use "
+                  f"{out})", file=sys.stderr)
+        out = free
+    log = log_path(out)
+    what = f"--out {str(out)!r}"
+    if not resume and not overwrite:
+        if out.exists():
+            raise SimOptionError(f"{what} exists; pass --overwrite to replace it (and its episode log {log}), or "
+                                 "choose another --out")
+        if log.exists():
+            raise SimOptionError(f"{what}: {log} holds the episodes of an unfinished run; pass --resume to finish "
+                                 "it, or --overwrite to start again")
+    done: dict = {}
+    if resume:
+        if out.exists() and not log.exists():
+            raise SimOptionError(f"--resume: {out} has no episode log {log} to resume from; run without --resume "
+                                 "(with --overwrite to replace it)")
+        if log.exists():
+            try:
+                logged_settings, logged = read_log(log)
+            except (ResultsFileError, OSError) as e:
+                raise SimOptionError(f"--resume: {e}") from None
+            diff = settings_differences(logged_settings, settings)
+            if diff:
+                raise SimOptionError(f"--resume: {log} was run with other settings ({'; '.join(diff)}); give the "
+                                     "same options to finish it, or start again with --overwrite")
+            wanted = {(s.task, s.seed, s.action_chunk) for s in specs}
+            # an episode that raised is run again: 'error' is no outcome of the task
+            done = {k: e for k, e in logged.items() if k in wanted and e.get("status") != "error"}
+    try:
+        if args.record:
+            check_writable_dir(Path(args.record), f"--record {args.record!r}")
+        check_writable_dir(out.parent, what)
+    except ResultsFileError as e:
+        raise SimOptionError(str(e)) from None
+    return out, log, done
+
+
 def resolve(args: Any) -> SimRun:
-    """Check the --sim options against the registered tasks and the cell files."""
-    from gondola_rt.cell import CellError, load_cell
+    """Check the --sim options against the registered tasks, the cell files and the results files."""
+    from gondola_rt.cell_option import CellOptionError, choose_cell
+    from gondola_rt.sim.runner import plan_episodes, record_dir
     from gondola_rt.sim.tasks import all_tasks
 
     registry = all_tasks()
     planner = _planner_option(args.planner)
     policy = _policy_option(args.policy)
+    device = _device_option(getattr(args, "device", None), planner, policy)
 
     names = _split(args.task)
     unknown = [n for n in names if n not in registry]
     if unknown:
-        raise SimOptionError(f"--task: unknown task(s) {', '.join(map(repr, unknown))} (known: {', '.join(registry)})")
+        hint = did_you_mean(unknown[0], registry)
+        raise SimOptionError(f"--task: unknown task(s) {', '.join(map(repr, unknown))}{hint} (known: "
+                             f"{', '.join(registry)}; --list-tasks describes them)")
     levels: list[int] = []
     for v in _split(args.level):
         if v not in ("1", "2", "3", "4"):
-            raise SimOptionError(f"--level {v!r}: levels are 1, 2, 3, 4")
+            raise SimOptionError(f"--level {v!r}: levels are 1, 2, 3, 4{did_you_mean(v.lstrip('Ll'), '1234')}")
         levels.append(int(v))
     for lv in levels:
         members = [n for n, t in registry.items() if t.level == lv]
@@ -118,30 +227,31 @@ def resolve(args: Any) -> SimRun:
         if int(v) not in acs:
             acs.append(int(v))
 
-    cams = args.cams or "d435x3"
     try:
-        cell_path = str(load_cell(cams).path)
-    except (CellError, OSError) as e:
-        raise SimOptionError(f"--cams {cams!r}: {e}") from None
+        cell = choose_cell(args.cell, args.cams)
+    except CellOptionError as e:
+        raise SimOptionError(str(e)) from None
+    cell_path = str(cell.cell.path)
 
-    out = args.out or (str(Path(args.record) / "results.json") if args.record else DEFAULT_OUT)
-    if Path(out).is_dir():
-        raise SimOptionError(f"--out {out!r} is a directory; give a file name such as {Path(out) / 'results.json'}")
     if args.record and Path(args.record).exists() and not Path(args.record).is_dir():
         raise SimOptionError(f"--record {args.record!r} exists and is not a directory")
     episodes = args.episodes or 1
+    specs = plan_episodes(names, episodes, args.seed, acs)
+    settings = _settings(cell_path, cell.cameras, planner, policy, device, args.max_steps)
+    out, log, done = _outputs(args, specs, settings)
     if args.record:
-        from gondola_rt.sim.runner import plan_episodes, record_dir
-
-        for spec in plan_episodes(names, episodes, args.seed, acs):
+        for spec in specs:
             d = record_dir(args.record, spec)
-            if (d / "episode.jsonl").exists():
-                raise SimOptionError(f"--record {args.record!r} already holds a recording of {spec.task} seed "
-                                     f"{spec.seed} AC={spec.action_chunk} ({d}); record into a new directory")
+            if (spec.task, spec.seed, spec.action_chunk) not in done and (d / "episode.jsonl").exists():
+                what = "an unfinished recording (not in the episode log)" if args.resume else "a recording"
+                raise SimOptionError(f"--record {args.record!r} already holds {what} of {spec.task} seed {spec.seed} "
+                                     f"AC={spec.action_chunk} ({d}); record into a new directory"
+                                     + (f", or remove {d} to run it again" if args.resume else ""))
     return SimRun(
         tasks=names, levels={n: registry[n].level for n in names}, episodes=episodes, seed=args.seed,
-        action_chunks=acs, cams=cams, cell_path=cell_path, planner=planner, policy=policy,
-        max_steps=args.max_steps, jobs=args.jobs, record=args.record, out=out, demo=demo,
+        action_chunks=acs, cell=cell.option, cell_path=cell_path, cameras=cell.cameras, planner=planner,
+        policy=policy, device=device, max_steps=args.max_steps, jobs=args.jobs, record=args.record, out=str(out),
+        demo=demo, log=str(log), settings=settings, done=done, resume=bool(getattr(args, "resume", False)),
     )
 
 
@@ -161,29 +271,69 @@ def _describe(run: SimRun) -> str:
     head = "demo (no --task or --level given): " if run.demo else ""
     planner = "oracle planner" if run.planner == "oracle" else f"ONNX planner {run.planner}"
     policy = "geometric policy" if run.policy == "geometric" else f"ONNX policy {run.policy}"
-    s = (f"gondola-rt --sim {head}{eps} of {what}; {planner} + {policy}, {acs}, "
-         f"cameras {run.cams}, seeds {run.seed}..{run.seed + run.episodes - 1}, at most {run.max_steps} steps")
+    device = f", --device {run.device}" if run.device else ""
+    s = (f"gondola-rt --sim {head}{eps} of {what}; {planner} + {policy}{device}, {acs}, "
+         f"cell {run.cell} (cameras {', '.join(run.cameras)}), seeds {run.seed}..{run.seed + run.episodes - 1}, "
+         f"at most {run.max_steps} steps")
     if run.demo and missing:
         s += f" (no tasks registered at level {', '.join(map(str, missing))})"
     return s
 
 
+def _outcome(d: dict[str, Any]) -> Any:
+    from gondola_rt.sim.runner import EpisodeOutcome
+
+    names = {f.name for f in dataclasses.fields(EpisodeOutcome)}
+    return EpisodeOutcome(**{k: v for k, v in d.items() if k in names})
+
+
+def _provenance(run: SimRun, argv: Sequence[str] | None, episodes: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    import os
+
+    from gondola_rt.counts import cores
+    from gondola_rt.provenance import provenance
+
+    used: dict[str, list[str]] = {}
+    for e in episodes:
+        for graph, providers in (e.get("providers") or {}).items():
+            used.setdefault(graph, providers)
+    # as gondola_rt.sim.runner sets them: one process uses every core, N workers share them
+    per_worker = cores() if run.jobs <= 1 else max(1, (os.cpu_count() or 1) // run.jobs)
+    threads = {"jobs": run.jobs, "fusion_threads_per_worker": per_worker,
+               "onnx_intra_op_threads_per_worker": "onnxruntime default" if run.jobs <= 1 else per_worker}
+    bundles = {role: path for role, path, builtin in (("planner", run.planner, "oracle"),
+                                                       ("policy", run.policy, "geometric")) if path != builtin}
+    return provenance(argv, threads=threads, providers=used, device=run.device, bundles=bundles)
+
+
 def run(run: SimRun, argv: Sequence[str] | None = None) -> int:
+    from gondola_rt.results_log import ResultsLog, read_log, write_json
     from gondola_rt.sim.runner import plan_episodes, print_progress, run_episodes, summarize, format_table
 
     print(_describe(run), file=sys.stderr, flush=True)
     specs = plan_episodes(run.tasks, run.episodes, run.seed, run.action_chunks)
+    pending = [s for s in specs if (s.task, s.seed, s.action_chunk) not in run.done]
+    log_file = Path(run.log)
+    if run.resume and log_file.exists():
+        print(f"resuming from {log_file}: {len(specs) - len(pending)} of {len(specs)} episodes finished, running "
+              f"the other {len(pending)}", file=sys.stderr, flush=True)
     t0 = time.time()
-    outcomes: list = []
     interrupted = False
+    log: ResultsLog | None = None
+    fresh = not (run.resume and log_file.exists())
 
     def progress(done, total, o):
-        outcomes.append(o)
-        print_progress(done, total, o)
+        nonlocal log
+        if log is None:  # opened at the first outcome: a run that fails before it leaves the old log as it was
+            log = ResultsLog(log_file, run.settings, fresh=fresh)
+        log.append(o.to_dict())
+        print_progress(len(specs) - len(pending) + done, len(specs), o)
 
     try:
-        run_episodes(specs, run.cell_path, jobs=run.jobs, record_root=run.record, max_steps=run.max_steps,
-                     progress=progress, planner=run.planner, policy=run.policy)
+        if pending:
+            run_episodes(pending, run.cell_path, jobs=run.jobs, record_root=run.record, max_steps=run.max_steps,
+                         progress=progress, planner=run.planner, policy=run.policy, cameras=run.cameras,
+                         device=run.device)
     except ValueError as e:  # BundleError / ProviderError: the planner's bundle cannot be used
         from gondola_rt.bundle import BundleError
         from gondola_rt.planner.providers import ProviderError
@@ -194,13 +344,20 @@ def run(run: SimRun, argv: Sequence[str] | None = None) -> int:
             return 2
         if not isinstance(e, (BundleError, ProviderError)):
             raise
-        print(f"gondola-rt: error: --planner {run.planner}: {e}", file=sys.stderr)
+        what = f"--device {run.device}" if isinstance(e, ProviderError) and run.device else f"--planner {run.planner}"
+        print(f"gondola-rt: error: {what}: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         interrupted = True
-        print(f"interrupted after {len(outcomes)} of {len(specs)} episodes; writing what finished", file=sys.stderr)
-    key = {(s.task, s.seed, s.action_chunk): i for i, s in enumerate(specs)}
-    outcomes.sort(key=lambda o: key.get((o.task, o.seed, o.action_chunk), 0))
+    finally:
+        if log is not None:
+            log.close()
+    logged = read_log(log_file)[1] if log is not None or not fresh else {}
+    episodes = [logged[k] for k in ((s.task, s.seed, s.action_chunk) for s in specs) if k in logged]
+    if interrupted:
+        print(f"interrupted after {len(episodes)} of {len(specs)} episodes; writing what finished (finish the run "
+              f"with the same options and --resume --out {run.out})", file=sys.stderr)
+    outcomes = [_outcome(e) for e in episodes]
     summary = summarize(outcomes)
     if outcomes:
         print(format_table(summary), end="")
@@ -209,22 +366,27 @@ def run(run: SimRun, argv: Sequence[str] | None = None) -> int:
         "command": ["gondola-rt", *(argv if argv is not None else sys.argv[1:])],
         "config": {
             "tasks": run.tasks, "levels": run.levels, "episodes": run.episodes, "seed": run.seed,
-            "action_chunks": run.action_chunks, "cams": run.cams, "cell": run.cell_path, "planner": run.planner,
-            "policy": run.policy, "max_steps": run.max_steps, "jobs": run.jobs, "record": run.record,
-            "demo": run.demo,
+            "action_chunks": run.action_chunks, "cell": run.cell_path, "cell_option": run.cell,
+            "cameras": list(run.cameras), "planner": run.planner, "policy": run.policy, "device": run.device,
+            "max_steps": run.max_steps, "jobs": run.jobs, "record": run.record, "demo": run.demo,
         },
+        "provenance": _provenance(run, argv, episodes),
         "started": time.strftime("%Y-%m-%dT%H:%M:%S%z", time.localtime(t0)),
         "wall_s": round(time.time() - t0, 3),
         "interrupted": interrupted,
+        "episode_log": str(log_file),
+        "resumed_episodes": len(specs) - len(pending) if run.resume else 0,
         "summary": summary,
-        "episodes": [o.to_dict() for o in outcomes],
+        "episodes": episodes,
     }
     out = Path(run.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=1) + "\n")
-    os.replace(tmp, out)
-    print(f"results: {out} ({len(outcomes)} episodes, {doc['wall_s']:.0f} s)", file=sys.stderr)
+    try:
+        write_json(out, doc)
+    except OSError as e:
+        print(f"gondola-rt: error: cannot write the results to {out} ({e.strerror or e}); the {len(episodes)} "
+              f"finished episodes are in {log_file}: run again with --resume and a writable --out", file=sys.stderr)
+        return 1
+    print(f"results: {out} ({len(episodes)} episodes, {doc['wall_s']:.0f} s)", file=sys.stderr)
     if interrupted:
         return 130
     errors = [o for o in outcomes if o.status == "error"]

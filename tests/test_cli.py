@@ -24,7 +24,8 @@ def test_help_describes_what_exists(capsys):
     assert e.value.code == 0
     out = capsys.readouterr().out
     for opt in ("--sim", "--task", "--level", "--episodes", "--seed", "--planner", "--policy", "--ac", "--cams",
-                "--record", "--out", "--jobs", "fusion-demo"):
+                "--cell", "--device", "--record", "--out", "--overwrite", "--resume", "--jobs", "--version",
+                "fusion-demo"):
         assert opt in out
     for opt in ("--robot", "--check", "--dry-run", "--sim-cell", "--instruction", "--gripper-port"):
         assert opt in out
@@ -45,14 +46,14 @@ def test_help_needs_no_pybullet():
         (["--task", "pick_cube+0"], "--task needs --sim"),
         (["--episodes", "3"], "--episodes needs --sim"),
         (["--planner", "oracle", "--seed", "4"], "--seed needs --sim"),
-        (["--sim", "--task", "pick_cub+0"], "--task: unknown task(s) 'pick_cub+0' (known: pick_cube+0"),
+        (["--sim", "--task", "pick_cub+0"], "--task: unknown task(s) 'pick_cub+0' (did you mean 'pick_cube+0'"),
         (["--sim", "--task", "pick_cube+0,nope"], "unknown task(s) 'nope'"),
         (["--sim", "--level", "5"], "--level '5': levels are 1, 2, 3, 4"),
         (["--sim", "--ac", "3"], "--ac '3': the action chunk is 1"),
         (["--sim", "--ac", "1,x"], "--ac 'x'"),
         (["--sim", "--planner", "bundles/gondola-2b"], "--planner 'bundles/gondola-2b': neither 'oracle' nor a model bundle directory"),
         (["--sim", "--policy", "policy.onnx"], "--policy 'policy.onnx': the learned ONNX policy"),
-        (["--sim", "--cams", "d435x4"], "--cams 'd435x4': unknown cell 'd435x4'"),
+        (["--sim", "--cell", "d435x4"], "--cell 'd435x4': unknown cell 'd435x4'"),
         (["--sim", "--episodes", "0"], "argument --episodes: expected a positive integer, got 0"),
         (["--sim", "--jobs", "two"], "argument --jobs: expected a positive integer, got 'two'"),
         (["--sim", "fusion-demo"], "--sim cannot be combined with the 'fusion-demo' subcommand"),
@@ -84,16 +85,16 @@ def test_tiny_run_writes_valid_json(capsys, tmp_path):
     import pybullet  # noqa: F401  (a missing extra is a failure, not a skip)
     import gondola_rt._core  # noqa: F401  (a missing extra is a failure, not a skip)
     out = tmp_path / "r" / "results.json"
-    rc = main(["--sim", "--task", "push_button+0", "--cams", "gembench4", "--ac", "1,5", "--seed", "3",
+    rc = main(["--sim", "--task", "push_button+0", "--cell", "gembench4", "--ac", "1,5", "--seed", "3",
                "--out", str(out)])
     assert rc == 0
     captured = capsys.readouterr()
     assert "push_button+0 seed 3 AC=1: SUCCESS" in captured.err and "AC=5" in captured.err
     assert "level 1 (1 task)" in captured.out and "observe" in captured.out
     doc = json.loads(out.read_text())
-    assert doc["format"] == "gondola-rt-sim-results/1" and not doc["interrupted"]
+    assert doc["format"] == "gondola-rt-sim-results/2" and not doc["interrupted"]
     assert doc["config"]["tasks"] == ["push_button+0"] and doc["config"]["action_chunks"] == [1, 5]
-    assert doc["config"]["cams"] == "gembench4" and doc["config"]["planner"] == "oracle"
+    assert doc["config"]["cell_option"] == "gembench4" and doc["config"]["planner"] == "oracle"
     assert [(e["seed"], e["action_chunk"], e["success"]) for e in doc["episodes"]] == [(3, 1, True), (3, 5, True)]
     assert set(doc["summary"]) == {"1", "5"}
     assert doc["summary"]["1"]["levels"]["1"]["success_rate"] == 1.0
@@ -107,7 +108,7 @@ def test_demo_runs_one_episode_per_level(capsys, tmp_path):
     from gondola_rt.sim.tasks import all_tasks
 
     out = tmp_path / "demo.json"
-    assert main(["--sim", "--cams", "gembench4", "--out", str(out)]) == 0
+    assert main(["--sim", "--cell", "gembench4", "--out", str(out)]) == 0
     err = capsys.readouterr().err
     assert "demo (no --task or --level given)" in err
     doc = json.loads(out.read_text())

@@ -240,7 +240,7 @@ def test_live_dry_run_on_realsense_frames_logs_the_poses_and_sends_nothing(emu, 
     bundle = tmp_path / "bundle"
     bundle.mkdir()
     monkeypatch.setattr(robot_run, "check_bundle", lambda b: None)  # an empty stand-in directory
-    monkeypatch.setattr(robot_run, "load_planner", lambda b: LabelPlanner() if b == bundle else None)
+    monkeypatch.setattr(robot_run, "load_planner", lambda b, device=None: LabelPlanner() if b == bundle else None)
     rig = make_rig()
     from gondola_rt.drivers.realsense import RealSenseCameras
 

@@ -295,7 +295,7 @@ def test_sim_planner_bad_manifest_field(capsys, synth):
 def test_sim_planner_corrupt_graph_fails_before_any_episode(capsys, synth, tmp_path):
     p = synth.root / "vision.onnx"
     p.write_bytes(p.read_bytes()[:-1] + bytes([p.read_bytes()[-1] ^ 1]))
-    code, err = _cli_error(capsys, ["--sim", "--planner", str(synth.root), "--task", "pick_cube+0", "--cams",
+    code, err = _cli_error(capsys, ["--sim", "--planner", str(synth.root), "--task", "pick_cube+0", "--cell",
                                     "gembench4", "--out", str(tmp_path / "r.json")])
     assert code == 2 and "vision.onnx: sha256 mismatch" in err and "[1/1]" not in err
 

@@ -1,10 +1,12 @@
 """Which ONNX Runtime execution providers the sessions get, and what each session really got.
 
 Default: TensorRT, then CUDA, where this onnxruntime build has them, always ending with CPU.
-`GONDOLA_EP` (or the `providers` argument, which wins) names them instead, comma-separated, by
-full name (`CUDAExecutionProvider`) or short name (`tensorrt`, `trt`, `cuda`, `cpu`); a provider
-this build does not have is an error. ONNX Runtime falls back to CPU silently when a provider
-fails to start, so an explicitly requested provider that a session did not get is an error too.
+`GONDOLA_EP` (or the `providers` argument, which wins: the CLI's `--device`) names them instead,
+comma-separated, by full name (`CUDAExecutionProvider`) or short name (`DEVICES`: `cpu`, `cuda`,
+`tensorrt`/`trt`, `openvino`, `directml`/`dml`, `coreml`); a provider this build does not have
+is an error naming the pip package that has it. ONNX Runtime falls back to CPU silently when a
+provider fails to start, so an explicitly requested provider that a session did not get is an
+error too.
 """
 
 from __future__ import annotations
@@ -16,12 +18,17 @@ from typing import Mapping, Sequence
 ENV_VAR = "GONDOLA_EP"
 CPU = "CPUExecutionProvider"
 PREFERRED = ("TensorrtExecutionProvider", "CUDAExecutionProvider", CPU)
-ALIASES = {
-    "tensorrt": "TensorrtExecutionProvider",
-    "trt": "TensorrtExecutionProvider",
-    "cuda": "CUDAExecutionProvider",
-    "cpu": CPU,
+# short name -> (execution provider, the pip package whose onnxruntime build has it)
+DEVICES = {
+    "cpu": (CPU, "onnxruntime"),
+    "cuda": ("CUDAExecutionProvider", "onnxruntime-gpu"),
+    "tensorrt": ("TensorrtExecutionProvider", "onnxruntime-gpu"),
+    "openvino": ("OpenVINOExecutionProvider", "onnxruntime-openvino"),
+    "directml": ("DmlExecutionProvider", "onnxruntime-directml"),
+    "coreml": ("CoreMLExecutionProvider", "onnxruntime (its macOS wheels)"),
 }
+ALIASES = {**{k: ep for k, (ep, _) in DEVICES.items()}, "trt": "TensorrtExecutionProvider", "dml": "DmlExecutionProvider"}
+PACKAGES = {ep: pkg for ep, pkg in DEVICES.values()}
 
 
 class ProviderError(ValueError):
@@ -64,14 +71,15 @@ def choose_providers(
     *,
     available: Sequence[str] | None = None,
     env: Mapping[str, str] | None = None,
+    source: str = "argument",
 ) -> ProviderChoice:
-    """The provider list for new sessions (see the module docstring)."""
+    """The provider list for new sessions (see the module docstring); `source` names where an
+    explicit `requested` came from in the errors (e.g. "--device")."""
     if available is None:
         import onnxruntime as ort
 
         available = ort.get_available_providers()
     env = os.environ if env is None else env
-    source = "argument"
     if requested is None and env.get(ENV_VAR, "").strip():
         requested, source = env[ENV_VAR], ENV_VAR
     if requested is None:
@@ -88,7 +96,7 @@ def choose_providers(
         if p not in available:
             raise ProviderError(
                 f"execution provider {raw.strip()!r} (from {source}) is not available in this onnxruntime build; "
-                f"available: {', '.join(available)}"
+                f"available: {', '.join(available)}{_install_hint(raw.strip(), p)}"
             )
         if p not in chosen:
             chosen.append(p)
@@ -97,6 +105,16 @@ def choose_providers(
     if CPU not in chosen:  # the fallback for nodes the first provider does not support
         chosen.append(CPU)
     return ProviderChoice(tuple(chosen), True, source)
+
+
+def _install_hint(raw: str, provider: str) -> str:
+    pkg = PACKAGES.get(provider)
+    if pkg is not None:
+        return (f". {provider} comes with the {pkg} package: install it in place of onnxruntime "
+                f"(pip uninstall onnxruntime; pip install {pkg.split()[0]}), or choose another device")
+    from gondola_rt.suggest import did_you_mean
+
+    return f"{did_you_mean(raw.lower(), ALIASES)}; known short names: {', '.join(ALIASES)}"
 
 
 def check_session_providers(choice: ProviderChoice, graph: str, got: Sequence[str]) -> None:

@@ -53,6 +53,7 @@ class EpisodeOutcome:
     wall_s: float = 0.0
     record_dir: str | None = None
     error: str | None = None  # traceback tail for status "error"
+    providers: dict[str, list[str]] = field(default_factory=dict)  # ONNX graph -> the providers its session got
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -72,9 +73,12 @@ def episode_rng(task: str, seed: int) -> np.random.Generator:
 
 
 class SimContext:
-    """What one worker keeps across episodes: the cell, the fusion and the envelope."""
+    """What one worker keeps across episodes: the cell, the fusion and the envelope. `cameras`: the
+    cell's cameras to render (default all); `device`: the ONNX execution provider of the bundle
+    planner and policy (`gondola_rt.planner.providers`; default: the planner's default, CPU for the policy)."""
 
-    def __init__(self, cell: str, fusion_threads: int = 0, planner: str = "oracle", policy: str = "geometric") -> None:
+    def __init__(self, cell: str, fusion_threads: int = 0, planner: str = "oracle", policy: str = "geometric",
+                 cameras: Sequence[str] | None = None, device: str | None = None) -> None:
         from gondola_rt.cell import load_cell
         from gondola_rt.fusion import Fusion, FusionParams
         from gondola_rt.robot_shapes import shapes_for_cell
@@ -91,27 +95,40 @@ class SimContext:
         shapes, _ = shapes_for_cell(self.cell)
         self.fusion = Fusion(self.fusion_params, shapes.robot_model())
         self.envelope = SafetyEnvelope.from_cell(self.cell)
+        self.cameras = tuple(cameras) if cameras else None
+        self.providers: dict[str, list[str]] = {}
         # 'oracle' (built per episode from the task), or a bundle whose sessions are created once here
         self.onnx_planner = None
         if planner != "oracle":
             from gondola_rt.planner.onnx_planner import OnnxPlanner
 
-            self.onnx_planner = OnnxPlanner(planner, num_threads=fusion_threads or None)
-            print(f"planner {planner}: {self.onnx_planner.provider_report()}", file=sys.stderr, flush=True)
+            self.onnx_planner = OnnxPlanner(planner, num_threads=fusion_threads or None, providers=device)
+            report = self.onnx_planner.provider_report()
+            self.providers.update({g: list(p) for g, p in report.sessions.items()})
+            print(f"planner {planner}: {report}", file=sys.stderr, flush=True)
         # 'geometric' (built per episode), or the learned policy of a bundle, loaded once here
         self.lotus_policy = None
         if policy != "geometric":
+            from gondola_rt.planner.providers import check_session_providers, choose_providers
             from gondola_rt.policy.lotus import LotusPolicy
 
+            choice = choose_providers(device) if device else None
             self.lotus_policy = LotusPolicy(policy, table_height=self.cell.table_height,
-                                            num_threads=fusion_threads or None)
+                                            num_threads=fusion_threads or None,
+                                            providers=choice.providers if choice else None)
+            got = self.lotus_policy.session.get_providers()
+            if choice is not None:
+                check_session_providers(choice, "policy", got)
+            self.providers["policy"] = list(got)
+            print(f"policy {policy}: execution providers {', '.join(got)}", file=sys.stderr, flush=True)
 
     def run(self, spec: EpisodeSpec, *, record_root: str | None = None, max_steps: int = 25) -> EpisodeOutcome:
         """One episode; never raises except on KeyboardInterrupt / SystemExit."""
         from gondola_rt.sim.tasks import all_tasks
 
         t_start = time.perf_counter()
-        out = EpisodeOutcome(spec.task, 0, spec.seed, spec.action_chunk, False, STATUS_ERROR, "")
+        out = EpisodeOutcome(spec.task, 0, spec.seed, spec.action_chunk, False, STATUS_ERROR, "",
+                             providers={g: list(p) for g, p in self.providers.items()})
         rec_dir = None
         if record_root is not None:
             rec_dir = record_dir(record_root, spec)
@@ -142,7 +159,7 @@ class SimContext:
         sim = SimCell(self.cell)
         recorder = None
         try:
-            arm, gripper, cameras = SimArm(sim), SimGripper(sim), SimCameras(sim)
+            arm, gripper, cameras = SimArm(sim), SimGripper(sim), SimCameras(sim, self.cameras)
             task = cls(episode_rng(spec.task, spec.seed))
             task.build(sim)
             sim.settle(0.3)
@@ -181,9 +198,10 @@ class SimContext:
 _WORKER: SimContext | None = None
 
 
-def _worker_init(cell: str, fusion_threads: int, planner: str = "oracle", policy: str = "geometric") -> None:
+def _worker_init(cell: str, fusion_threads: int, planner: str = "oracle", policy: str = "geometric",
+                 cameras: Sequence[str] | None = None, device: str | None = None) -> None:
     global _WORKER
-    _WORKER = SimContext(cell, fusion_threads, planner, policy)
+    _WORKER = SimContext(cell, fusion_threads, planner, policy, cameras, device)
 
 
 def _worker_run(spec: EpisodeSpec, record_root: str | None, max_steps: int) -> EpisodeOutcome:
@@ -206,13 +224,16 @@ def run_episodes(
     progress: Callable[[int, int, EpisodeOutcome], None] | None = None,
     planner: str = "oracle",
     policy: str = "geometric",
+    cameras: Sequence[str] | None = None,
+    device: str | None = None,
 ) -> list[EpisodeOutcome]:
     """Runs the episodes (in `jobs` worker processes when > 1); `progress(done, total, outcome)`
-    as each finishes. Returns the outcomes in the order of `specs`."""
+    as each finishes. Returns the outcomes in the order of `specs`. `cameras`, `device`: see
+    `SimContext`."""
     total = len(specs)
     results: dict[int, EpisodeOutcome] = {}
     if jobs <= 1:
-        ctx = SimContext(cell, planner=planner, policy=policy)
+        ctx = SimContext(cell, planner=planner, policy=policy, cameras=cameras, device=device)
         for i, spec in enumerate(specs):
             results[i] = ctx.run(spec, record_root=record_root, max_steps=max_steps)
             if progress:
@@ -224,7 +245,7 @@ def run_episodes(
 
     threads = max(1, (os.cpu_count() or 1) // jobs)
     with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn"), initializer=_worker_init,
-                             initargs=(cell, threads, planner, policy)) as pool:
+                             initargs=(cell, threads, planner, policy, cameras, device)) as pool:
         futs = {pool.submit(_worker_run, s, record_root, max_steps): i for i, s in enumerate(specs)}
         try:
             for fut in as_completed(futs):

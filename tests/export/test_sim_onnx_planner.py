@@ -17,7 +17,7 @@ REPO = Path(__file__).resolve().parents[2]
 def test_sim_with_the_onnx_planner_ends_in_a_safe_stop(tiny_bundle, tmp_path, capsys):
     bundle = tiny_bundle("tiny-a", "fp32")
     out = tmp_path / "results.json"
-    code = main(["--sim", "--planner", str(bundle), "--task", "pick_cube+0", "--episodes", "1", "--cams", "gembench4",
+    code = main(["--sim", "--planner", str(bundle), "--task", "pick_cube+0", "--episodes", "1", "--cell", "gembench4",
                  "--out", str(out)])
     err = capsys.readouterr().err
     assert code == 0, err
