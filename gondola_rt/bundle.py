@@ -564,9 +564,9 @@ def session_options(num_threads: int | None = None, *, mem_arena: bool = True) -
     so = ort.SessionOptions()
     so.enable_cpu_mem_arena = mem_arena
     if num_threads is not None:
-        if num_threads < 1:
-            raise ValueError(f"num_threads must be >= 1, got {num_threads}")
-        so.intra_op_num_threads = num_threads
+        from gondola_rt.counts import check_count
+
+        so.intra_op_num_threads = check_count("num_threads (onnxruntime intra-op threads)", num_threads)
         so.inter_op_num_threads = 1
     so.log_severity_level = 3  # errors only: the TracerWarning-style noise is not the user's business
     return so

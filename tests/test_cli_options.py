@@ -312,3 +312,13 @@ def test_a_bad_thread_count_in_the_environment_is_a_clear_error(capsys, monkeypa
     monkeypatch.setenv("RAYON_NUM_THREADS", value)
     assert f"environment variable RAYON_NUM_THREADS={value}: expected 0 (the Rust core's default) or 1.." in _error(
         capsys, ["fusion-demo"])
+
+
+def test_onnx_session_thread_counts_are_checked():
+    from gondola_rt.bundle import session_options
+    from gondola_rt.counts import max_count
+
+    assert session_options(max_count()).intra_op_num_threads == max_count()
+    for bad in (0, -3, max_count() + 1):
+        with pytest.raises(ValueError, match=r"num_threads \(onnxruntime intra-op threads\): expected 1\.\."):
+            session_options(bad)
