@@ -273,8 +273,15 @@ def _episode(r: RobotRun, instruction: str, planner: Any, arm: Any, gripper: Any
     from gondola_rt.record import EpisodeRecorder
     from gondola_rt.safety import SafetyEnvelope
 
-    meta = {"task": r.task, "seed": seed, "cell": r.cell.name, "dry_run": r.dry_run}
-    recorder = EpisodeRecorder(r.record, meta=meta) if r.record is not None else None
+    recorder = None
+    if r.record is not None:
+        from gondola_rt.provenance import provenance
+
+        report = getattr(planner, "provider_report", None)  # the ONNX planner; the oracle runs no session
+        meta = {"task": r.task, "seed": seed, "cell": r.cell.name, "dry_run": r.dry_run,
+                "provenance": provenance(providers=report().sessions if report else None, device=r.device,
+                                         bundles={"planner": r.bundle} if r.bundle is not None else None)}
+        recorder = EpisodeRecorder(r.record, meta=meta)
     try:
         return run_episode(
             instruction, planner, GeometricPolicy(table_height=r.cell.table_height),
