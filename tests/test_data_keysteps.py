@@ -87,3 +87,18 @@ def test_keysteps_of_a_recorded_episode(tmp_path):
     closed_after = [s.index + 1 for s in ep.steps
                     if "executed_poses" in s.arrays() and s.arrays()["executed_poses"][-1][7] < 0.5]
     assert closed_after and closed_after[0] in keys
+
+
+def test_keep_frames_matches_keysteps_to_the_frames_at_rest():
+    from gondola_rt.data.expert import keep_frames
+
+    t = np.arange(0, 3.0, 0.05)
+    traj = Trajectory(t, np.zeros((len(t), 6)), np.zeros((len(t), 6)), np.ones(len(t), bool))
+    frames = [0.3, 1.0, 2.0, 2.6]
+    at = lambda s: int(np.argmin(np.abs(t - s)))  # noqa: E731
+    # a gripper change logged just after the frame read before it; a stop mid-way between frames;
+    # no keystep near 2.6
+    keys = [at(1.05), at(1.5)]
+    assert keep_frames(frames, traj, keys) == [0, 1, 2]
+    assert keep_frames(frames, traj, []) == [0]
+    assert keep_frames([], traj, keys) == []

@@ -53,8 +53,8 @@ def build(args: argparse.Namespace) -> int:
     ran = [e for e in report.ran() if e.status == "done"]
     failed = [e for e in report.episodes if e.status != "done"]
     per = sum(e.wall_s for e in ran) / len(ran) if ran else 0.0
-    print(f"{cfg.out}: {len(done)} episodes ({len(ran)} run now, {len(done) - len(ran)} from an earlier run), "
-          f"{len(failed)} failed demonstrations; lines: "
+    print(f"{cfg.out}: {len(done)} episode(s) ({len(ran)} run now, {len(done) - len(ran)} from an earlier run), "
+          f"{len(failed)} failed demonstration(s); lines: "
           + ", ".join(f"{k} {v}" for k, v in report.lines.items()) + f"; {report.wall_s:.1f} s")
     if ran:
         print(f"{per:.2f} s per episode in a worker (jobs={cfg.jobs})")

@@ -4,8 +4,8 @@ The expert is the closed loop `gondola-rt --sim` runs (the oracle planner + the 
 policy, `gondola_rt.loop.run_episode`), with thin wrappers that keep what the datasets need:
 every observation the loop reads with its segmentation buffer, the plan the oracle gave for it
 with the history at that moment, the TCP pose and the commanded gripper state, and a dense
-trajectory (`keysteps.TrajectoryLogger`). The frames kept are the loop's observations at which
-a keystep of the dense trajectory has happened since the previous kept frame (and the first).
+trajectory (`keysteps.TrajectoryLogger`). The frames kept are the first and the loop's
+observations that a keystep of the dense trajectory falls on (`keep_frames`).
 """
 
 from __future__ import annotations
@@ -214,18 +214,25 @@ class _CamerasProxy:
         self._cap.close()
 
 
-def keep_frames(frame_times: list[float], traj: Trajectory, keys: list[int]) -> list[int]:
-    """Indices of the loop frames to keep: the first, and each frame with a trajectory keystep
-    at or before its time and after the previous kept frame's."""
+def keep_frames(frame_times: list[float], traj: Trajectory, keys: list[int], tol: float = 0.1) -> list[int]:
+    """Indices of the loop frames to keep: the first, and each frame that a trajectory keystep
+    falls on. The loop reads its frames at rest, so a keystep lies within `tol` seconds of one
+    (a gripper change is logged just after the frame read before it); a keystep further from
+    every frame goes to the first frame after it."""
     if not frame_times:
         return []
-    kt = np.asarray(traj.time)[keys] if keys else np.zeros(0)
-    kept = [0]
-    for i in range(1, len(frame_times)):
-        prev = frame_times[kept[-1]]
-        if np.any((kt > prev + 1e-9) & (kt <= frame_times[i] + 1e-9)):
-            kept.append(i)
-    return kept
+    ft = np.asarray(frame_times, np.float64)
+    kept = {0}
+    for t in np.asarray(traj.time)[keys] if keys else ():
+        d = np.abs(ft - t)
+        near = int(np.argmin(d))
+        if d[near] <= tol:
+            kept.add(near)
+        else:
+            after = np.flatnonzero(ft >= t)
+            if len(after):
+                kept.add(int(after[0]))
+    return sorted(kept)
 
 
 def run_demo(ctx: "SimContext", task_cls, variation: str, seed: int, *, cameras: tuple[str, ...] | None = None,
