@@ -214,3 +214,33 @@ def test_stats_and_show(dataset, tmp_path, capsys):
 
     with Image.open(png) as im:
         assert im.width == 4 * 192 and im.height > 3 * 192
+
+
+def test_an_interrupted_build_resumes_to_the_same_dataset(dataset, tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out, _ = dataset
+    target = tmp_path / "ds"
+    cmd = [sys.executable, "-m", "gondola_rt.cli", "data", "build", str(target), "--variations", ",".join(VARIATIONS),
+           "--episodes", "1", "--seed", "3", "--quiet"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    first = target / "episodes" / VARIATIONS[0] / "seed0003" / "meta.json"
+    deadline = time.monotonic() + 120
+    while not first.exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    if proc.returncode == 130:  # interrupted (else it had already finished: nothing to resume)
+        assert "rerun the same command to resume" in err
+        assert not (target / "manifest.json").exists()
+        for meta in target.glob("episodes/*/seed*/meta.json"):  # what is there is whole
+            assert (meta.parent / "planning.jsonl").is_file() and (meta.parent / "state.npz").is_file()
+    else:
+        assert proc.returncode == 0, err
+    resumed = build(BuildConfig(str(target), VARIATIONS, episodes=1, seed=3), progress=False)
+    assert [e.status for e in resumed.episodes] == ["done", "done"]
+    assert validate(target) == []
+    assert json.loads((target / "manifest.json").read_text()) == json.loads((out / "manifest.json").read_text())
