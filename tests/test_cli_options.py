@@ -322,3 +322,20 @@ def test_onnx_session_thread_counts_are_checked():
     for bad in (0, -3, max_count() + 1):
         with pytest.raises(ValueError, match=r"num_threads \(onnxruntime intra-op threads\): expected 1\.\."):
             session_options(bad)
+
+
+def test_resume_with_record_runs_the_missing_episodes_and_refuses_a_partial_recording(capsys, tmp_path):
+    rec = tmp_path / "rec"
+    assert main([*CHEAP, "--record", str(rec)]) == 0  # seed 0; results in rec/results.json
+    partial = rec / "push_button+0" / "seed0001_ac1"
+    partial.mkdir(parents=True)
+    (partial / "episode.jsonl").write_text('{"type": "begin"}\n')  # seed 1 was cut off while recording
+    msg = _error(capsys, [*CHEAP, "--episodes", "2", "--record", str(rec), "--resume"])
+    assert "an unfinished recording (not in the episode log) of push_button+0 seed 1" in msg and f"remove {partial}" in msg
+    (partial / "episode.jsonl").unlink()
+    partial.rmdir()
+    assert main([*CHEAP, "--episodes", "2", "--record", str(rec), "--resume"]) == 0
+    err = capsys.readouterr().err
+    assert "1 of 2 episodes finished, running the other 1" in err and "[2/2] push_button+0 seed 1" in err
+    doc = json.loads((rec / "results.json").read_text())
+    assert [e["seed"] for e in doc["episodes"]] == [0, 1] and doc["resumed_episodes"] == 1
