@@ -8,6 +8,7 @@ A count is at most 4x the cores this process may run on, and never more than 256
 from __future__ import annotations
 
 import os
+from typing import Mapping
 
 PER_CORE = 4
 HARD_MAX = 256
@@ -57,14 +58,14 @@ def check_count(name: str, value: object, *, zero: str | None = None) -> int:
 COUNT_ENV = {"RAYON_NUM_THREADS": "the Rust core's default"}
 
 
-def env_problems(env: "os._Environ[str] | dict[str, str] | None" = None) -> list[str]:
+def env_problems(env: Mapping[str, str] | None = None) -> list[str]:
     """One message per count variable in `env` (default os.environ) that is set but not a count."""
     env = os.environ if env is None else env
     out = []
     for name, zero in COUNT_ENV.items():
         raw = env.get(name, "").strip()
         if raw:
-            why = problem(raw if not raw.lstrip("-").isdigit() else int(raw), zero=zero)
+            why = problem(raw, zero=zero)
             if why is not None:
                 out.append(f"environment variable {name}={raw}: {why}; unset it or give a count")
     return out

@@ -243,10 +243,13 @@ def resolve(args: Any) -> SimRun:
         for spec in specs:
             d = record_dir(args.record, spec)
             if (spec.task, spec.seed, spec.action_chunk) not in done and (d / "episode.jsonl").exists():
-                what = "an unfinished recording (not in the episode log)" if args.resume else "a recording"
-                raise SimOptionError(f"--record {args.record!r} already holds {what} of {spec.task} seed {spec.seed} "
-                                     f"AC={spec.action_chunk} ({d}); record into a new directory"
-                                     + (f", or remove {d} to run it again" if args.resume else ""))
+                which = f"{spec.task} seed {spec.seed} AC={spec.action_chunk}"
+                if args.resume:
+                    raise SimOptionError(f"--record {args.record!r}: {d} holds a recording of {which}, an episode "
+                                         f"--resume runs again (it was cut off or ended in an error); remove {d} to "
+                                         "run it again, or record into a new directory")
+                raise SimOptionError(f"--record {args.record!r} already holds a recording of {which} ({d}); record "
+                                     "into a new directory")
     return SimRun(
         tasks=names, levels={n: registry[n].level for n in names}, episodes=episodes, seed=args.seed,
         action_chunks=acs, cell=cell.option, cell_path=cell_path, cameras=cell.cameras, planner=planner,

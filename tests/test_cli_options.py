@@ -331,7 +331,8 @@ def test_resume_with_record_runs_the_missing_episodes_and_refuses_a_partial_reco
     partial.mkdir(parents=True)
     (partial / "episode.jsonl").write_text('{"type": "begin"}\n')  # seed 1 was cut off while recording
     msg = _error(capsys, [*CHEAP, "--episodes", "2", "--record", str(rec), "--resume"])
-    assert "an unfinished recording (not in the episode log) of push_button+0 seed 1" in msg and f"remove {partial}" in msg
+    assert f"{partial} holds a recording of push_button+0 seed 1 AC=1, an episode --resume runs again" in msg
+    assert f"remove {partial} to run it again" in msg
     (partial / "episode.jsonl").unlink()
     partial.rmdir()
     assert main([*CHEAP, "--episodes", "2", "--record", str(rec), "--resume"]) == 0
