@@ -67,13 +67,25 @@ def cpu() -> dict[str, Any]:
             model = value.strip()
         elif key in ("flags", "Features") and flags is None:
             flags = set(value.split())
+    if model is None and sys.platform == "darwin":
+        try:
+            model = subprocess.run(["sysctl", "-n", "machdep.cpu.brand_string"], capture_output=True, text=True,
+                                   timeout=5).stdout.strip() or None
+        except (OSError, subprocess.SubprocessError):
+            pass
     if model is None:
         model = platform.processor() or None
     simd = None
     if flags is not None:
         simd = {f: (any(x.startswith("amx_") for x in flags) if f == "amx" else f in flags) for f in SIMD_FLAGS}
+    try:
+        from gondola_rt import _core
+
+        q4_fast = bool(_core.q4_fast_path())  # the Rust int4 kernels' AVX-512 VNNI path
+    except (ImportError, AttributeError):
+        q4_fast = None
     return {"model": model, "machine": platform.machine(), "cores": cores(), "logical_cpus": os.cpu_count(),
-            "simd": simd}
+            "simd": simd, "int4_kernels_fast_path": q4_fast}
 
 
 def onnxruntime_info(used: Mapping[str, Sequence[str]] | None = None) -> dict[str, Any] | None:

@@ -181,6 +181,7 @@ def test_results_carry_their_provenance(capsys, tmp_path):
     assert p["command"] == ["gondola-rt", *argv]
     assert set(p["cpu"]["simd"]) == {"avx2", "fma", "avx512f", "avx512_vnni", "amx"}
     assert all(isinstance(v, bool) for v in p["cpu"]["simd"].values()) and p["cpu"]["model"]
+    assert isinstance(p["cpu"]["int4_kernels_fast_path"], bool)
     assert p["threads"]["jobs"] == 1 and p["threads"]["fusion_threads_per_worker"] >= 1
     assert p["python"]["version"] == ".".join(map(str, sys.version_info[:3]))
     assert p["onnxruntime"]["version"] == ort.__version__ and p["bundles"] == {}
