@@ -7,7 +7,7 @@ mod common;
 
 use common::Weight;
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
-use gondola_core::decode_layer::{
+use gondola_core::int4::decode_layer::{
     decode_layer, LayerCache, LayerDims, LayerWeights, Rope, Scratch, Serial,
 };
 use std::hint::black_box;

@@ -2,10 +2,10 @@
 //! The side-by-side comparison with numpy and Open3D is `python bench/fusion.py`.
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use gondola_core::dbscan::DbscanParams;
-use gondola_core::geometry::Workspace;
-use gondola_core::pipeline::{Fuser, FusionParams};
-use gondola_core::views::{Depth, Views};
+use gondola_core::fusion::dbscan::DbscanParams;
+use gondola_core::fusion::geometry::Workspace;
+use gondola_core::fusion::pipeline::{Fuser, FusionParams};
+use gondola_core::fusion::views::{Depth, Views};
 use std::hint::black_box;
 
 fn scene(k: usize, h: usize, w: usize) -> (Vec<u16>, Vec<u8>, Vec<f64>, Vec<f64>) {

@@ -4,7 +4,7 @@
 //! `rust_core/examples/ptv3_profile.rs`.
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use gondola_core::ptv3_index::{ptv3_indices, Order, Ptv3Params};
+use gondola_core::ptv3::{ptv3_indices, Order, Ptv3Params};
 use std::hint::black_box;
 
 fn tabletop(n: usize) -> Vec<f32> {

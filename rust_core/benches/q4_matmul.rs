@@ -7,7 +7,7 @@ use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 mod common;
 
 use common::Weight;
-use gondola_core::q4_matmul::{gemv_columns, QuantizedRow};
+use gondola_core::int4::q4_matmul::{gemv_columns, QuantizedRow};
 use std::hint::black_box;
 
 const HIDDEN: usize = 896;

@@ -1,10 +1,10 @@
 //! Runs the fusion a fixed number of times on the bench scene, for instruction-count profiling:
 //! `valgrind --tool=callgrind target/release/examples/fuse_profile 5`.
 
-use gondola_core::dbscan::DbscanParams;
-use gondola_core::geometry::Workspace;
-use gondola_core::pipeline::{Fuser, FusionParams};
-use gondola_core::views::{Depth, Views};
+use gondola_core::fusion::dbscan::DbscanParams;
+use gondola_core::fusion::geometry::Workspace;
+use gondola_core::fusion::pipeline::{Fuser, FusionParams};
+use gondola_core::fusion::views::{Depth, Views};
 
 fn main() {
     let runs: usize = std::env::args()

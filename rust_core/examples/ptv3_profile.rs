@@ -2,7 +2,7 @@
 //! times, for timing and instruction-count profiling:
 //! `valgrind --tool=callgrind target/release/examples/ptv3_profile coord.f32 5`.
 
-use gondola_core::ptv3_index::{ptv3_indices, Order, Ptv3Params};
+use gondola_core::ptv3::{ptv3_indices, Order, Ptv3Params};
 use std::time::Instant;
 
 fn main() {

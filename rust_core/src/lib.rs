@@ -5,17 +5,10 @@
 //! feature. Semantics are specified in `docs/fusion.md` and mirrored by the numpy reference in
 //! `tests/fusion_reference.py`.
 
-pub mod dbscan;
-pub mod decode_layer;
 pub mod error;
-pub mod geometry;
-pub mod pipeline;
-pub mod ptv3_index;
-pub mod q4_matmul;
-pub mod robot;
-pub mod sample;
-pub mod views;
-pub mod voxel;
+pub mod fusion;
+pub mod int4;
+pub mod ptv3;
 
 #[cfg(feature = "ort-ops")]
 pub mod ort_op;

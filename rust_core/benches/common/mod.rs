@@ -1,6 +1,6 @@
 //! Random MatMulNBits weights for the int4 benches (q4_matmul.rs, decode_layer.rs).
 
-use gondola_core::q4_matmul::{Q4Weights, BLOCK};
+use gondola_core::int4::q4_matmul::{Q4Weights, BLOCK};
 
 /// One [K, N] 4-bit weight in MatMulNBits' layout: seeded nibbles, one scale for every block.
 pub struct Weight {

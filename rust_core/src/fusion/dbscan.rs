@@ -1,7 +1,7 @@
 //! DBSCAN clean-up of the label-2 and label-3 points (step 6) on a uniform grid of cell = eps.
 
 use crate::error::{CoreError, Result};
-use crate::voxel::KeyMap;
+use crate::fusion::voxel::KeyMap;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DbscanParams {

@@ -7,13 +7,13 @@
 //! then accumulated in stream order, so results are identical for any thread count.
 //! Steps 6–8 run on the voxels (≈10⁴ points).
 
-use crate::dbscan::{dbscan_clean, DbscanParams};
 use crate::error::{CoreError, Result};
-use crate::geometry::Workspace;
-use crate::robot::{PosedRobot, RobotModel, IN_ARM, IN_GRIPPER, OUTSIDE};
-use crate::sample::{policy_features, sample_indices};
-use crate::views::Views;
-use crate::voxel::{GridSpec, VoxelAccumulator};
+use crate::fusion::dbscan::{dbscan_clean, DbscanParams};
+use crate::fusion::geometry::Workspace;
+use crate::fusion::robot::{PosedRobot, RobotModel, IN_ARM, IN_GRIPPER, OUTSIDE};
+use crate::fusion::sample::{policy_features, sample_indices};
+use crate::fusion::views::Views;
+use crate::fusion::voxel::{GridSpec, VoxelAccumulator};
 use rayon::prelude::*;
 use std::time::Instant;
 
@@ -301,7 +301,7 @@ pub fn classify_points(posed: &PosedRobot<'_>, xyz: &[f32], exact: bool) -> Vec<
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::views::Depth;
+    use crate::fusion::views::Depth;
 
     const ID: [f64; 16] = [
         1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1.,

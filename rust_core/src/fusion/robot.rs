@@ -2,7 +2,7 @@
 //! world AABBs and answers exact queries; the hot path culls by AABB and uses closed-form tests.
 
 use crate::error::{CoreError, Result};
-use crate::geometry::Rigid;
+use crate::fusion::geometry::Rigid;
 use nalgebra::{Isometry3, Point3, Vector3};
 use parry3d_f64::query::PointQuery;
 use parry3d_f64::shape::{Capsule, Cuboid};
@@ -236,7 +236,11 @@ impl PosedRobot<'_> {
     }
 
     /// Rasterises the link AABBs into coarse cells of `spec` (None with more than 64 links).
-    pub fn link_cells(&self, spec: &crate::voxel::GridSpec, shift: u32) -> Option<LinkCells> {
+    pub fn link_cells(
+        &self,
+        spec: &crate::fusion::voxel::GridSpec,
+        shift: u32,
+    ) -> Option<LinkCells> {
         let d = spec.dims?;
         if self.aabbs.len() > 64 {
             return None;
@@ -248,7 +252,7 @@ impl PosedRobot<'_> {
         ];
         let mut bits = vec![0u64; (dims[0] * dims[1] * dims[2]) as usize];
         let cell_of = |x: f64, a: usize| -> u64 {
-            let k = crate::voxel::floor_i64((x - spec.origin[a]) * spec.inv_voxel)
+            let k = crate::fusion::voxel::floor_i64((x - spec.origin[a]) * spec.inv_voxel)
                 .clamp(0, d[a] as i64 - 1);
             (k as u64) >> shift
         };
@@ -434,8 +438,9 @@ mod tests {
         ];
         poses.extend(translated([0.35, -0.1, 0.1]));
         let posed = m.posed(&poses).expect("posed");
-        let spec = crate::voxel::GridSpec::for_box([0.0, -0.4, -0.2], [0.6, 0.2, 0.4], 0.01)
-            .expect("spec");
+        let spec =
+            crate::fusion::voxel::GridSpec::for_box([0.0, -0.4, -0.2], [0.6, 0.2, 0.4], 0.01)
+                .expect("spec");
         let cells = posed.link_cells(&spec, 2).expect("cells");
         let mut state = 99u64;
         let mut next = || {

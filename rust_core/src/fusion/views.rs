@@ -1,7 +1,7 @@
 //! The K camera views of one observation, validated, and their back-projection (steps 1–3).
 
 use crate::error::{CoreError, Result};
-use crate::geometry::{Intrinsics, Rigid, Workspace};
+use crate::fusion::geometry::{Intrinsics, Rigid, Workspace};
 
 /// Depth images, (K,H,W) row-major: uint16 with a per-view scale, or float32 metres.
 #[derive(Debug, Clone, Copy)]

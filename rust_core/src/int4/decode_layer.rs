@@ -13,7 +13,7 @@ use std::ops::Range;
 use std::sync::Mutex;
 
 use crate::error::{CoreError, Result};
-use crate::q4_matmul::{gemv_columns, Q4Weights, QuantizedRow};
+use crate::int4::q4_matmul::{gemv_columns, Q4Weights, QuantizedRow};
 
 /// Runs tasks 0..tasks, in parallel where the implementation can.
 pub trait Parallel {
@@ -479,7 +479,7 @@ fn add_into(y: &mut [f32], x: &[f32]) {
 /// Whether the AVX-512 versions of the float loops run here.
 #[cfg(target_arch = "x86_64")]
 fn wide() -> bool {
-    !crate::q4_matmul::portable_only()
+    !crate::int4::q4_matmul::portable_only()
         && std::arch::is_x86_feature_detected!("avx512f")
         && std::arch::is_x86_feature_detected!("fma")
 }
@@ -871,8 +871,8 @@ fn exp(x: f32) -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::q4_matmul::tests::Lcg;
-    use crate::q4_matmul::BLOCK;
+    use crate::int4::q4_matmul::tests::Lcg;
+    use crate::int4::q4_matmul::BLOCK;
 
     #[test]
     fn exp_is_close_to_std() {

@@ -1,6 +1,6 @@
 //! `gondola.cpu::DecodeLayerQ4` and `gondola.cpu::DecodeHeadQ4`: the decode branch of an int4
 //! `llm` graph as one op per decoder layer plus one for the final norm and lm_head
-//! (crate::decode_layer has the semantics). B = S = 1 only: the runtime puts them in the branch
+//! (crate::int4::decode_layer has the semantics). B = S = 1 only: the runtime puts them in the branch
 //! that runs for one position.
 //!
 //! DecodeLayerQ4 inputs: 0 hidden [1,1,H], 1 attention_mask int64 [1,L] (its sum is the number of
@@ -21,14 +21,15 @@ use std::sync::Mutex;
 
 use ort_sys::{ONNXTensorElementDataType, OrtApi, OrtKernelContext, OrtKernelInfo};
 
-use super::{
-    attr_f32, attr_size, constant_input, input, is_constant, output, OpError, OpKind, OpResult,
-    OrtParallel, Tensor,
+use super::api::{
+    attr_f32, attr_size, constant_input, input, is_constant, output, OrtParallel, Tensor,
 };
-use crate::decode_layer::{
+use super::op::OpKind;
+use super::{OpError, OpResult};
+use crate::int4::decode_layer::{
     check_eps, decode_head, decode_layer, LayerCache, LayerDims, LayerWeights, Rope, Scratch,
 };
-use crate::q4_matmul::{Q4Weights, QuantizedRow, BLOCK};
+use crate::int4::q4_matmul::{Q4Weights, QuantizedRow, BLOCK};
 
 use ONNXTensorElementDataType::{
     ONNX_TENSOR_ELEMENT_DATA_TYPE_FLOAT as F32, ONNX_TENSOR_ELEMENT_DATA_TYPE_INT64 as I64,

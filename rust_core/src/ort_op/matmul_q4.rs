@@ -6,9 +6,11 @@ use std::ffi::CStr;
 
 use ort_sys::{ONNXTensorElementDataType, OrtApi, OrtKernelContext, OrtKernelInfo};
 
-use super::{attr_i64, attr_size, input, output, OpError, OpKind, OpResult, OrtParallel};
-use crate::decode_layer::gemv;
-use crate::q4_matmul::{Q4Weights, QuantizedRow, BLOCK};
+use super::api::{attr_i64, attr_size, input, output, OrtParallel};
+use super::op::OpKind;
+use super::{OpError, OpResult};
+use crate::int4::decode_layer::gemv;
+use crate::int4::q4_matmul::{Q4Weights, QuantizedRow, BLOCK};
 
 use ONNXTensorElementDataType::{
     ONNX_TENSOR_ELEMENT_DATA_TYPE_FLOAT as F32, ONNX_TENSOR_ELEMENT_DATA_TYPE_UINT8 as U8,

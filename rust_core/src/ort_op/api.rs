@@ -1,0 +1,261 @@
+//! Safe-ish wrappers over the onnxruntime C API calls the ops make: statuses to `Result`s,
+//! attributes, typed input and output tensors, constant initialisers, and the session's intra-op
+//! thread pool as a `Parallel`.
+
+use std::ffi::{c_void, CStr, CString};
+
+use ort_sys::{
+    ONNXTensorElementDataType, OrtApi, OrtErrorCode, OrtKernelContext, OrtKernelInfo, OrtStatusPtr,
+    OrtValue,
+};
+
+use super::{OpError, OpResult};
+use crate::int4::decode_layer::Parallel;
+
+pub(crate) fn status(api: &OrtApi, code: OrtErrorCode, op: &str, msg: &str) -> OrtStatusPtr {
+    let text = CString::new(format!("gondola.cpu::{op}: {msg}")).unwrap_or_default();
+    // SAFETY: CreateStatus copies the message.
+    unsafe { (api.CreateStatus)(code, text.as_ptr()) }
+}
+
+/// Turns a returned status into an error carrying its message (and releases it).
+pub(crate) unsafe fn check(api: &OrtApi, s: OrtStatusPtr, what: &str) -> OpResult<()> {
+    if s.0.is_null() {
+        return Ok(());
+    }
+    let msg = CStr::from_ptr((api.GetErrorMessage)(s.0))
+        .to_string_lossy()
+        .into_owned();
+    (api.ReleaseStatus)(s.0);
+    Err(OpError(format!("{what}: {msg}")))
+}
+
+pub(crate) unsafe fn attr_i64(
+    api: &OrtApi,
+    info: *const OrtKernelInfo,
+    name: &CStr,
+) -> OpResult<i64> {
+    let mut v = 0i64;
+    check(
+        api,
+        (api.KernelInfoGetAttribute_int64)(info, name.as_ptr(), &mut v),
+        &format!("attribute {name:?}"),
+    )?;
+    Ok(v)
+}
+
+/// A positive integer attribute.
+pub(crate) unsafe fn attr_size(
+    api: &OrtApi,
+    info: *const OrtKernelInfo,
+    name: &CStr,
+) -> OpResult<usize> {
+    let v = attr_i64(api, info, name)?;
+    usize::try_from(v)
+        .ok()
+        .filter(|&v| v > 0)
+        .ok_or_else(|| OpError(format!("attribute {name:?} must be positive, got {v}")))
+}
+
+pub(crate) unsafe fn attr_f32(
+    api: &OrtApi,
+    info: *const OrtKernelInfo,
+    name: &CStr,
+) -> OpResult<f32> {
+    let mut v = 0f32;
+    check(
+        api,
+        (api.KernelInfoGetAttribute_float)(info, name.as_ptr(), &mut v),
+        &format!("attribute {name:?}"),
+    )?;
+    Ok(v)
+}
+
+/// A tensor's shape, element count and data pointer.
+pub(crate) struct Tensor {
+    pub shape: Vec<i64>,
+    pub count: usize,
+    pub data: *mut c_void,
+}
+
+impl Tensor {
+    /// # Safety
+    /// The tensor must hold `count` elements of T and stay alive for 'a.
+    pub unsafe fn slice<'a, T>(&self) -> &'a [T] {
+        if self.count == 0 {
+            &[]
+        } else {
+            std::slice::from_raw_parts(self.data as *const T, self.count)
+        }
+    }
+
+    /// # Safety
+    /// As `slice`, and nothing else may read or write the data while the slice lives.
+    pub unsafe fn slice_mut<'a, T>(&self) -> &'a mut [T] {
+        if self.count == 0 {
+            &mut []
+        } else {
+            std::slice::from_raw_parts_mut(self.data as *mut T, self.count)
+        }
+    }
+}
+
+pub(crate) unsafe fn describe(
+    api: &OrtApi,
+    value: *const OrtValue,
+    name: &str,
+) -> OpResult<(ONNXTensorElementDataType, Tensor)> {
+    let mut info = std::ptr::null_mut();
+    check(api, (api.GetTensorTypeAndShape)(value, &mut info), name)?;
+    let mut dtype = ONNXTensorElementDataType::ONNX_TENSOR_ELEMENT_DATA_TYPE_UNDEFINED;
+    let mut rank = 0usize;
+    let shape = (|| {
+        check(api, (api.GetTensorElementType)(info, &mut dtype), name)?;
+        check(api, (api.GetDimensionsCount)(info, &mut rank), name)?;
+        let mut dims = vec![0i64; rank];
+        check(
+            api,
+            (api.GetDimensions)(info, dims.as_mut_ptr(), rank),
+            name,
+        )?;
+        Ok::<_, OpError>(dims)
+    })();
+    (api.ReleaseTensorTypeAndShapeInfo)(info);
+    let shape = shape?;
+    let count = shape
+        .iter()
+        .try_fold(1usize, |acc, &d| usize::try_from(d).ok().map(|d| acc * d))
+        .ok_or_else(|| OpError(format!("{name} has a negative dimension: {shape:?}")))?;
+    let mut data: *mut c_void = std::ptr::null_mut();
+    check(
+        api,
+        (api.GetTensorMutableData)(value as *mut OrtValue, &mut data),
+        name,
+    )?;
+    Ok((dtype, Tensor { shape, count, data }))
+}
+
+/// Input `index`, which must be of type `want`.
+pub(crate) unsafe fn input(
+    api: &OrtApi,
+    ctx: *mut OrtKernelContext,
+    index: usize,
+    name: &str,
+    want: ONNXTensorElementDataType,
+) -> OpResult<Tensor> {
+    let mut value: *const OrtValue = std::ptr::null();
+    check(
+        api,
+        (api.KernelContext_GetInput)(ctx, index, &mut value),
+        name,
+    )?;
+    if value.is_null() {
+        return Err(OpError(format!("input {name} is missing")));
+    }
+    typed(api, value, name, want)
+}
+
+pub(crate) unsafe fn typed(
+    api: &OrtApi,
+    value: *const OrtValue,
+    name: &str,
+    want: ONNXTensorElementDataType,
+) -> OpResult<Tensor> {
+    let (dtype, t) = describe(api, value, &format!("input {name}"))?;
+    if dtype != want {
+        return Err(OpError(format!(
+            "input {name} must be {want:?}, got {dtype:?}"
+        )));
+    }
+    Ok(t)
+}
+
+/// Whether input `index` is a constant initialiser, known at kernel creation.
+pub(crate) unsafe fn is_constant(
+    api: &OrtApi,
+    info: *const OrtKernelInfo,
+    index: usize,
+) -> OpResult<bool> {
+    Ok(constant_value(api, info, index)?.is_some())
+}
+
+pub(crate) unsafe fn constant_value(
+    api: &OrtApi,
+    info: *const OrtKernelInfo,
+    index: usize,
+) -> OpResult<Option<*const OrtValue>> {
+    let (mut constant, mut value) = (0, std::ptr::null::<OrtValue>());
+    check(
+        api,
+        (api.KernelInfoGetConstantInput_tensor)(info, index, &mut constant, &mut value),
+        "KernelInfoGetConstantInput_tensor",
+    )?;
+    Ok((constant != 0 && !value.is_null()).then_some(value))
+}
+
+/// Constant input `index` of type `want`, read at kernel creation: the tensor is the session's
+/// initialiser, which outlives the session's kernels.
+pub(crate) unsafe fn constant_input(
+    api: &OrtApi,
+    info: *const OrtKernelInfo,
+    index: usize,
+    name: &str,
+    want: ONNXTensorElementDataType,
+) -> OpResult<Tensor> {
+    match constant_value(api, info, index)? {
+        Some(value) => typed(api, value, name, want),
+        None => Err(OpError(format!(
+            "input {name} is not a constant initialiser"
+        ))),
+    }
+}
+
+/// Output `index` allocated (or bound by the caller) with `shape`.
+pub(crate) unsafe fn output(
+    api: &OrtApi,
+    ctx: *mut OrtKernelContext,
+    index: usize,
+    name: &str,
+    shape: &[i64],
+) -> OpResult<Tensor> {
+    let mut value: *mut OrtValue = std::ptr::null_mut();
+    check(
+        api,
+        (api.KernelContext_GetOutput)(ctx, index, shape.as_ptr(), shape.len(), &mut value),
+        name,
+    )?;
+    Ok(describe(api, value, &format!("output {name}"))?.1)
+}
+
+/// Tasks over the session's intra-op thread pool.
+pub(crate) struct OrtParallel<'a> {
+    pub api: &'a OrtApi,
+    pub ctx: *mut OrtKernelContext,
+}
+
+pub(crate) unsafe extern "system" fn run_task(data: *mut c_void, i: usize) {
+    // SAFETY: `data` is the &&dyn Fn passed to ParallelFor, alive for its duration.
+    let task = &*(data as *const &(dyn Fn(usize) + Sync));
+    task(i);
+}
+
+impl Parallel for OrtParallel<'_> {
+    fn run(&self, tasks: usize, task: &(dyn Fn(usize) + Sync)) {
+        if tasks <= 1 {
+            (0..tasks).for_each(task);
+            return;
+        }
+        let data = &task as *const &(dyn Fn(usize) + Sync) as *mut c_void;
+        // SAFETY: onnxruntime calls run_task(data, i) for every i < tasks and returns after all.
+        let failed = unsafe {
+            check(
+                self.api,
+                (self.api.KernelContext_ParallelFor)(self.ctx, run_task, tasks, 0, data),
+                "ParallelFor",
+            )
+        };
+        if failed.is_err() {
+            (0..tasks).for_each(task);
+        }
+    }
+}
