@@ -1,0 +1,95 @@
+"""gondola-nano training: the losses fall, a checkpoint exports and runs in the runtime, resume continues."""
+
+from __future__ import annotations
+
+import json
+import random
+
+import numpy as np
+import pytest
+import torch
+
+from export.gondola.checkpoint import load_checkpoint
+from train import nano
+from train.data import corpus, load_samples
+from train.train_planner import STATE, TINY, build_ctx, main, make_batch
+from train.losses import forward
+
+
+def _tiny(dataset, seed=0):
+    groups = load_samples(dataset)
+    tok = nano.build_tokenizer(corpus(groups), 400)
+    bos, eos = nano.special_ids(tok)
+    cfg = nano.nano_config_dict(tok.get_vocab_size(), bos, eos, **TINY)
+    model = nano.init_model(cfg, seed)
+    return groups, tok, cfg, model
+
+
+def test_a_few_steps_reduce_plan_and_mask_losses(synthetic_dataset):
+    groups, tok, cfg, model = _tiny(synthetic_dataset)
+    ctx = build_ctx(model, tok, cfg)
+    samples = groups["planning"][:2] + groups["referring"][:2]
+    batch = make_batch(ctx, samples, synthetic_dataset, None, random.Random(0))
+    assert batch.gt is not None and batch.gt.shape[1] == 2  # both views supervised
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    first = None
+    for _ in range(15):
+        out = forward(model, batch, ctx_id=ctx.ctx_id, seg_id=ctx.seg_id)
+        first = first or out.parts
+        opt.zero_grad()
+        out.loss.backward()
+        opt.step()
+    last = forward(model, batch, ctx_id=ctx.ctx_id, seg_id=ctx.seg_id).parts
+    assert last["plan"] < 0.75 * first["plan"], (first, last)
+    assert last["bce"] + last["dice"] < first["bce"] + first["dice"], (first, last)
+
+
+def test_seg_count_must_match_masks(synthetic_dataset):
+    groups, tok, cfg, model = _tiny(synthetic_dataset)
+    ctx = build_ctx(model, tok, cfg)
+    s = groups["planning"][0]
+    s.masks = []  # a grasp plan has one [SEG]
+    with pytest.raises(ValueError, match=r"1 \[SEG\] tokens but 0 masks"):
+        make_batch(ctx, [s], synthetic_dataset, None, random.Random(0))
+
+
+def test_checkpoint_round_trips_through_export_and_runtime(synthetic_dataset, tmp_path):
+    from export.to_onnx import export_bundle
+    from train.eval_onnx import evaluate
+
+    _, tok, cfg, model = _tiny(synthetic_dataset)
+    ck = nano.write_checkpoint(model, cfg, tok, tmp_path / "ck", extra={"step": 0})
+    loaded = load_checkpoint(ck)
+    want = model.state_dict()
+    for name, t in loaded.model.state_dict().items():
+        assert torch.equal(t, want[name]), name
+    assert json.loads((ck / "config.json").read_text())["actions"][2] == "move grasped object up"
+    res = export_bundle(ck, tmp_path / "bundle", "int8", threads=1, log=lambda m: None)
+    manifest = json.loads((res.bundle / "manifest.json").read_text())
+    assert "move grasped object up" in manifest["actions"]
+    metrics = evaluate(res.bundle, synthetic_dataset, threads=1, progress=False)
+    assert metrics["lines"] == 8 and metrics["masks"] == 8  # 4 grasp lines x 2 views
+    assert 0.0 <= metrics["act_acc"] <= 1.0 and 0.0 <= metrics["grd_iou"] <= 1.0
+
+
+def _run(dataset, out, *extra):
+    return main(["--data", str(dataset), "--val-data", str(dataset), "--out", str(out), "--tiny", "--epochs", "1",
+                 "--batch-size", "2", "--val-max", "1", "--no-progress", "--save-every", "1", "--threads", "1",
+                 "--bpe-vocab", "400", "--log-every", "1", *extra])
+
+
+def test_resume_continues_from_the_saved_step(synthetic_dataset, tmp_path):
+    assert _run(synthetic_dataset, tmp_path / "a", "--resume") == 2  # nothing to resume
+    assert _run(synthetic_dataset, tmp_path / "a", "--max-steps", "2") == 0
+    assert torch.load(tmp_path / "a" / STATE, weights_only=False)["step"] == 2
+    assert _run(synthetic_dataset, tmp_path / "a", "--max-steps", "2") == 2  # would overwrite the run
+    assert _run(synthetic_dataset, tmp_path / "a", "--max-steps", "4", "--resume") == 0
+    assert _run(synthetic_dataset, tmp_path / "b", "--max-steps", "4") == 0
+    a = torch.load(tmp_path / "a" / STATE, weights_only=False)
+    b = torch.load(tmp_path / "b" / STATE, weights_only=False)
+    assert a["step"] == b["step"] == 4 and a["pos"] == b["pos"] == 8
+    steps = [json.loads(x).get("step") for x in (tmp_path / "a" / "log.jsonl").read_text().splitlines()]
+    assert [s for s in steps if s is not None and s > 2][:2] == [3, 4]
+    for name, t in b["model"].items():
+        np.testing.assert_allclose(a["model"][name].numpy(), t.numpy(), rtol=1e-5, atol=1e-6, err_msg=name)
+    assert (tmp_path / "a" / "checkpoint" / "model.safetensors").is_file()
