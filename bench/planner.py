@@ -30,7 +30,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 PRESET = "sa2va-1b"
 QUANTS = ("fp32", "int8", "int4")
-# The int4 bundle three ways (gondola_rt/planner/q4_kernel.py): int4-mlas, onnxruntime's own
+# The int4 bundle three ways (gondola_rt/planner/cpu_kernels/): int4-mlas, onnxruntime's own
 # MatMulNBits (GONDOLA_CPU_KERNELS=off); int4-matmul, each MatMulNBits as gondola.cpu::MatMulQ4;
 # int4, as the runtime runs it on this CPU (the decode branch fused to gondola.cpu::DecodeLayerQ4).
 ENGINES = ("torch", "fp32", "int8", "int4-mlas", "int4-matmul", "int4")

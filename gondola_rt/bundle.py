@@ -534,7 +534,7 @@ class Bundle:
     manifest: Manifest
     sessions: dict[str, Any]  # graph name -> onnxruntime.InferenceSession
     providers: ProviderChoice
-    # graph name -> {Rust op: nodes} run in place of onnxruntime's (gondola_rt/planner/q4_kernel.py)
+    # graph name -> {Rust op: nodes} run in place of onnxruntime's (gondola_rt/planner/cpu_kernels/)
     cpu_kernels: dict[str, dict[str, int]] = field(default_factory=dict)
 
     def session(self, graph: str) -> Any:
@@ -582,7 +582,7 @@ def load_bundle(
 ) -> Bundle:
     """Check the bundle at `path` (module docstring), then create one session per graph
     (all listed graphs, or just `graphs`). On the CPU execution provider an int4 graph's decode
-    runs the Rust kernels (gondola_rt/planner/q4_kernel.py) at the level `cpu_kernels` names
+    runs the Rust kernels (gondola_rt/planner/cpu_kernels/) at the level `cpu_kernels` names
     (True: layers, False: off, or "layers" / "matmul" / "off"); None: GONDOLA_CPU_KERNELS's level
     wherever this CPU has the kernels' fast path, off elsewhere."""
     root = Path(path)
@@ -595,9 +595,9 @@ def load_bundle(
     choice = choose_providers(providers)
     import onnxruntime as ort
 
-    from gondola_rt.planner import q4_kernel
+    from gondola_rt.planner.cpu_kernels import rewrite
 
-    level = q4_kernel.level_of(cpu_kernels) if choice.providers[0] == CPU_PROVIDER else "off"
+    level = rewrite.level_of(cpu_kernels) if choice.providers[0] == CPU_PROVIDER else "off"
     sessions: dict[str, Any] = {}
     swapped: dict[str, dict[str, int]] = {}
     for g in wanted:
@@ -605,10 +605,10 @@ def load_bundle(
         so = session_options(num_threads, mem_arena=g not in NO_ARENA_GRAPHS)
         source: str | bytes = str(root / spec.file)
         if level != "off" and spec.precision == "int4":
-            sg = q4_kernel.swapped_graph(root / spec.file, level)
+            sg = rewrite.swapped_graph(root / spec.file, level)
             if sg is not None:
                 source, swapped[g] = sg.model, sg.ops
-                q4_kernel.register(so)
+                rewrite.register(so)
             del sg
         try:
             sess = ort.InferenceSession(source, sess_options=so, providers=list(choice.providers))

@@ -1,6 +1,6 @@
 """gondola.cpu::MatMulQ4 (rust_core/src/ort_op/matmul_q4.rs) inside real onnxruntime sessions, against
 onnxruntime's own MatMulNBits on weights its quantiser made, and the in-memory swap that puts
-it into a graph (gondola_rt/planner/q4_kernel.py)."""
+it into a graph (gondola_rt/planner/cpu_kernels/)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from onnx import TensorProto, helper, numpy_helper
 from onnxruntime.quantization.matmul_nbits_quantizer import MatMulNBitsQuantizer
 
 from gondola_rt import _core
-from gondola_rt.planner import q4_kernel
+from gondola_rt.planner.cpu_kernels import matmul_q4, rewrite
 
 CPU = ["CPUExecutionProvider"]
 
@@ -35,14 +35,14 @@ def _session(model: onnx.ModelProto, *, kernel: bool, threads: int = 1) -> ort.I
     so = ort.SessionOptions()
     so.intra_op_num_threads = threads
     if kernel:
-        q4_kernel.register(so)
+        rewrite.register(so)
     return ort.InferenceSession(model.SerializeToString(), so, providers=CPU)
 
 
 def _swapped(model: onnx.ModelProto) -> onnx.ModelProto:
     out = onnx.ModelProto()
     out.CopyFrom(model)
-    assert q4_kernel.swap(out) == 1
+    assert matmul_q4.swap(out) == 1
     return out
 
 
@@ -57,7 +57,7 @@ def test_matmul_q4_equals_onnxruntimes_matmulnbits(k, n, rows, threads, int4_ker
     a = np.random.default_rng(1).standard_normal((1, rows, k)).astype(np.float32) * 2
     want = _session(model, kernel=False).run(None, {"A": a})[0]
     swapped = _swapped(model)
-    assert [(x.domain, x.op_type) for x in swapped.graph.node] == [(q4_kernel.DOMAIN, q4_kernel.OP)]
+    assert [(x.domain, x.op_type) for x in swapped.graph.node] == [(matmul_q4.DOMAIN, matmul_q4.OP)]
     got = _session(swapped, kernel=True, threads=threads).run(None, {"A": a})[0]
     assert got.shape == want.shape == (1, rows, n)
     # both quantise A to int8 per block of 32; they differ by float summation order only
@@ -73,10 +73,10 @@ def test_matmul_q4_equals_onnxruntimes_matmulnbits(k, n, rows, threads, int4_ker
 def test_swap_leaves_the_forms_the_kernel_does_not_compute():
     asym = _matmul_model(64, 16, seed=3, symmetric=False)  # zero points
     assert len([i for i in asym.graph.node[0].input if i]) == 4
-    assert q4_kernel.swap(asym) == 0 and asym.graph.node[0].op_type == "MatMulNBits"
+    assert matmul_q4.swap(asym) == 0 and asym.graph.node[0].op_type == "MatMulNBits"
     b128 = _matmul_model(256, 16, seed=4, block=128)
-    assert q4_kernel.swap(b128) == 0
-    assert not any(o.domain == q4_kernel.DOMAIN for o in b128.opset_import)
+    assert matmul_q4.swap(b128) == 0
+    assert not any(o.domain == matmul_q4.DOMAIN for o in b128.opset_import)
 
 
 def test_swap_reaches_into_if_branches():
@@ -93,7 +93,7 @@ def test_swap_reaches_into_if_branches():
     m = helper.make_model(g, opset_imports=[helper.make_opsetid("", 21), helper.make_opsetid("com.microsoft", 1)])
     a = np.random.default_rng(2).standard_normal((1, 1, 64)).astype(np.float32)
     want = _session(m, kernel=False).run(None, {"c": np.array(True), "A": a})[0]
-    assert q4_kernel.swap(m) == 1
+    assert matmul_q4.swap(m) == 1
     got = _session(m, kernel=True).run(None, {"c": np.array(True), "A": a})[0]
     assert float(np.abs(got - want).max()) <= 1e-5 * float(np.abs(want).max())
 
@@ -105,16 +105,16 @@ def test_swapped_graph_reads_external_data_in(tmp_path):
     path = tmp_path / "g.onnx"
     onnx.save(model, str(path), save_as_external_data=True, all_tensors_to_one_file=True, location="g.onnx.data",
               size_threshold=0)
-    sg = q4_kernel.swapped_graph(path)
-    assert sg is not None and sg.ops == {q4_kernel.OP: 1}
+    sg = rewrite.swapped_graph(path)
+    assert sg is not None and sg.ops == {matmul_q4.OP: 1}
     so = ort.SessionOptions()
-    q4_kernel.register(so)
+    rewrite.register(so)
     got = ort.InferenceSession(sg.model, so, providers=CPU).run(None, {"A": a})[0]
     assert float(np.abs(got - want).max()) <= 1e-5 * float(np.abs(want).max())
-    assert q4_kernel.swapped_graph(_save(tmp_path / "plain.onnx", _plain_model())) is None
-    assert q4_kernel.swapped_graph(path, "off") is None
+    assert rewrite.swapped_graph(_save(tmp_path / "plain.onnx", _plain_model())) is None
+    assert rewrite.swapped_graph(path, "off") is None
     with pytest.raises(ValueError, match="level 'fast'"):
-        q4_kernel.swapped_graph(path, "fast")
+        rewrite.swapped_graph(path, "fast")
 
 
 def _plain_model() -> onnx.ModelProto:
@@ -131,13 +131,13 @@ def _save(path, model):
 
 def _q4_node_model(k: int, n: int, a_shape, **attrs) -> onnx.ModelProto:
     blocks = -(-k // 32)
-    node = helper.make_node("MatMulQ4", ["A", "B", "S"], ["Y"], domain=q4_kernel.DOMAIN,
+    node = helper.make_node("MatMulQ4", ["A", "B", "S"], ["Y"], domain=matmul_q4.DOMAIN,
                             **({"K": k, "N": n, "bits": 4, "block_size": 32} | attrs))
     g = helper.make_graph([node], "g", [helper.make_tensor_value_info("A", TensorProto.FLOAT, a_shape)],
                           [helper.make_tensor_value_info("Y", TensorProto.FLOAT, None)],
                           [numpy_helper.from_array(np.zeros((n, blocks, 16), np.uint8), "B"),
                            numpy_helper.from_array(np.ones(n * blocks, np.float32), "S")])
-    return helper.make_model(g, opset_imports=[helper.make_opsetid("", 21), helper.make_opsetid(q4_kernel.DOMAIN, 1)])
+    return helper.make_model(g, opset_imports=[helper.make_opsetid("", 21), helper.make_opsetid(matmul_q4.DOMAIN, 1)])
 
 
 def test_bad_inputs_and_attributes_give_the_ops_message():
@@ -153,16 +153,16 @@ def test_bad_inputs_and_attributes_give_the_ops_message():
 
 
 def test_env_switch_and_levels():
-    env = q4_kernel.ENV_VAR
-    assert q4_kernel.env_level({}) == q4_kernel.env_level({env: "on"}) == q4_kernel.env_level({env: "Layers"}) == "layers"
-    assert q4_kernel.env_level({env: "matmul"}) == "matmul"
-    assert q4_kernel.env_level({env: "off"}) == q4_kernel.env_level({env: "0"}) == "off"
+    env = rewrite.ENV_VAR
+    assert rewrite.env_level({}) == rewrite.env_level({env: "on"}) == rewrite.env_level({env: "Layers"}) == "layers"
+    assert rewrite.env_level({env: "matmul"}) == "matmul"
+    assert rewrite.env_level({env: "off"}) == rewrite.env_level({env: "0"}) == "off"
     with pytest.raises(ValueError, match=r"GONDOLA_CPU_KERNELS='fast': expected on, layers, matmul or off"):
-        q4_kernel.env_level({env: "fast"})
-    assert q4_kernel.level_of(True) == "layers" and q4_kernel.level_of(False) == "off"
-    assert q4_kernel.level_of("matmul") == "matmul"
+        rewrite.env_level({env: "fast"})
+    assert rewrite.level_of(True) == "layers" and rewrite.level_of(False) == "off"
+    assert rewrite.level_of("matmul") == "matmul"
     with pytest.raises(ValueError, match=r"cpu_kernels='fast'"):
-        q4_kernel.level_of("fast")
+        rewrite.level_of("fast")
     assert isinstance(_core.q4_fast_path(), bool)
 
 
@@ -171,7 +171,7 @@ def test_portable_kernels_switch_turns_the_fast_path_off():
     _core.set_portable_kernels(True)
     try:
         assert _core.q4_fast_path() is False
-        assert q4_kernel.level_of(None) == "off"  # the default follows the fast path: MLAS then
+        assert rewrite.level_of(None) == "off"  # the default follows the fast path: MLAS then
     finally:
         _core.set_portable_kernels(False)
     assert _core.q4_fast_path() is native

@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gondola_rt.interfaces import KeyPoses
-from gondola_rt.policy import GroundingError
+from gondola_rt.policy.protocol import GroundingError
 
 OBSTACLE, ROBOT, OBJECT, TARGET = 0, 1, 2, 3
 

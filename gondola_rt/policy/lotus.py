@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gondola_rt.interfaces import KeyPoses
-from gondola_rt.policy import GroundingError
+from gondola_rt.policy.protocol import GroundingError
 from gondola_rt.policy.geometric import GeometricPolicy
 
 GRAPH = "policy"

@@ -1,5 +1,5 @@
 """The int4 `llm`'s decode branch fused to gondola.cpu::DecodeLayerQ4 / DecodeHeadQ4
-(gondola_rt/planner/decode_fusion.py, rust_core/src/ort_op/decode.rs): the presents when the
+(gondola_rt/planner/cpu_kernels/fuse_decode_layers.py, rust_core/src/ort_op/decode.rs): the presents when the
 caller does not share one buffer between past and present, a branch of another form left to
 MatMulQ4, and the ops' own errors. Logits and tokens against MatMulNBits are in
 test_q4_kernel_bundle.py."""
@@ -15,7 +15,7 @@ import pytest
 from onnx import TensorProto, helper
 
 from gondola_rt.bundle import read_manifest
-from gondola_rt.planner import decode_fusion, q4_kernel
+from gondola_rt.planner.cpu_kernels import fuse_decode_layers, rewrite
 
 CPU = ["CPUExecutionProvider"]
 
@@ -24,7 +24,7 @@ def _session(model: bytes | str, *, kernels: bool, threads: int = 1) -> ort.Infe
     so = ort.SessionOptions()
     so.intra_op_num_threads = threads
     if kernels:
-        q4_kernel.register(so)
+        rewrite.register(so)
     return ort.InferenceSession(model, so, providers=CPU)
 
 
@@ -46,7 +46,7 @@ def test_presents_are_the_past_with_one_row_written_when_not_bound_in_place(tiny
                                                                            int4_kernel_path):
     path = tiny_bundle(preset, "int4")
     m = read_manifest(path).llm
-    fused = q4_kernel.swapped_graph(path / "llm.onnx", "layers")
+    fused = rewrite.swapped_graph(path / "llm.onnx", "layers")
     assert fused is not None and fused.ops == {"DecodeLayerQ4": m.num_layers, "DecodeHeadQ4": 1}
     feeds = _feeds(m, capacity=12, past=7, rng=np.random.default_rng(1))
     got = _session(fused.model, kernels=True, threads=threads).run(None, feeds)  # 2: KV heads in parallel
@@ -71,12 +71,12 @@ def test_a_branch_of_another_form_keeps_its_nodes_and_gets_matmulq4(tiny_bundle,
     rot = next(n for n in _decode_branch(model).node if n.op_type == "RotaryEmbedding")
     next(a for a in rot.attribute if a.name == "interleaved").i = 1
     before = model.SerializeToString()
-    with pytest.raises(decode_fusion.NotFusable, match="rotate-half RoPE"):
-        decode_fusion.fuse(model)
+    with pytest.raises(fuse_decode_layers.NotFusable, match="rotate-half RoPE"):
+        fuse_decode_layers.fuse(model)
     assert model.SerializeToString() == before  # untouched
     onnx.save(model, str(tmp_path / "llm.onnx"))
-    with caplog.at_level(logging.WARNING, logger=q4_kernel.__name__):
-        sg = q4_kernel.swapped_graph(tmp_path / "llm.onnx", "layers")
+    with caplog.at_level(logging.WARNING, logger=rewrite.__name__):
+        sg = rewrite.swapped_graph(tmp_path / "llm.onnx", "layers")
     assert sg is not None and sg.ops == {"MatMulQ4": 7 * read_manifest(path).llm.num_layers + 1}
     assert "decode branch stays as onnxruntime nodes" in caplog.text and "rotate-half RoPE" in caplog.text
 
@@ -84,14 +84,14 @@ def test_a_branch_of_another_form_keeps_its_nodes_and_gets_matmulq4(tiny_bundle,
 def test_graphs_without_a_decode_branch_are_left_alone(tiny_bundle):
     int8 = onnx.load(str(tiny_bundle("tiny-a", "int8") / "llm.onnx"))
     before = int8.SerializeToString()
-    assert decode_fusion.fuse(int8) is None
+    assert fuse_decode_layers.fuse(int8) is None
     assert int8.SerializeToString() == before
 
 
 def _one_layer_model(path) -> tuple[onnx.ModelProto, object]:
     """Layer 0's DecodeLayerQ4 node of the fused tiny-a graph alone, its weights as initializers."""
     m = read_manifest(path).llm
-    fused = onnx.load_from_string(q4_kernel.swapped_graph(path / "llm.onnx", "layers").model)
+    fused = onnx.load_from_string(rewrite.swapped_graph(path / "llm.onnx", "layers").model)
     branch = _decode_branch(fused)
     node = branch.node[0]
     assert node.op_type == "DecodeLayerQ4"

@@ -1,6 +1,6 @@
 """The int4 bundle's `llm` on the Rust decode kernels against the same bundle on onnxruntime's
-MatMulNBits, at both levels (gondola_rt/planner/q4_kernel.py): the decode branch fused to one
-gondola.cpu::DecodeLayerQ4 per layer (gondola_rt/planner/decode_fusion.py), and each MatMulNBits
+MatMulNBits, at both levels (gondola_rt/planner/cpu_kernels/): the decode branch fused to one
+gondola.cpu::DecodeLayerQ4 per layer (gondola_rt/planner/cpu_kernels/fuse_decode_layers.py), and each MatMulNBits
 as gondola.cpu::MatMulQ4. Same logits within float summation order, same greedy tokens, and the
 provider report says what runs."""
 
@@ -14,7 +14,7 @@ import onnx
 from export.quantize import op_counts
 from gondola_rt.bundle import load_bundle
 from gondola_rt.interfaces import Observation
-from gondola_rt.planner import q4_kernel
+from gondola_rt.planner.cpu_kernels import matmul_q4, rewrite
 from gondola_rt.planner.generate import GreedyDecoder
 from gondola_rt.planner.onnx_planner import OnnxPlanner
 
@@ -71,14 +71,14 @@ def test_planner_tokens_are_the_same_on_every_kernel(tiny_bundle, int4_kernel_pa
 def test_default_follows_the_cpu_and_the_env_switch(tiny_bundle, monkeypatch):
     path = tiny_bundle("tiny-a", "int4")
     default = load_bundle(path, num_threads=1, graphs=["llm"])
-    assert bool(default.cpu_kernels) == q4_kernel.available()
-    monkeypatch.setenv(q4_kernel.ENV_VAR, "matmul")
+    assert bool(default.cpu_kernels) == rewrite.available()
+    monkeypatch.setenv(rewrite.ENV_VAR, "matmul")
     assert set(load_bundle(path, num_threads=1, graphs=["llm"]).cpu_kernels.get("llm", {})) <= {"MatMulQ4"}
-    monkeypatch.setenv(q4_kernel.ENV_VAR, "off")
+    monkeypatch.setenv(rewrite.ENV_VAR, "off")
     assert load_bundle(path, num_threads=1, graphs=["llm"]).cpu_kernels == {}
     # other precisions have no MatMulNBits: nothing is parsed or swapped
     assert load_bundle(tiny_bundle("tiny-a", "int8"), num_threads=1, graphs=["llm"], cpu_kernels=True).cpu_kernels == {}
-    monkeypatch.setenv(q4_kernel.ENV_VAR, "sometimes")
+    monkeypatch.setenv(rewrite.ENV_VAR, "sometimes")
     with pytest.raises(ValueError, match="GONDOLA_CPU_KERNELS='sometimes'"):
         load_bundle(path, num_threads=1, graphs=["llm"])
     with pytest.raises(ValueError, match="cpu_kernels='fast'"):

@@ -8,7 +8,7 @@ standard ops (they run on every provider); at load time, on CPU only, the runtim
 graph in memory and registers the op library (the `gondola_rt._core` extension itself exports
 `RegisterCustomOps`). Levels:
 - `layers` (the default): the decode branch becomes one `gondola.cpu::DecodeLayerQ4` per decoder
-  layer and one `gondola.cpu::DecodeHeadQ4` (gondola_rt/planner/decode_fusion.py); a branch of
+  layer and one `gondola.cpu::DecodeHeadQ4` (fuse_decode_layers.py); a branch of
   another form is kept (logged) and gets the next level;
 - `matmul`: each MatMulNBits node of the supported form — 4 bits, block 32, symmetric (no zero
   points), fp32 scales, no g_idx or bias — becomes `gondola.cpu::MatMulQ4`; others stay;
@@ -25,8 +25,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
-DOMAIN = "gondola.cpu"
-OP = "MatMulQ4"
+from gondola_rt.planner.cpu_kernels import fuse_decode_layers
+from gondola_rt.planner.cpu_kernels.matmul_q4 import DOMAIN, OP, graphs_of, swap
+
 ENV_VAR = "GONDOLA_CPU_KERNELS"
 LEVELS = ("layers", "matmul", "off")
 _ENV_WORDS = {"": "layers", "on": "layers", "1": "layers", "true": "layers", "yes": "layers", "layers": "layers",
@@ -68,73 +69,15 @@ def library_path() -> str:
     return str(_core.__file__)
 
 
-def node_attrs(node: Any) -> dict[str, Any]:
-    import onnx
-
-    return {a.name: onnx.helper.get_attribute_value(a) for a in node.attribute}
-
-
-def _graphs(graph: Any) -> list[Any]:
-    """`graph` and every subgraph under it (If branches included)."""
-    import onnx
-
-    out = [graph]
-    for node in graph.node:
-        for a in node.attribute:
-            for sub in ([a.g] if a.type == onnx.AttributeProto.GRAPH else list(a.graphs)):
-                out += _graphs(sub)
-    return out
-
-
-def supported(node: Any, attrs: dict[str, Any], float_inits: set[str]) -> bool:
-    """A MatMulNBits node of the one form MatMulQ4 computes."""
-    extra = [i for i in node.input[3:] if i]
-    return (attrs.get("bits", 4) == 4 and attrs.get("block_size") == 32 and not extra and len(node.input) >= 3
-            and node.input[2] in float_inits and "K" in attrs and "N" in attrs)
-
-
-def float_initializers(model: Any) -> set[str]:
-    import onnx
-
-    return {t.name for g in _graphs(model.graph) for t in g.initializer if t.data_type == onnx.TensorProto.FLOAT}
-
-
-def swap(model: Any) -> int:
-    """Rewrites, in place, the supported MatMulNBits nodes of `model` (If branches included) to
-    gondola.cpu::MatMulQ4; returns how many."""
-    import onnx
-
-    float_inits = float_initializers(model)
-    n = 0
-    for node in (node for g in _graphs(model.graph) for node in g.node):
-        if node.op_type != "MatMulNBits" or node.domain != "com.microsoft":
-            continue
-        attrs = node_attrs(node)
-        if not supported(node, attrs, float_inits):
-            continue
-        inputs = list(node.input[:3])
-        del node.input[:]
-        node.input.extend(inputs)
-        del node.attribute[:]
-        node.attribute.extend(onnx.helper.make_attribute(k, int(attrs.get(k, 4))) for k in ("K", "N", "bits", "block_size"))
-        node.op_type, node.domain = OP, DOMAIN
-        n += 1
-    if n and not any(o.domain == DOMAIN for o in model.opset_import):
-        model.opset_import.append(onnx.helper.make_opsetid(DOMAIN, 1))
-    return n
-
-
 def fuse_layers(model: Any, where: Any = "") -> dict[str, int]:
-    """`model`'s decode branch fused in place (decode_fusion.fuse) -> {op: nodes}; {} when it has
+    """`model`'s decode branch fused in place (fuse_decode_layers.fuse) -> {op: nodes}; {} when it has
     none, or when it is of another form (logged; the model is then untouched)."""
-    from gondola_rt.planner import decode_fusion
-
     try:
-        layers = decode_fusion.fuse(model)
-    except decode_fusion.NotFusable as e:
+        layers = fuse_decode_layers.fuse(model)
+    except fuse_decode_layers.NotFusable as e:
         log.warning("%s: the decode branch stays as onnxruntime nodes (%s)", where, e)
         return {}
-    return {decode_fusion.LAYER_OP: layers, decode_fusion.HEAD_OP: 1} if layers else {}
+    return {fuse_decode_layers.LAYER_OP: layers, fuse_decode_layers.HEAD_OP: 1} if layers else {}
 
 
 @dataclass(frozen=True)
@@ -169,7 +112,7 @@ def swapped_graph(path: Path, level: str = "layers") -> SwappedGraph | None:
         ops[OP] = n
     if not ops:
         return None
-    external = sum(int(kv.value) for g in _graphs(model.graph) for t in g.initializer
+    external = sum(int(kv.value) for g in graphs_of(model.graph) for t in g.initializer
                    if t.data_location == onnx.TensorProto.EXTERNAL for kv in t.external_data if kv.key == "length")
     if model.ByteSize() + external > PROTO_LIMIT:
         log.warning("%s: %.1f GB is too large to rewrite for the Rust kernels in memory; onnxruntime's "

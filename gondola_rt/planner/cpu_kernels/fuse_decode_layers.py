@@ -18,7 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from gondola_rt.planner.q4_kernel import DOMAIN, float_initializers, node_attrs, supported
+from gondola_rt.planner.cpu_kernels.matmul_q4 import DOMAIN, float_initializers, node_attrs, supported
 
 LAYER_OP, HEAD_OP = "DecodeLayerQ4", "DecodeHeadQ4"
 DECODE_BRANCH = "decode"  # export/quantize.py's name for the one-position branch
@@ -175,7 +175,7 @@ def _layer_weights(gr: _Graph, i: int, mm: list[Any], rope: _Rope, q_width: int,
 def fuse(model: Any) -> int | None:
     """Rewrites `model`'s decode branch in place and returns how many layers it fused; None when
     it has no such branch. Raises NotFusable (the model untouched) when the branch differs from
-    the form in the module docstring, its MatMulNBits included (q4_kernel.supported). The
+    the form in the module docstring, its MatMulNBits included (matmul_q4.supported). The
     residual wiring and the attention between the checked parts are taken as
     export/onnx_graphs.py::LLMGraph writes them; the tests compare the fused graph's outputs
     with the branch's."""
