@@ -564,7 +564,7 @@ def session_options(num_threads: int | None = None, *, mem_arena: bool = True) -
     so = ort.SessionOptions()
     so.enable_cpu_mem_arena = mem_arena
     if num_threads is not None:
-        from gondola_rt.counts import check_count
+        from gondola_rt.util.counts import check_count
 
         so.intra_op_num_threads = check_count("num_threads (onnxruntime intra-op threads)", num_threads)
         so.inter_op_num_threads = 1

@@ -7,7 +7,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from gondola_rt.cell import BUILTIN_CELLS, Cell, CellError, load_cell
-from gondola_rt.suggest import did_you_mean
+from gondola_rt.util.suggest import did_you_mean
 
 DEFAULT_CELL = "d435x3"
 

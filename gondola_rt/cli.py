@@ -62,7 +62,7 @@ class _Version(argparse.Action):
                          help="print the version (and the git commit when run from a checkout) and exit")
 
     def __call__(self, parser, namespace, values, option_string=None) -> NoReturn:
-        from gondola_rt.provenance import git_state, version
+        from gondola_rt.util.provenance import git_state, version
 
         git = git_state()
         where = f" (commit {git['commit'][:12]}{', with uncommitted changes' if git['dirty'] else ''})" \
@@ -88,9 +88,9 @@ def _positive(text: str) -> int:
 
 
 def _count(zero: str | None = None):
-    """A thread or process count within gondola_rt.counts' limit (0 = `zero` where given)."""
+    """A thread or process count within gondola_rt.util.counts' limit (0 = `zero` where given)."""
     def parse(text: str) -> int:
-        from gondola_rt.counts import problem
+        from gondola_rt.util.counts import problem
 
         try:
             v = int(text)
@@ -389,7 +389,7 @@ def _given_with_subcommand(parser: argparse.ArgumentParser, args: argparse.Names
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from gondola_rt.counts import env_problems
+    from gondola_rt.util.counts import env_problems
 
     parser = build_parser()
     args = parser.parse_args(argv)

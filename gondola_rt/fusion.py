@@ -42,7 +42,7 @@ class FusionParams:
     num_threads: int = 0  # 0 = all cores
 
     def __post_init__(self) -> None:
-        from gondola_rt.counts import check_count
+        from gondola_rt.util.counts import check_count
 
         check_count("FusionParams.num_threads", self.num_threads, zero="all cores")
         for name in ("max_points", "dbscan_min_points"):

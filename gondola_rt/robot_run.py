@@ -127,7 +127,7 @@ def _action_chunk(values: list[str] | None) -> int:
 def resolve(args: argparse.Namespace) -> RobotRun:
     """Check the options of a --robot run (no device is touched)."""
     from gondola_rt.cell_option import CellOptionError, choose_cell
-    from gondola_rt.suggest import did_you_mean
+    from gondola_rt.util.suggest import did_you_mean
 
     if args.robot != "ur5":
         raise RobotOptionError(f"--robot {args.robot!r}: only 'ur5' is supported{did_you_mean(args.robot, ['ur5'])}")
@@ -275,7 +275,7 @@ def _episode(r: RobotRun, instruction: str, planner: Any, arm: Any, gripper: Any
 
     recorder = None
     if r.record is not None:
-        from gondola_rt.provenance import provenance
+        from gondola_rt.util.provenance import provenance
 
         report = getattr(planner, "provider_report", None)  # the ONNX planner; the oracle runs no session
         meta = {"task": r.task, "seed": seed, "cell": r.cell.name, "dry_run": r.dry_run,

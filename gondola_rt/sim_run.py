@@ -4,7 +4,7 @@ Option checking happens here (`resolve`), before pybullet or the Rust core is to
 option (an unwritable --out, an existing results file, a resume with other settings) is a
 one-line error before the first episode. The episodes run in `gondola_rt.sim.runner`; each one's
 outcome goes into the append-only log beside the results JSON as it finishes
-(`gondola_rt.results_log`), and the results JSON is built from that log.
+(`gondola_rt.util.results_log`), and the results JSON is built from that log.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
-from gondola_rt.suggest import did_you_mean
+from gondola_rt.util.suggest import did_you_mean
 
 RESULTS_FORMAT = "gondola-rt-sim-results/2"
 DEFAULT_OUT = "results/sim_results.json"
@@ -112,7 +112,7 @@ def _settings(cell_path: str, cameras: Sequence[str], planner: str, policy: str,
               max_steps: int) -> dict[str, Any]:
     """What decides an episode's outcome besides its task, seed and AC: a resumed run must match."""
     from gondola_rt.bundle import sha256_file
-    from gondola_rt.provenance import bundle_sha256
+    from gondola_rt.util.provenance import bundle_sha256
 
     def model(value: str, builtin: str) -> str:
         return value if value == builtin else f"bundle sha256 {bundle_sha256(value)}"
@@ -124,7 +124,7 @@ def _settings(cell_path: str, cameras: Sequence[str], planner: str, policy: str,
 
 def _free_default(out: Path) -> Path:
     """The default results file, or the first free `<stem>_N.json` beside it (never overwritten)."""
-    from gondola_rt.results_log import log_path
+    from gondola_rt.util.results_log import log_path
 
     n, p = 1, out
     while p.exists() or log_path(p).exists():
@@ -136,7 +136,7 @@ def _free_default(out: Path) -> Path:
 def _outputs(args: Any, specs: Sequence[Any], settings: dict[str, Any]) -> tuple[Path, Path, dict]:
     """The results file and its log, checked before any episode: writable, never overwritten
     without --overwrite; with --resume, the log's finished episodes (its settings must match)."""
-    from gondola_rt.results_log import ResultsFileError, check_writable_dir, log_path, read_log, settings_differences
+    from gondola_rt.util.results_log import ResultsFileError, check_writable_dir, log_path, read_log, settings_differences
 
     resume, overwrite = bool(getattr(args, "resume", False)), bool(getattr(args, "overwrite", False))
     if resume and overwrite:
@@ -293,8 +293,8 @@ def _outcome(d: dict[str, Any]) -> Any:
 def _provenance(run: SimRun, argv: Sequence[str] | None, episodes: Sequence[dict[str, Any]]) -> dict[str, Any]:
     import os
 
-    from gondola_rt.counts import cores
-    from gondola_rt.provenance import provenance
+    from gondola_rt.util.counts import cores
+    from gondola_rt.util.provenance import provenance
 
     used: dict[str, list[str]] = {}
     for e in episodes:
@@ -310,7 +310,7 @@ def _provenance(run: SimRun, argv: Sequence[str] | None, episodes: Sequence[dict
 
 
 def run(run: SimRun, argv: Sequence[str] | None = None) -> int:
-    from gondola_rt.results_log import ResultsLog, read_log, write_json
+    from gondola_rt.util.results_log import ResultsLog, read_log, write_json
     from gondola_rt.sim.runner import plan_episodes, print_progress, run_episodes, summarize, format_table
 
     print(_describe(run), file=sys.stderr, flush=True)

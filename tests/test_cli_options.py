@@ -152,7 +152,7 @@ def test_resume_refuses_other_settings_and_names_them(capsys, tmp_path):
 
 
 def test_a_torn_last_log_line_is_dropped(tmp_path):
-    from gondola_rt.results_log import ResultsLog, read_log
+    from gondola_rt.util.results_log import ResultsLog, read_log
 
     log = ResultsLog(tmp_path / "x.episodes.jsonl", {"max_steps": 3}, fresh=True)
     log.append({"task": "t", "seed": 1, "action_chunk": 1, "status": "success"})
@@ -188,7 +188,7 @@ def test_results_carry_their_provenance(capsys, tmp_path):
 
 
 def test_git_state_outside_a_checkout_is_none(tmp_path):
-    from gondola_rt.provenance import git_state
+    from gondola_rt.util.provenance import git_state
 
     assert git_state(tmp_path) == {"commit": None, "dirty": None}
 
@@ -235,7 +235,7 @@ def test_counts_are_checked(capsys, argv, message):
 
 
 def test_fusion_params_reject_bad_thread_counts():
-    from gondola_rt.counts import max_count
+    from gondola_rt.util.counts import max_count
     from gondola_rt.fusion import FusionParams
 
     box = ((0.0, 0.0, 0.0), (1.0, 1.0, 1.0), 0.0)
@@ -291,7 +291,7 @@ def test_device_without_a_model_is_an_error(capsys, argv, message):
 
 
 def test_device_reaches_the_sessions_and_the_provenance(capsys, synth, tmp_path):
-    from gondola_rt.provenance import bundle_sha256
+    from gondola_rt.util.provenance import bundle_sha256
 
     out = tmp_path / "r.json"
     assert main(["--sim", "--planner", str(synth.root), "--device", "cpu", "--task", "push_button+0", "--cell",
@@ -317,7 +317,7 @@ def test_a_bad_thread_count_in_the_environment_is_a_clear_error(capsys, monkeypa
 
 def test_onnx_session_thread_counts_are_checked():
     from gondola_rt.bundle import session_options
-    from gondola_rt.counts import max_count
+    from gondola_rt.util.counts import max_count
 
     assert session_options(max_count()).intra_op_num_threads == max_count()
     for bad in (0, -3, max_count() + 1):

@@ -112,7 +112,7 @@ def _install_hint(raw: str, provider: str) -> str:
     if pkg is not None:
         return (f". {provider} comes with the {pkg} package: install it in place of onnxruntime "
                 f"(pip uninstall onnxruntime; pip install {pkg.split()[0]}), or choose another device")
-    from gondola_rt.suggest import did_you_mean
+    from gondola_rt.util.suggest import did_you_mean
 
     return f"{did_you_mean(raw.lower(), ALIASES)}; known short names: {', '.join(ALIASES)}"
 

@@ -241,7 +241,7 @@ class LotusPolicy:
         so = ort.SessionOptions()
         so.log_severity_level = 3
         if num_threads:
-            from gondola_rt.counts import check_count
+            from gondola_rt.util.counts import check_count
 
             so.intra_op_num_threads = check_count("LotusPolicy num_threads", num_threads)
             so.inter_op_num_threads = 1

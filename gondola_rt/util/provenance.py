@@ -52,7 +52,7 @@ def version() -> str:
 
 def cpu() -> dict[str, Any]:
     """The CPU model, the cores this process may use, and the SIMD flags (None where unknown)."""
-    from gondola_rt.counts import cores
+    from gondola_rt.util.counts import cores
 
     model: str | None = None
     flags: set[str] | None = None
