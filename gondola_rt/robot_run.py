@@ -70,7 +70,7 @@ class RobotRun:
     max_steps: int
     record: Path | None  # the episode directory
     instruction: str | None
-    device: str | None = None  # --device: the planner's execution provider (gondola_rt.planner.providers)
+    device: str | None = None  # --device: the planner's execution provider (gondola_rt.bundle.providers)
 
 
 def _device(device: str | None, bundle: Path | None, check: bool) -> str | None:
@@ -82,7 +82,7 @@ def _device(device: str | None, bundle: Path | None, check: bool) -> str | None:
     if bundle is None:
         raise RobotOptionError(f"--device {device} has no effect without --planner BUNDLE (no ONNX model is loaded)")
     try:
-        from gondola_rt.planner.providers import ProviderError, choose_providers
+        from gondola_rt.bundle.providers import ProviderError, choose_providers
     except ImportError:  # no onnxruntime in this install: load_planner says so
         return device
     try:

@@ -99,7 +99,7 @@ def _device_option(device: str | None, planner: str, policy: str) -> str | None:
     if planner == "oracle" and policy == "geometric":
         raise SimOptionError(f"--device {device} has no effect: the oracle planner and the geometric policy run no "
                              "ONNX model (give --planner BUNDLE or --policy BUNDLE, or drop --device)")
-    from gondola_rt.planner.providers import ProviderError, choose_providers
+    from gondola_rt.bundle.providers import ProviderError, choose_providers
 
     try:
         choose_providers(device, source="--device")
@@ -339,7 +339,7 @@ def run(run: SimRun, argv: Sequence[str] | None = None) -> int:
                          device=run.device)
     except ValueError as e:  # BundleError / ProviderError: the planner's bundle cannot be used
         from gondola_rt.bundle import BundleError
-        from gondola_rt.planner.providers import ProviderError
+        from gondola_rt.bundle.providers import ProviderError
         from gondola_rt.policy.lotus import PolicyBundleError
 
         if isinstance(e, PolicyBundleError):

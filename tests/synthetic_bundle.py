@@ -31,7 +31,8 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
-from gondola_rt.planner.prompt import ChatTemplate, build_prompt
+from gondola_rt.bundle import ChatTemplate
+from gondola_rt.planner.prompt import build_prompt
 
 SPECIAL = ["<|endoftext|>", "<|im_start|>", "<|im_end|>", "[SEG]", "<p>", "</p>", "<img>", "</img>", "<IMG_CONTEXT>",
            "<vp>", "</vp>"]

@@ -11,7 +11,7 @@ from onnx import TensorProto
 
 import synthetic_bundle as sb
 from gondola_rt.bundle import BundleError, load_bundle, read_manifest
-from gondola_rt.planner.providers import (
+from gondola_rt.bundle.providers import (
     ProviderChoice, ProviderError, check_session_providers, choose_providers, device_of,
 )
 

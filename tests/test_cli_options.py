@@ -263,7 +263,7 @@ def synth(tmp_path):
 def _missing_device() -> tuple[str, str]:
     import onnxruntime as ort
 
-    from gondola_rt.planner.providers import DEVICES
+    from gondola_rt.bundle.providers import DEVICES
 
     have = ort.get_available_providers()
     missing = [(d, pkg) for d, (ep, pkg) in DEVICES.items() if d in ("cuda", "openvino", "directml") and ep not in have]

@@ -1,9 +1,12 @@
 """The package's import graph has no cycle, counting every import in gondola_rt's source
-(function-level ones too: a lazy import still ties the two modules together)."""
+(function-level ones too: a lazy import still ties the two modules together), and importing
+`gondola_rt.bundle` pulls in neither the simulator nor the planner's code."""
 
 from __future__ import annotations
 
 import ast
+import subprocess
+import sys
 from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "gondola_rt"
@@ -84,3 +87,12 @@ def test_no_import_cycle_in_gondola_rt():
     cycle = find_cycle(import_graph())
     assert cycle is None, "import cycle: " + " -> ".join(cycle)
 
+
+
+def test_importing_the_bundle_loads_neither_sim_nor_oracle_nor_planner_code():
+    code = ("import gondola_rt.bundle, sys; "
+            "bad = sorted(m for m in sys.modules if m.startswith(('gondola_rt.sim', 'gondola_rt.planner.oracle', "
+            "'gondola_rt.planner.onnx_planner', 'pybullet'))); "
+            "assert not bad, bad")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=PACKAGE.parent)
+    assert proc.returncode == 0, proc.stderr

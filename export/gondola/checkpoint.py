@@ -23,7 +23,8 @@ from typing import Callable
 import torch
 from tokenizers import Tokenizer
 
-from gondola_rt.planner.prompt import IMG_CONTEXT, IMG_END, IMG_START, ChatTemplate
+from gondola_rt.bundle import ChatTemplate
+from gondola_rt.planner.prompt import IMG_CONTEXT, IMG_END, IMG_START
 
 from .config import GondolaConfig
 from .empty import empty_weights, meta_parameters

@@ -6,7 +6,7 @@ Values as in Sa2VA's `templates.py` (`PROMPT_TEMPLATE`) for the LLM families Sa2
 
 from __future__ import annotations
 
-from gondola_rt.planner.prompt import ChatTemplate
+from gondola_rt.bundle import ChatTemplate
 
 TEMPLATES: dict[str, dict] = {
     "qwen_chat": dict(

@@ -33,7 +33,7 @@ from gondola_rt.planner.generate import Generation, GreedyDecoder
 from gondola_rt.planner.masks import masks_from_logits
 from gondola_rt.planner.preprocess import check_observation, check_rgb, sam2_pixels, vision_pixels
 from gondola_rt.planner.prompt import IMG_CONTEXT, build_prompt
-from gondola_rt.planner.providers import ProviderReport, device_of
+from gondola_rt.bundle.providers import ProviderReport, device_of
 
 STAGES = ("vision", "prefill", "decode", "sam2_encoder", "sam2_decoder", "total")
 

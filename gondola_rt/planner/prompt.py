@@ -6,8 +6,9 @@ same text. The chat template comes from the bundle (the checkpoint's own), never
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Sequence
+
+from gondola_rt.bundle.schema import ChatTemplate
 
 IMG_START = "<img>"
 IMG_END = "</img>"
@@ -20,27 +21,6 @@ SYSTEM_TEXT = (
 TASK_TEXT = "Task: {task}."
 HISTORY_TEXT = "You have completed the following action plans: {history}."
 REQUEST_TEXT = "Please generate the next action plan."
-
-
-@dataclass(frozen=True)
-class ChatTemplate:
-    """A Sa2VA/xtuner prompt template: `instruction` wraps one user turn (`{input}`)."""
-
-    name: str
-    instruction: str
-    stop_words: tuple[str, ...]
-    system: str = ""
-    suffix: str = ""
-
-    def __post_init__(self) -> None:
-        if "{input}" not in self.instruction:
-            raise ValueError(f"chat template {self.name!r}: 'instruction' must contain '{{input}}', got {self.instruction!r}")
-        if not self.stop_words:
-            raise ValueError(f"chat template {self.name!r}: 'stop_words' is empty")
-
-    def wrap(self, user_text: str) -> str:
-        # str.replace, not format: the template text may hold other braces ({round}, {bot_name}).
-        return self.instruction.replace("{input}", user_text)
 
 
 def action_list(actions: Sequence[str]) -> str:

@@ -24,6 +24,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from gondola_rt.bundle import FORMAT, MANIFEST, session_options, sha256_file
 from gondola_rt.interfaces import KeyPoses
 from gondola_rt.policy.protocol import GroundingError
 from gondola_rt.policy.geometric import GeometricPolicy
@@ -124,29 +125,19 @@ def decode(outputs: Sequence[NDArray], coord: NDArray[np.float32], centroid: NDA
 # the bundle's policy part
 
 
-def _sha256(path: Path) -> str:
-    import hashlib
-
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(1 << 20):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _checked(root: Path, entry: Mapping[str, Any], field_path: str) -> Path:
     try:
         name, sha = str(entry["file"]), str(entry["sha256"])
     except (KeyError, TypeError):
-        raise PolicyBundleError(f"{root / 'manifest.json'}: {field_path}: needs 'file' and 'sha256'") from None
+        raise PolicyBundleError(f"{root / MANIFEST}: {field_path}: needs 'file' and 'sha256'") from None
     path = root / name
     if Path(name).is_absolute() or ".." in Path(name).parts:
-        raise PolicyBundleError(f"{root / 'manifest.json'}: {field_path}.file {name!r} must be a file inside the bundle")
+        raise PolicyBundleError(f"{root / MANIFEST}: {field_path}.file {name!r} must be a file inside the bundle")
     if not path.is_file():
-        raise PolicyBundleError(f"{path}: missing (listed in manifest.json {field_path})")
-    got = _sha256(path)
+        raise PolicyBundleError(f"{path}: missing (listed in {MANIFEST} {field_path})")
+    got = sha256_file(path)
     if got != sha:
-        raise PolicyBundleError(f"{path}: sha256 {got} does not match manifest.json {field_path}.sha256 {sha}")
+        raise PolicyBundleError(f"{path}: sha256 {got} does not match {MANIFEST} {field_path}.sha256 {sha}")
     return path
 
 
@@ -161,15 +152,15 @@ class PolicyBundle:
     @classmethod
     def read(cls, path: str | Path) -> "PolicyBundle":
         root = Path(path)
-        mpath = root / "manifest.json"
+        mpath = root / MANIFEST
         if not mpath.is_file():
-            raise PolicyBundleError(f"{root}: not a model bundle (no manifest.json)")
+            raise PolicyBundleError(f"{root}: not a model bundle (no {MANIFEST})")
         try:
             m = json.loads(mpath.read_text(encoding="utf-8"))
         except (json.JSONDecodeError, UnicodeDecodeError) as e:
             raise PolicyBundleError(f"{mpath}: not valid JSON ({e})") from None
-        if not isinstance(m, dict) or m.get("format") != "gondola-bundle":
-            raise PolicyBundleError(f"{mpath}: format is not 'gondola-bundle'")
+        if not isinstance(m, dict) or m.get("format") != FORMAT:
+            raise PolicyBundleError(f"{mpath}: format is not {FORMAT!r}")
         graph = (m.get("graphs") or {}).get(GRAPH)
         section = m.get("policy")
         if graph is None or section is None:
@@ -238,13 +229,7 @@ class LotusPolicy:
             if len(orders) != self.spec.num_stages or not all(0 <= o < 4 for o in orders):
                 raise ValueError(f"orders: expected {self.spec.num_stages} values in 0..3, got {orders}")
         self.orders = orders
-        so = ort.SessionOptions()
-        so.log_severity_level = 3
-        if num_threads:
-            from gondola_rt.util.counts import check_count
-
-            so.intra_op_num_threads = check_count("LotusPolicy num_threads", num_threads)
-            so.inter_op_num_threads = 1
+        so = session_options(num_threads or None, what="LotusPolicy num_threads")
         try:
             self.session = ort.InferenceSession(str(self.bundle.graph_file), sess_options=so,
                                                 providers=list(providers or ["CPUExecutionProvider"]))

@@ -75,7 +75,7 @@ def episode_rng(task: str, seed: int) -> np.random.Generator:
 class SimContext:
     """What one worker keeps across episodes: the cell, the fusion and the envelope. `cameras`: the
     cell's cameras to render (default all); `device`: the ONNX execution provider of the bundle
-    planner and policy (`gondola_rt.planner.providers`; default: the planner's default, CPU for the policy)."""
+    planner and policy (`gondola_rt.bundle.providers`; default: the planner's default, CPU for the policy)."""
 
     def __init__(self, cell: str, fusion_threads: int = 0, planner: str = "oracle", policy: str = "geometric",
                  cameras: Sequence[str] | None = None, device: str | None = None) -> None:
@@ -109,7 +109,7 @@ class SimContext:
         # 'geometric' (built per episode), or the learned policy of a bundle, loaded once here
         self.lotus_policy = None
         if policy != "geometric":
-            from gondola_rt.planner.providers import check_session_providers, choose_providers
+            from gondola_rt.bundle.providers import check_session_providers, choose_providers
             from gondola_rt.policy.lotus import LotusPolicy
 
             choice = choose_providers(device) if device else None

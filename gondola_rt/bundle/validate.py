@@ -1,137 +1,24 @@
-"""Load a model bundle (docs/bundle.md): check everything, then create one session per graph.
+"""Read and check a model bundle's manifest (docs/bundle.md), each error naming its field path.
 
 Order: manifest.json parses → format and version → every field present and typed (the error
 names the field path, e.g. ``graphs.llm.sha256``) → the graph I/O the manifest declares agrees
 with the contract table (names, dtypes, ranks, the fixed sizes implied by the `llm`/`vision`/
-`sam2` sections) → every listed file exists inside the bundle and its sha256 matches. Only then
-are the onnxruntime sessions created, and each session's real inputs and outputs are compared
+`sam2` sections); then (`hashing`) every listed file exists inside the bundle and its sha256 matches. Only then
+are the onnxruntime sessions created (`sessions`), and each session's real inputs and outputs are compared
 with the manifest. Any failure is a `BundleError` naming the file, field, graph or tensor.
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
-from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Sequence
 
-from gondola_rt.planner.prompt import ChatTemplate
-from gondola_rt.planner.providers import CPU as CPU_PROVIDER
-from gondola_rt.planner.providers import ProviderChoice, ProviderReport, check_session_providers, choose_providers
-
-MANIFEST = "manifest.json"
-FORMAT = "gondola-bundle"
-SUPPORTED_VERSIONS = (2,)
-PRECISIONS = ("fp32", "fp16", "int8", "int4")
-PLANNER_GRAPHS = ("vision", "embed_tokens", "llm", "seg_proj", "sam2_encoder", "sam2_decoder")
-REQUIRED_SPECIAL_TOKENS = ("[SEG]", "<p>", "</p>", "<img>", "</img>", "<IMG_CONTEXT>")
-RESAMPLE = ("bicubic",)
-DTYPES = ("float32", "float16", "int64", "int32", "bool")
-# onnxruntime NodeArg.type -> manifest dtype
-_ORT_DTYPES = {"tensor(float)": "float32", "tensor(float16)": "float16", "tensor(int64)": "int64",
-               "tensor(int32)": "int32", "tensor(bool)": "bool", "tensor(double)": "float64",
-               "tensor(int8)": "int8", "tensor(uint8)": "uint8"}
-
-
-class BundleError(ValueError):
-    """A bundle that cannot be used; the message names the file/field/graph/tensor and why."""
-
-
-# ----------------------------------------------------------------------------------------------
-# the manifest's typed form
-
-Dim = int | str  # a fixed size, or the name of a dynamic axis
-
-
-@dataclass(frozen=True)
-class TensorSpec:
-    name: str
-    dtype: str
-    shape: tuple[Dim, ...]
-
-    def describe(self) -> str:
-        return f"{self.name} {self.dtype} [{','.join(map(str, self.shape))}]"
-
-
-@dataclass(frozen=True)
-class FileRef:
-    file: str
-    sha256: str
-
-
-@dataclass(frozen=True)
-class GraphSpec:
-    name: str
-    file: str
-    sha256: str
-    precision: str
-    inputs: tuple[TensorSpec, ...]
-    outputs: tuple[TensorSpec, ...]
-    external_data: tuple[FileRef, ...] = ()
-
-    def files(self) -> tuple[FileRef, ...]:
-        return (FileRef(self.file, self.sha256),) + self.external_data
-
-
-@dataclass(frozen=True)
-class LLMSpec:
-    num_layers: int
-    num_kv_heads: int
-    head_dim: int
-    hidden_size: int
-    vocab_size: int
-
-
-@dataclass(frozen=True)
-class VisionSpec:
-    image_size: int
-    num_image_tokens: int
-    max_llm_views: int
-    mean: tuple[float, float, float]
-    std: tuple[float, float, float]
-    resample: str = "bicubic"
-
-
-@dataclass(frozen=True)
-class Sam2Spec:
-    image_size: int
-    hidden_dim: int
-    embed_size: int
-    mask_size: int
-    mean: tuple[float, float, float]
-    std: tuple[float, float, float]
-    resample: str = "bicubic"
-
-
-@dataclass(frozen=True)
-class Manifest:
-    format: str
-    format_version: int
-    quant: str
-    graphs: Mapping[str, GraphSpec]
-    tokenizer: FileRef
-    special_tokens: Mapping[str, int]
-    chat_template: ChatTemplate
-    stop_token_ids: tuple[int, ...]
-    llm: LLMSpec
-    vision: VisionSpec
-    sam2: Sam2Spec
-    actions: tuple[str, ...]
-    created_by: str = ""
-    source: Mapping[str, Any] = field(default_factory=dict)
-    parity: str | None = None
-
-    def files(self) -> tuple[FileRef, ...]:
-        out: list[FileRef] = []
-        for g in self.graphs.values():
-            out += g.files()
-        return tuple(out) + (self.tokenizer,)
-
-
-# ----------------------------------------------------------------------------------------------
-# parsing with field paths
+from gondola_rt.bundle.schema import (
+    DTYPES, FORMAT, MANIFEST, PLANNER_GRAPHS, PRECISIONS, REQUIRED_SPECIAL_TOKENS, RESAMPLE, SUPPORTED_VERSIONS,
+    BundleError, ChatTemplate, Dim, FileRef, GraphSpec, LLMSpec, Manifest, Sam2Spec, TensorSpec, VisionSpec,
+)
 
 
 def _err(path: str, msg: str) -> BundleError:
@@ -396,7 +283,6 @@ def read_manifest(bundle: str | Path) -> Manifest:
         raise BundleError(str(e).replace(f"{MANIFEST}:", f"{path}:", 1)) from None
 
 
-# ----------------------------------------------------------------------------------------------
 # the contract table (docs/bundle.md, "Graph I/O")
 
 _D = None  # a dynamic axis in the contract: the manifest must name it, not fix it
@@ -452,170 +338,3 @@ def check_contract(m: Manifest) -> None:
                     if w is not _D and h != w:
                         raise _err(f"{path}.shape[{ax}]", f"{name}: axis {ax} must be {w} (the contract table "
                                    f"of docs/bundle.md with the manifest's llm/vision/sam2 sizes), got {h!r}")
-
-
-# ----------------------------------------------------------------------------------------------
-# files
-
-
-def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while b := f.read(chunk):
-            h.update(b)
-    return h.hexdigest()
-
-
-def verify_files(root: Path, m: Manifest) -> None:
-    """Every listed file exists in the bundle and matches its sha256; no unlisted external data."""
-    for ref in m.files():
-        p = root / ref.file
-        if not p.is_file():
-            raise BundleError(f"{p}: missing (listed in {MANIFEST})")
-        got = sha256_file(p)
-        if got != ref.sha256:
-            raise BundleError(f"{p}: sha256 mismatch: the manifest says {ref.sha256}, the file has {got} "
-                              "(corrupt or changed after export)")
-    if m.parity is not None and not (root / m.parity).is_file():
-        raise BundleError(f"{root / m.parity}: missing (listed in {MANIFEST} as parity)")
-    # external data beside a graph that the manifest does not list would load unchecked
-    listed = {PurePosixPath(r.file).as_posix() for r in m.files()}
-    for g in m.graphs.values():
-        for p in (root / g.file).parent.glob(PurePosixPath(g.file).name + ".*"):
-            rel = p.relative_to(root).as_posix()
-            if p.is_file() and rel not in listed:
-                raise BundleError(f"{p}: external data of graph {g.name!r} not listed in {MANIFEST} "
-                                  f"(graphs.{g.name}.external_data), so it cannot be checked")
-
-
-# ----------------------------------------------------------------------------------------------
-# sessions
-
-
-def _ort_dims(shape: Sequence[Any]) -> tuple[Any, ...]:
-    return tuple(d if isinstance(d, int) else None for d in shape)
-
-
-def check_session_io(graph: GraphSpec, session: Any) -> None:
-    """The session's real inputs/outputs against the manifest's (names, dtypes, ranks, fixed dims)."""
-    for role, declared, real in (("input", graph.inputs, session.get_inputs()), ("output", graph.outputs,
-                                                                                  session.get_outputs())):
-        real_by = {a.name: a for a in real}
-        names = {t.name for t in declared}
-        missing = [t.name for t in declared if t.name not in real_by]
-        extra = [a.name for a in real if a.name not in names]
-        if missing or extra:
-            parts = ([f"the manifest lists {', '.join(missing)} that the graph does not have"] if missing else []) + (
-                [f"the graph has {', '.join(extra)} that the manifest does not list"] if extra else [])
-            raise BundleError(f"{graph.file}: graph {graph.name!r} {role}s: {'; '.join(parts)}")
-        for t in declared:
-            a = real_by[t.name]
-            dtype = _ORT_DTYPES.get(a.type, a.type)
-            where = f"{graph.file}: graph {graph.name!r} {role} {t.name!r}"
-            if dtype != t.dtype:
-                raise BundleError(f"{where}: dtype is {dtype} in the graph, {t.dtype} in the manifest")
-            dims = _ort_dims(a.shape)
-            if len(dims) != len(t.shape):
-                raise BundleError(f"{where}: rank {len(dims)} in the graph {list(a.shape)}, {len(t.shape)} in the "
-                                  f"manifest {list(t.shape)}")
-            for ax, (g_dim, m_dim) in enumerate(zip(dims, t.shape)):
-                if g_dim is None:
-                    continue  # dynamic in the graph: accepts what the manifest fixes or names
-                if isinstance(m_dim, str):
-                    raise BundleError(f"{where}: axis {ax} is fixed to {g_dim} in the graph but dynamic ({m_dim!r}) "
-                                      "in the manifest")
-                if g_dim != m_dim:
-                    raise BundleError(f"{where}: axis {ax} is {g_dim} in the graph, {m_dim} in the manifest")
-
-
-@dataclass
-class Bundle:
-    path: Path
-    manifest: Manifest
-    sessions: dict[str, Any]  # graph name -> onnxruntime.InferenceSession
-    providers: ProviderChoice
-    # graph name -> {Rust op: nodes} run in place of onnxruntime's (gondola_rt/planner/cpu_kernels/)
-    cpu_kernels: dict[str, dict[str, int]] = field(default_factory=dict)
-
-    def session(self, graph: str) -> Any:
-        try:
-            return self.sessions[graph]
-        except KeyError:
-            raise BundleError(f"{self.path}: no session for graph {graph!r} (loaded: {', '.join(self.sessions)})") from None
-
-    def provider_report(self) -> ProviderReport:
-        return ProviderReport(self.providers.providers, self.providers.source,
-                              {g: tuple(s.get_providers()) for g, s in self.sessions.items()}, dict(self.cpu_kernels))
-
-    def file(self, name: str) -> Path:
-        return self.path / name
-
-
-# Graphs run once per planning step on large images: onnxruntime's CPU arena keeps their peak
-# activations (SAM2 encoder at 3x1024 px: ~3 GB after two runs, growing) for the life of the
-# session; without it the memory is returned after each run at no measured speed cost
-# (docs/benchmarks.md, "Planner"). The decode loop's graphs keep the arena.
-NO_ARENA_GRAPHS = frozenset({"vision", "sam2_encoder"})
-
-
-def session_options(num_threads: int | None = None, *, mem_arena: bool = True) -> Any:
-    import onnxruntime as ort
-
-    so = ort.SessionOptions()
-    so.enable_cpu_mem_arena = mem_arena
-    if num_threads is not None:
-        from gondola_rt.util.counts import check_count
-
-        so.intra_op_num_threads = check_count("num_threads (onnxruntime intra-op threads)", num_threads)
-        so.inter_op_num_threads = 1
-    so.log_severity_level = 3  # errors only: the TracerWarning-style noise is not the user's business
-    return so
-
-
-def load_bundle(
-    path: str | Path,
-    *,
-    providers: str | Sequence[str] | None = None,
-    num_threads: int | None = None,
-    graphs: Sequence[str] | None = None,
-    cpu_kernels: bool | str | None = None,
-) -> Bundle:
-    """Check the bundle at `path` (module docstring), then create one session per graph
-    (all listed graphs, or just `graphs`). On the CPU execution provider an int4 graph's decode
-    runs the Rust kernels (gondola_rt/planner/cpu_kernels/) at the level `cpu_kernels` names
-    (True: layers, False: off, or "layers" / "matmul" / "off"); None: GONDOLA_CPU_KERNELS's level
-    wherever this CPU has the kernels' fast path, off elsewhere."""
-    root = Path(path)
-    m = read_manifest(root)
-    verify_files(root, m)
-    wanted = list(m.graphs) if graphs is None else list(graphs)
-    for g in wanted:
-        if g not in m.graphs:
-            raise BundleError(f"{root / MANIFEST}: graphs.{g}: missing (asked to load it)")
-    choice = choose_providers(providers)
-    import onnxruntime as ort
-
-    from gondola_rt.planner.cpu_kernels import rewrite
-
-    level = rewrite.level_of(cpu_kernels) if choice.providers[0] == CPU_PROVIDER else "off"
-    sessions: dict[str, Any] = {}
-    swapped: dict[str, dict[str, int]] = {}
-    for g in wanted:
-        spec = m.graphs[g]
-        so = session_options(num_threads, mem_arena=g not in NO_ARENA_GRAPHS)
-        source: str | bytes = str(root / spec.file)
-        if level != "off" and spec.precision == "int4":
-            sg = rewrite.swapped_graph(root / spec.file, level)
-            if sg is not None:
-                source, swapped[g] = sg.model, sg.ops
-                rewrite.register(so)
-            del sg
-        try:
-            sess = ort.InferenceSession(source, sess_options=so, providers=list(choice.providers))
-        except Exception as e:  # onnxruntime raises its own Fail/InvalidGraph/... types
-            raise BundleError(f"{root / spec.file}: onnxruntime cannot load graph {g!r}: {e}") from None
-        del source  # a swapped graph's bytes: onnxruntime holds its own copy now
-        check_session_io(spec, sess)
-        check_session_providers(choice, g, sess.get_providers())
-        sessions[g] = sess
-    return Bundle(root, m, sessions, choice, swapped)
