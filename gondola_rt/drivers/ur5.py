@@ -35,6 +35,9 @@ What it does, in order:
   connection), `setTcp` again and re-arm the watchdog with the next motion.
 * **Ctrl-C / exceptions**: as a context manager, any exception stops the arm (`stopL`), ends the
   script (`stopScript`) and disconnects; `close()` does the same on a normal exit.
+* **teach_mode()** (a context manager): free-drive for recording demonstrations by hand
+  (`teachMode()`), with the watchdog armed and kicked, moves refused, and `endTeachMode()` on
+  every exit (falling back to ending the control script, which ends free-drive too).
 * **dry_run=True**: connects read-only (live state from `RTDEReceiveInterface`), checks every target
   exactly as above, and logs the commands it would send (`dry_run_log`) instead of moving. As
   the arm stays where it is, the step limit is checked from the last target it would have sent
@@ -46,6 +49,7 @@ bounded by `call_timeout`: a call that does not return marks the driver faulted 
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import queue
@@ -55,7 +59,7 @@ import threading
 import time
 from concurrent.futures import Future
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -365,6 +369,7 @@ class UR5Arm:
         self._last_ts_change = time.monotonic()
         self._stop_seen_at: float | None = None
         self._closed = False
+        self._teaching = False  # inside teach_mode(): free-drive, no moves
         self._worker = _Worker("ur5-rtde", idle=self._keepalive, idle_period=min(self._kick_period, 0.05))
         if connect:
             self.connect()
@@ -479,6 +484,10 @@ class UR5Arm:
 
     def joints(self) -> NDArray[np.float64]:
         return np.asarray(self._require_receive().getActualQ(), dtype=np.float64)
+
+    def joint_velocities(self) -> NDArray[np.float64]:
+        """getActualQd: rad/s."""
+        return np.asarray(self._require_receive().getActualQd(), dtype=np.float64)
 
     def ur_tcp_pose(self) -> NDArray[np.float64]:
         """getActualTCPPose: [x y z rx ry rz] with the cell's TCP offset.
@@ -604,6 +613,8 @@ class UR5Arm:
             return True
         if self.fault is not None:
             return self._fail(f"not moving: the arm is faulted ({self.fault}); call recover()")
+        if self._teaching:
+            return self._fail("not moving: the arm is in teach mode (free-drive); leave teach_mode() first")
         try:
             return self._move(target, v, a)
         except KeyboardInterrupt:
@@ -755,6 +766,72 @@ class UR5Arm:
         except Exception as e:
             log.warning("UR5 %s: stop failed: %s", self.host, e)
 
+    # --- free-drive -----------------------------------------------------------------------------
+    @property
+    def teaching(self) -> bool:
+        return self._teaching
+
+    @contextlib.contextmanager
+    def teach_mode(self, watchdog_hz: float = 2.0) -> Iterator["UR5Arm"]:
+        """Free-drive for hand guiding (ur_rtde `teachMode()`), always left on exit (`endTeachMode()`),
+        on Ctrl-C and on errors too. The watchdog is armed first (at `watchdog_hz`: a recorder's
+        camera work can hold this process for longer than a move's 1/watchdog_hz), so a hung or
+        dead process makes the controller stop the program, which ends free-drive. Moves are
+        refused meanwhile; afterwards the watchdog is back at the driver's rate."""
+        if self.dry_run:
+            raise URError("teach mode needs a live connection: not in a dry run")
+        if self.fault is not None or self._control is None:
+            raise URError(f"cannot enter teach mode: {self.fault or 'the control interface is not connected'}; "
+                          "call recover() or check the robot on the pendant")
+        st = self._status()
+        if not st.ok:
+            raise URError(f"cannot enter teach mode: the robot is not ready [{st.describe()}]")
+        hz = min(float(watchdog_hz), self.watchdog_hz) if self.watchdog_hz > 0 else float(watchdog_hz)
+        if hz > 0:
+            if not self._send("setWatchdog", hz):
+                raise URError(f"setWatchdog({hz:g}) was refused [{self._status().describe()}]")
+            self._watchdog_armed = True
+            self._last_kick = time.monotonic()
+        self._teaching = True
+        try:
+            if not self._send("teachMode"):
+                raise URError(f"teachMode() was refused by the controller [{self._status().describe()}]")
+            log.warning("UR5 %s: teach mode (free-drive) on: the arm can be moved by hand", self.host)
+            yield self
+        finally:
+            self._end_teach_mode()
+            if hz > 0 and self.watchdog_hz > 0 and self.fault is None:
+                try:
+                    self._send("setWatchdog", self.watchdog_hz)
+                except Exception as e:
+                    log.warning("UR5 %s: setting the watchdog back to %g Hz failed: %s", self.host, self.watchdog_hz, e)
+
+    def _end_teach_mode(self) -> None:
+        """endTeachMode(); when that fails, end the control script (which ends free-drive); when
+        ur_rtde cannot be used, the dashboard's `stop`. Never raises; a second Ctrl-C does not
+        skip the fallbacks."""
+        ended = False
+        for attempt in range(2):
+            try:
+                if self._control is not None and not self._lost and self._worker.stuck is None:
+                    ended = bool(self._call("endTeachMode", self._control.endTeachMode, timeout=3.0))
+                break
+            except KeyboardInterrupt:
+                log.warning("UR5 %s: Ctrl-C while leaving teach mode; still leaving it", self.host)
+            except Exception as e:
+                log.warning("UR5 %s: endTeachMode failed: %s", self.host, e)
+                break
+        self._teaching = False
+        if ended:
+            log.warning("UR5 %s: teach mode off", self.host)
+            return
+        log.error("UR5 %s: endTeachMode did not complete; ending the control script to end free-drive", self.host)
+        if self._control is not None and not self._lost and self._worker.stuck is None:
+            self._end_script()
+        else:
+            self._dashboard_stop()
+        self.fault = self.fault or "teach mode could not be left normally; the control script was ended: call recover()"
+
     # --- recovery -----------------------------------------------------------------------------
     def recover(self, timeout: float = 30.0) -> URStatus:
         """The documented recovery path, only when asked: popup, unlock (>= 5 s), power, re-upload, setTcp."""
@@ -862,6 +939,8 @@ class UR5Arm:
             return
         self._closed = True
         try:
+            if self._teaching:
+                self._end_teach_mode()
             if self._control is not None and not self._lost and self._worker.stuck is None:
                 try:
                     if self._call("isProgramRunning", self._control.isProgramRunning, timeout=2.0):

@@ -26,8 +26,8 @@ It serves, on 127.0.0.1 only, the three interfaces `rtde_control.RTDEControlInte
   Commands: MOVEJ 1, MOVEJ_IK 2, MOVEL 3, MOVEL_FK 4, SPEED_STOP 15, SERVO_STOP 16, SET_PAYLOAD 17,
   SET_TCP 29, GET_INVERSE_KINEMATICS_ARGS 30, PROTECTIVE_STOP 31, STOPL 33, STOPJ 34,
   SET_WATCHDOG 35, IS_POSE/JOINTS_WITHIN_SAFETY_LIMITS 36/37, GET_TCP_OFFSET 40,
-  GET_FORWARD_KINEMATICS 43/44, GET_INVERSE_KINEMATICS_DEFAULT 46, IS_STEADY 47, STOP_SCRIPT 255
-  (the ids of ur_rtde's `rtde.h`); any other id is recorded as unsupported and answered `done`, as
+  GET_FORWARD_KINEMATICS 43/44, GET_INVERSE_KINEMATICS_DEFAULT 46, IS_STEADY 47, TEACH_MODE 18,
+  END_TEACH_MODE 19, STOP_SCRIPT 255 (the ids of ur_rtde's `rtde.h`); any other id is recorded as unsupported and answered `done`, as
   the real script does for ids it has no branch for. Any other program runs for 0.1 s and ends.
 
 The arm: a UR5 (CB3, PolyScope 3.15 by default, so ur_rtde runs at 125 Hz) whose joints follow the
@@ -39,6 +39,14 @@ with the commands as motor targets; a tracking error over 0.08 rad — the arm i
 protective stop, as on the real arm). The RTDE watchdog (`rtde_set_watchdog` via SET_WATCHDOG)
 stops the program and the arm when `input_int_register_<offset>` gets no update in 1/f s.
 
+Teach mode (free-drive), as URScript's `teach_mode()` / `end_teach_mode()`: the arm follows a
+hand instead of the program. The control channel's `hand_move` (joints, speed) moves it as a hand
+would, and only in teach mode (an arm in position control holds against a hand: refused). Ending
+the program in any way (stop script, a new program, the watchdog, a protective stop) ends teach
+mode; the arm then holds where the hand left it. A motion command in teach mode is a runtime error
+that stops the program (emulator choice: the manual says only that the arm cannot follow a
+trajectory in this mode).
+
 Faults (control channel): `protective_stop`, `emergency_stop`, `drop_connection` now or when the
 running motion reaches a fraction of its path; `release_estop`. A protective stop halts the arm
 (fast deceleration), stops the program and shows a popup; `unlock protective stop` clears it. An
@@ -49,7 +57,7 @@ new ones (`refuse_s` seconds, or until `reset`).
 Control channel: JSON lines on an ephemeral 127.0.0.1 port, printed as the first stdout line
 (`UR-EMULATOR READY control=<port> ...`). Commands: ping, state, log, counters, program_text,
 reset (also restores the startup settings), inject, release_estop, set (remote_control,
-unlock_delay, polyscope), shutdown. `URControllerEmulatorProcess` (below) runs the emulator as a
+unlock_delay, polyscope), hand_move, shutdown. `URControllerEmulatorProcess` (below) runs the emulator as a
 subprocess and talks to it. It must be a separate process: ur_rtde's constructors hold the GIL
 while they wait for the controller, so an in-process Python server would deadlock.
 
@@ -462,6 +470,8 @@ class Controller:
         self.last_program_text: str | None = None
         self.loaded_program: str | None = None
         self.motion: Motion | None = None
+        self.teach_mode = False
+        self.hand: Motion | None = None  # the hand moving the arm in teach mode
         self.in_int = [0] * 48
         self.in_double = [0.0] * 48
         self.in_bits = [0, 0]
@@ -563,6 +573,7 @@ class Controller:
                 "safety_mode": SAFETY_MODES[self.safety_mode], "safety_status_bits": SAFETY_BITS.get(self.safety_mode, 0),
                 "runtime_state": self.runtime_state, "program_running": self.program_running,
                 "program": None if self.program is None else self.program.name,
+                "teach_mode": self.teach_mode, "hand_moving": self.hand is not None,
                 "moving": m is not None, "motion": None if m is None else {
                     "kind": m.kind, "s": m.s, "target": m.target, "stopping": m.stop_decel is not None,
                     "stop_reason": m.stop_reason},
@@ -601,8 +612,27 @@ class Controller:
             self.motion.stop_within(0.15, f"program stopped: {why}")
         if self.program is not None:
             self.log.add("events", event="program_stopped", name=self.program.name, why=why)
+        if self.teach_mode:
+            self.set_teach_mode(False, f"program stopped: {why}")
         self.runtime_state = STOPPED
         self.watchdog = None
+
+    def set_teach_mode(self, on: bool, why: str) -> None:
+        self.teach_mode = on
+        if not on and self.hand is not None:
+            self.hand = None  # the arm holds where the hand left it
+        self.q_cmd = self.q.copy()
+        self.log.add("events", event="teach_mode" if on else "end_teach_mode", why=why)
+
+    def hand_move(self, joints: Sequence[float], speed: float = 0.5, accel: float = 2.0) -> None:
+        """A hand pushing the arm towards `joints` (a joint-space line at `speed` rad/s)."""
+        with self.lock:
+            if not self.teach_mode:
+                raise RuntimeError("the arm is not in teach mode (free-drive): in position control it holds "
+                                   "against a hand")
+            self.hand = plan_movej(self.q_cmd, joints, float(speed), float(accel), "hand")
+            self.hand.sd = 0.0
+            self.log.add("events", event="hand_move", target=list(map(float, joints)))
 
     def script_error(self, msg: str) -> None:
         self.errors.append(msg)
@@ -726,6 +756,10 @@ class Controller:
                     self.script_error(str(e))
             q_prev_cmd = self.q_cmd
             m = self.motion
+            if self.hand is not None:
+                self.q_cmd = self.hand.step(dt)
+                if self.hand.done:
+                    self.hand = None
             if m is not None:
                 self.q_cmd = m.step(dt)
                 for trig in list(self.triggers):
@@ -877,6 +911,9 @@ class RtdeControlScript:
         name = CMD_NAMES.get(cmd, f"UNKNOWN_{cmd}")
         args: dict[str, Any] = {}
         keep = True
+        if cmd in (1, 2, 3, 4) and ctrl.teach_mode:
+            ctrl.log.add("commands", cmd=cmd, name=name, args={"refused": "teach mode"})
+            raise ScriptError(f"{name.lower()}: the arm is in teach mode and cannot follow a trajectory")
         if cmd in (1, 2, 3, 4):
             x = self.d(ctrl, 0, 6)
             v, a = self.d(ctrl, 6), self.d(ctrl, 7)
@@ -967,6 +1004,10 @@ class RtdeControlScript:
         elif cmd == 17:
             ctrl.payload = float(self.d(ctrl, 0))
             entry["args"] = {"mass": ctrl.payload, "cog": self.d(ctrl, 1, 3)}
+        elif cmd == 18:  # teach_mode()
+            ctrl.set_teach_mode(True, "teach_mode()")
+        elif cmd == 19:  # end_teach_mode()
+            ctrl.set_teach_mode(False, "end_teach_mode()")
         elif cmd == 255:
             keep = False
         else:
@@ -1435,6 +1476,9 @@ class Emulator:
         if cmd == "release_estop":
             c.release_estop()
             return True
+        if cmd == "hand_move":
+            c.hand_move(kw["joints"], kw.get("speed", 0.5), kw.get("accel", 2.0))
+            return True
         if cmd == "set":
             with c.lock:
                 for k in ("remote_control", "unlock_delay"):
@@ -1623,6 +1667,10 @@ class URControllerEmulatorProcess:
 
     def release_estop(self) -> None:
         self.call("release_estop")
+
+    def hand_move(self, joints: Sequence[float], speed: float = 0.5, accel: float = 2.0) -> None:
+        """Move the arm as a hand would (teach mode only; the emulator refuses otherwise)."""
+        self.call("hand_move", joints=list(map(float, joints)), speed=float(speed), accel=float(accel))
 
     def stop(self, timeout: float = 5.0) -> None:
         if self.proc is None:
