@@ -163,7 +163,7 @@ def check_agree(name: str, rust: dict, ref: dict, what: str) -> None:
 
 def bench_scene(name: str, repeat: int, bandwidth: float) -> dict:
     from gondola_rt import _core
-    from gondola_rt.scenes import make_scene
+    from gondola_rt.fusion.scenes import make_scene
 
     import fusion_reference as ref
 

@@ -349,6 +349,34 @@ def _add_data(sub: "argparse._SubParsersAction") -> None:
     dsub.add_parser("split", help="list the training split's variations")
     k = dsub.add_parser("keysteps", help="the keystep indices of a recorded episode (--sim --record)")
     k.add_argument("data_dir", metavar="DIR", help="one episode directory (with episode.jsonl)")
+    rd = dsub.add_parser("record-demo", help="record a demonstration on the real cell: the UR5 in free-drive, "
+                         "moved by hand; o/c + Enter work the gripper, q + Enter ends")
+    rd.add_argument("--out", dest="demo_out", required=True, metavar="DIR", help="the recording folder (new)")
+    rd.add_argument("--instruction", dest="demo_instruction", required=True, metavar="TEXT",
+                    help="the task's instruction, as the planner will be given it")
+    rd.add_argument("--task", dest="demo_task", metavar="NAME", help="a task name for the dataset (default: demo)")
+    rd.add_argument("--cell", dest="demo_cell", metavar="NAME|PATH", help="the cell file (default: d435x3)")
+    rd.add_argument("--host", dest="demo_host", metavar="IP", help="the robot controller (default: the cell file's)")
+    rd.add_argument("--gripper-host", dest="demo_gripper_host", metavar="IP",
+                    help="the RG6 Compute Box (default: the cell file's)")
+    rd.add_argument("--gripper-port", dest="demo_gripper_port", type=int, metavar="P",
+                    help="the Compute Box's Modbus port (default: the cell file's)")
+    rd.add_argument("--rate", dest="demo_rate", type=float, default=20.0, metavar="HZ",
+                    help="arm samples per second for the keystep detector (default: %(default)s)")
+    rd.add_argument("--gripper", dest="demo_gripper", choices=["keys", "external"], default="keys",
+                    help="keys: o/c commands here; external: the operator's pendant, read over Modbus (default: keys)")
+    fd = dsub.add_parser("from-demo", help="turn a recorded demonstration into the datasets (added to DATASET)")
+    fd.add_argument("demo_dir", metavar="DIR", help="a record-demo folder")
+    fd.add_argument("--masks", dest="demo_masks", metavar="FILE",
+                    help="COCO-style annotations of the keystep images (RLE, polygons or boxes per phrase and view)")
+    fd.add_argument("--plans", dest="demo_plans", metavar="FILE",
+                    help="JSON list of plans, one per keystep segment (default: the instruction read as plans)")
+    fd.add_argument("--out", dest="demo_out", metavar="DATASET", help="the dataset folder (created, or added to)")
+    fd.add_argument("--task", dest="demo_task", metavar="NAME", help="the task name (default: the recording's)")
+    fd.add_argument("--long-pairs", dest="demo_long_pairs", type=int, metavar="N",
+                    help="pseudo long-horizon pairs over the folder's episodes (default: one per episode)")
+    fd.add_argument("--export-frames", dest="demo_export", metavar="FOLDER",
+                    help="only write the keystep images k<NN>_<view>.png and a COCO template to annotate")
 
     def run(args: argparse.Namespace) -> int:
         from gondola_rt.commands import data as data_command

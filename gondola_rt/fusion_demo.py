@@ -7,7 +7,7 @@ import time
 import numpy as np
 
 from gondola_rt.fusion import Fusion, FusionParams
-from gondola_rt.scenes import make_scene
+from gondola_rt.fusion.scenes import make_scene
 
 LABEL_NAMES = {0: "obstacle", 1: "robot (gripper)", 2: "object", 3: "target location"}
 

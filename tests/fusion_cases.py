@@ -6,7 +6,7 @@ from __future__ import annotations
 import functools
 
 import fusion_reference as ref
-from gondola_rt.scenes import make_scene
+from gondola_rt.fusion.scenes import make_scene
 
 
 @functools.lru_cache(maxsize=None)

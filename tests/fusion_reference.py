@@ -359,7 +359,7 @@ def fuse(
 
 
 def fuse_scene(scene, params: FuseParams | None = None, seed: int = 0, with_robot: bool = True) -> dict:
-    """`fuse` on a `gondola_rt.scenes.Scene` (its own box and table height unless `params` given)."""
+    """`fuse` on a `gondola_rt.fusion.scenes.Scene` (its own box and table height unless `params` given)."""
     if params is None:
         params = FuseParams(scene.workspace_min, scene.workspace_max, scene.table_height)
     inputs = scene.fuse_inputs()

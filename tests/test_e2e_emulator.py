@@ -220,7 +220,7 @@ def test_live_dry_run_on_realsense_frames_logs_the_poses_and_sends_nothing(emu, 
     from gondola_rt import robot_run
     from gondola_rt.cell import save_cell
     from gondola_rt.interfaces import Plan
-    from gondola_rt.scenes import make_scene
+    from gondola_rt.fusion.scenes import make_scene
 
     cell, _ = world()  # the scene's three cameras, serials of the software devices
     # the scene's objects lie at -x; the cell's robot faces +x: turn the scene's world by 180 deg

@@ -12,7 +12,7 @@ from fusion_cases import cached_scene, default_params, reference_fuse
 from hypothesis import Phase, given, settings
 from hypothesis import strategies as st
 
-from gondola_rt.scenes import transform_scene
+from gondola_rt.fusion.scenes import transform_scene
 
 # No shrinking: scenes come from a small cached set, and shrinking re-fuses them for minutes.
 PROPERTY = settings(max_examples=8, deadline=None, phases=[Phase.explicit, Phase.reuse, Phase.generate])

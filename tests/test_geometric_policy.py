@@ -333,7 +333,7 @@ def test_ac1_continues_the_primitive_instead_of_restarting():
 def test_grasp_on_a_fused_rendered_scene(seed):
     """Ray-cast RGB-D of three cameras -> Rust fusion -> grasp: the pose matches the true box."""
     import gondola_rt._core as core
-    import gondola_rt.scenes as scenes
+    import gondola_rt.fusion.scenes as scenes
     sc = scenes.make_scene("d435x3", seed)
     fuser = core.Fuser(sc.workspace_min, sc.workspace_max, sc.table_height, robot=core.RobotModel(**sc.robot_arrays()))
     c = fuser.fuse(**sc.fuse_inputs())

@@ -1,6 +1,6 @@
 """The RealSense driver on software devices: the real pyrealsense2 syncer, filters and rs.align run.
 
-The scene is `gondola_rt.scenes.make_scene("d435x3")`, ray-cast per camera from the depth imager's
+The scene is `gondola_rt.fusion.scenes.make_scene("d435x3")`, ray-cast per camera from the depth imager's
 pose (depth intrinsics differ from colour ones; depth→colour is 15 mm plus a 0.5° rotation) and from
 the colour pose. What software devices cannot do is in tests/peers/realsense_soft.py's docstring
 (no `rs.pipeline` on them, so the driver's injectable source is used).
@@ -27,7 +27,7 @@ from gondola_rt.drivers.realsense import (
     list_cameras,
 )
 from gondola_rt.interfaces import FrameTimeout, Observation
-from gondola_rt.scenes import make_scene
+from gondola_rt.fusion.scenes import make_scene
 from peers.realsense_soft import SoftCameraSpec, SoftRig, d435_color_from_depth, render_rgbd
 
 H, W = 480, 640

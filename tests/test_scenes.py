@@ -1,4 +1,4 @@
-"""The synthetic scenes (gondola_rt.scenes) and the numpy reference checked against exact geometry.
+"""The synthetic scenes (gondola_rt.fusion.scenes) and the numpy reference checked against exact geometry.
 
 These run without the Rust core: they are what makes the reference trustworthy.
 """
@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from fusion_cases import cached_scene, default_params, reference_fuse
 
-from gondola_rt import scenes
-from gondola_rt.scenes import make_scene, render_view, transform_scene
+from gondola_rt.fusion import scenes
+from gondola_rt.fusion.scenes import make_scene, render_view, transform_scene
 
 LAYOUTS = {"d435x3": (3, 480, 640), "gembench4": (4, 256, 256)}
 

@@ -1,4 +1,5 @@
-"""`gondola-rt data build|validate|stats|show|split|keysteps`: the training datasets (docs/datasets.md).
+"""`gondola-rt data build|validate|stats|show|split|keysteps|record-demo|from-demo`: the training
+datasets (docs/datasets.md); record-demo and from-demo live in `gondola_rt.commands.demo`.
 
 Exit status: 0 done (validate: the folder is valid), 1 failed (validate: problems found, one a
 line; build: no episode succeeded), 2 bad options, 130 interrupted (build: rerun to resume).
@@ -112,8 +113,24 @@ def split(args: argparse.Namespace) -> int:
 
 
 def keysteps(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from gondola_rt.data.demo_record import TRAJECTORY
     from gondola_rt.data.keysteps import keysteps_of_recording
 
+    if (Path(args.data_dir) / TRAJECTORY).is_file():  # a record-demo folder: keysteps of its dense trajectory
+        from gondola_rt.data.from_demo import DemoConvertError, load_demo
+
+        try:
+            demo = load_demo(args.data_dir)
+        except DemoConvertError as e:
+            print(f"gondola-rt data keysteps: {e}", file=sys.stderr)
+            return 1
+        for k, i in enumerate(demo.kept):
+            f = demo.frames[i]
+            print(f"k{k:02d} step {f.step} at {f.time:.2f} s ({f.event}, gripper {'open' if f.gripper_open else 'closed'})")
+        print(f"{len(demo.kept)} keysteps, {len(demo.kept) - 1} segment(s): a plan file lists one plan per segment")
+        return 0
     try:
         keys = keysteps_of_recording(args.data_dir)
     except (FileNotFoundError, ValueError) as e:
@@ -123,7 +140,20 @@ def keysteps(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"build": build, "validate": validate, "stats": stats, "show": show, "split": split, "keysteps": keysteps}
+def record_demo(args: argparse.Namespace) -> int:
+    from gondola_rt.commands.demo import record
+
+    return record(args)
+
+
+def from_demo(args: argparse.Namespace) -> int:
+    from gondola_rt.commands.demo import from_demo as run_from_demo
+
+    return run_from_demo(args)
+
+
+COMMANDS = {"build": build, "validate": validate, "stats": stats, "show": show, "split": split, "keysteps": keysteps,
+            "record-demo": record_demo, "from-demo": from_demo}
 
 
 def run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:

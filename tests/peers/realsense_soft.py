@@ -16,7 +16,7 @@ stands in for `rs.context()` (its `query_devices()` returns the real software de
 intrinsics and extrinsics on the profiles, the post-processing filters, `rs.align` — is the real
 library.
 
-`render_rgbd` ray-casts a `gondola_rt.scenes` scene twice: depth from the depth imager's pose (the
+`render_rgbd` ray-casts a `gondola_rt.fusion.scenes` scene twice: depth from the depth imager's pose (the
 colour pose times colour_from_depth) with the depth intrinsics, colour (and the ground-truth depth
 that alignment must reproduce) from the colour pose.
 """
@@ -31,7 +31,7 @@ import numpy as np
 import pyrealsense2 as rs
 
 from gondola_rt.drivers.realsense import CameraError, CameraStream
-from gondola_rt.scenes import render_view
+from gondola_rt.fusion.scenes import render_view
 
 D435_NAME = "Intel RealSense D435"
 
