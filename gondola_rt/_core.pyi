@@ -1,14 +1,18 @@
 """Type stubs for the Rust extension `gondola_rt._core` (built from `rust_core/`)."""
 
-from typing import Optional, Sequence
+from typing import Optional, Sequence, TypeAlias
 
 import numpy as np
 from numpy.typing import NDArray
 
+from gondola_rt import errors as _errors
+
 __version__: str
 
-class FusionError(Exception):
-    """Raised for internal failures of the fusion core that are not bad input."""
+# The fusion functions raise it for bad input (naming the array or argument) and for internal
+# failures; ptv3_indices raises gondola_rt.errors.PolicyError. Both are ValueErrors; an argument
+# of the wrong Python type is a TypeError.
+FusionError: TypeAlias = _errors.FusionError
 
 SHAPE_CAPSULE: int  # 0
 SHAPE_BOX: int  # 1
@@ -143,7 +147,8 @@ def ptv3_indices(
     coord (N,3) float32 = the centred xyz; orders: one of 0 z, 1 z-trans, 2 hilbert,
     3 hilbert-trans per stage; patch_size: the attention patch size per stage (its length is the
     number of stages). debug=True adds grid{s} (N_s,3) and codes{s} (4,N_s) (int64), order{s}
-    (N_s,) and depth{s} (int). Releases the GIL. ValueError/TypeError name the bad argument.
+    (N_s,) and depth{s} (int). Releases the GIL. gondola_rt.errors.PolicyError (a ValueError) or
+    TypeError names the bad argument.
     """
 
 def q4_fast_path() -> bool:

@@ -21,8 +21,10 @@ from numpy.typing import NDArray
 
 from gondola_rt.interfaces import Arm, Cameras, FrameTimeout, Gripper, KeyPoses, Observation, Plan, Planner, Policy
 from gondola_rt.plan_text import ACTIONS, LOCATION_LABEL, OBJECT_LABEL, PlanParseError, validate_slots
+from gondola_rt.fusion.cloud import paint_label_images
 from gondola_rt.policy import GroundingError
 from gondola_rt.safety import SafetyEnvelope
+from gondola_rt.util.fields import field_of
 
 log = logging.getLogger(__name__)
 
@@ -101,10 +103,6 @@ class _Timer:
         self.timings[self.stage] = self.timings.get(self.stage, 0.0) + (time.perf_counter() - self.t0) * 1e3
 
 
-def _field(cloud: Any, name: str) -> Any:
-    return cloud.get(name) if isinstance(cloud, dict) else getattr(cloud, name, None)
-
-
 def _required_masks(plan: Plan) -> list[tuple[int, str, str | None, Any]]:
     want_obj, want_loc = ACTIONS[plan.action]
     out = []
@@ -119,7 +117,7 @@ def label_images(plan: Plan, obs: Observation) -> NDArray[np.uint8]:
     """Per-view uint8 label images (K,H,W): 0, 2 where the object mask is, 3 for the location.
     GroundingError when a phrase the action needs has no mask pixel in any view."""
     shape = tuple(obs.depth.shape[:3])
-    out = np.zeros(shape, np.uint8)
+    masks_by_label: dict[int, NDArray[np.bool_]] = {}
     for lab, role, phrase, masks in _required_masks(plan):
         if masks is None:
             raise GroundingError(f"the plan has no masks for its {role} phrase {phrase!r}")
@@ -128,12 +126,13 @@ def label_images(plan: Plan, obs: Observation) -> NDArray[np.uint8]:
             raise ValueError(f"{role} masks have shape {m.shape}, the observation's views are {shape}")
         if not m.any():
             raise GroundingError(f"the {role} phrase {phrase!r} grounded to empty masks in all {shape[0]} views")
-        out[m] = lab
-    return out
+        masks_by_label[lab] = m
+    return paint_label_images(shape, objects=masks_by_label.get(OBJECT_LABEL),
+                              locations=masks_by_label.get(LOCATION_LABEL))
 
 
 def _check_cloud(plan: Plan, cloud: Any, labels: NDArray[np.uint8]) -> None:
-    lab = _field(cloud, "label")
+    lab = field_of(cloud, "label")
     lab = np.zeros(0, np.uint8) if lab is None else np.asarray(lab)
     for want, role, phrase, _ in _required_masks(plan):
         if not np.any(lab == want):

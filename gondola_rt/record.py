@@ -32,15 +32,9 @@ from typing import Any
 
 import numpy as np
 
+from gondola_rt.util.fields import field_of
+
 JSONL = "episode.jsonl"
-
-
-def _get(obj: Any, name: str) -> Any:
-    if obj is None:
-        return None
-    if isinstance(obj, dict):
-        return obj.get(name)
-    return getattr(obj, name, None)
 
 
 def _jsonable(o: Any) -> Any:
@@ -115,31 +109,31 @@ class EpisodeRecorder:
         arrays: dict[str, np.ndarray] = {}
         if obs is not None:
             for name in ("intrinsics", "world_from_camera", "world_from_link", "joints", "depth_scale"):
-                v = _get(obs, name)
+                v = field_of(obs, name)
                 if v is not None:
                     arrays[name] = np.asarray(v)
-            names = _get(obs, "camera_names")
+            names = field_of(obs, "camera_names")
             if names:
                 arrays["camera_names"] = np.asarray([str(n) for n in names])  # unicode, loads without pickle
             if self.save_images:
                 for name in ("rgb", "depth"):
-                    v = _get(obs, name)
+                    v = field_of(obs, name)
                     if v is not None:
                         arrays[name] = np.asarray(v)
         if plan is not None:
             for name in ("object_masks", "location_masks"):
-                v = _get(plan, name)
+                v = field_of(plan, name)
                 if v is not None:
                     arrays[name] = np.asarray(v, dtype=bool)
         if label_images is not None:
             arrays["label_images"] = np.asarray(label_images, dtype=np.uint8)
         if cloud is not None:
             for name in ("xyz", "rgb", "label", "features", "centroid"):
-                v = _get(cloud, name)
+                v = field_of(cloud, name)
                 if v is not None:
                     arrays[f"cloud_{name}"] = np.asarray(v)
         if key_poses is not None:
-            kp = _get(key_poses, "poses")  # a KeyPoses or a bare (T,9) array
+            kp = field_of(key_poses, "poses")  # a KeyPoses or a bare (T,9) array
             arrays["key_poses"] = np.asarray(kp if kp is not None else key_poses)
         if executed_poses is not None:
             arrays["executed_poses"] = np.asarray(executed_poses)
@@ -157,8 +151,8 @@ class EpisodeRecorder:
             _fsync_dir(self.directory)
         line = {"type": "step", **info, "index": index, "arrays": npz_name}
         if plan is not None:
-            line.setdefault("plan_text", _get(plan, "text"))
-            line.setdefault("planner_timings_ms", _get(plan, "timings_ms"))
+            line.setdefault("plan_text", field_of(plan, "text"))
+            line.setdefault("planner_timings_ms", field_of(plan, "timings_ms"))
         self._line(line)
         self.num_steps += 1
         return self.directory / npz_name if npz_name else None

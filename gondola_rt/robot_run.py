@@ -237,14 +237,9 @@ def open_cameras(r: RobotRun, arm: Any, gripper: Any) -> Any:
 def _fusion(cell: Cell, real: bool) -> Any:
     """The Rust fusion for the cell; the real cell's DBSCAN is tighter (eps 0.015 m, keep 40 %)."""
     from gondola_rt.fusion import Fusion, FusionParams
-    from gondola_rt.robot_shapes import shapes_for_cell
 
-    ws = cell.workspace
     extra = {"dbscan_eps": 0.015, "dbscan_keep_ratio": 0.4} if real else {}
-    params = FusionParams(workspace_min=tuple(float(v) for v in ws.min), workspace_max=tuple(float(v) for v in ws.max),
-                          table_height=cell.fusion_table_height, **extra)
-    shapes, _ = shapes_for_cell(cell)
-    return Fusion(params, shapes.robot_model())
+    return Fusion.for_cell(cell, FusionParams.for_cell(cell, **extra))
 
 
 @dataclass

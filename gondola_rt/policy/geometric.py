@@ -24,6 +24,7 @@ from numpy.typing import NDArray
 
 from gondola_rt.interfaces import KeyPoses
 from gondola_rt.policy.protocol import GroundingError
+from gondola_rt.util.fields import field_of
 
 OBSTACLE, ROBOT, OBJECT, TARGET = 0, 1, 2, 3
 
@@ -135,7 +136,7 @@ def footprint(xy: NDArray[np.floating]) -> Footprint:
     return Footprint(center, _fold(a + math.pi / 2), float(dv[k]), float(du[k]))
 
 
-def _get(cloud: Any, name: str) -> Any:
+def field_of(cloud: Any, name: str) -> Any:
     if isinstance(cloud, dict):
         return cloud.get(name)
     return getattr(cloud, name, None)
@@ -217,7 +218,7 @@ class GeometricPolicy:
 
     # -- cloud access --------------------------------------------------------------------------
     def _arrays(self, cloud: Any) -> tuple[NDArray[np.float64], NDArray[np.uint8], float]:
-        xyz, label = _get(cloud, "xyz"), _get(cloud, "label")
+        xyz, label = field_of(cloud, "xyz"), field_of(cloud, "label")
         if xyz is None or label is None:
             raise GroundingError(f"cloud {type(cloud).__name__} has no xyz/label arrays")
         xyz = np.asarray(xyz, np.float64).reshape(-1, 3)
@@ -225,7 +226,7 @@ class GeometricPolicy:
         if len(label) != len(xyz):
             raise GroundingError(f"cloud has {len(xyz)} points but {len(label)} labels")
         table = self.table_height
-        feats = _get(cloud, "features")
+        feats = field_of(cloud, "features")
         if feats is not None and len(xyz):
             f = np.asarray(feats)
             if f.ndim == 2 and f.shape == (len(xyz), 4):

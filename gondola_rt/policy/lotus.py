@@ -27,6 +27,7 @@ from numpy.typing import NDArray
 from gondola_rt.bundle import FORMAT, MANIFEST, session_options, sha256_file
 from gondola_rt.interfaces import KeyPoses
 from gondola_rt.policy.protocol import GroundingError
+from gondola_rt.util.fields import field_of
 from gondola_rt.policy.geometric import GeometricPolicy
 
 GRAPH = "policy"
@@ -196,10 +197,6 @@ class PolicyBundle:
 # ---------------------------------------------------------------------------------------------
 
 
-def _get(cloud: Any, name: str) -> Any:
-    return cloud.get(name) if isinstance(cloud, dict) else getattr(cloud, name, None)
-
-
 @dataclass(frozen=True)
 class PolicyInput:
     feat: NDArray[np.float32]  # (N, 4)
@@ -279,7 +276,7 @@ class LotusPolicy:
         """The network's input from the fused cloud (3D-LOTUS++'s prepare_motion_planner_input)."""
         from gondola_rt import _core
 
-        xyz, label = _get(cloud, "xyz"), _get(cloud, "label")
+        xyz, label = field_of(cloud, "xyz"), field_of(cloud, "label")
         if xyz is None or label is None:
             raise GroundingError(f"cloud {type(cloud).__name__} has no xyz/label arrays")
         xyz = np.asarray(xyz)
@@ -298,7 +295,7 @@ class LotusPolicy:
             raise ValueError(f"cloud.label: values must be 0..3 (obstacle, robot, object, target), got "
                              f"{sorted(set(np.unique(label).tolist()) - {0, 1, 2, 3})}")
         table = self.table_height
-        feats = _get(cloud, "features")
+        feats = field_of(cloud, "features")
         if feats is not None:
             f = np.asarray(feats)
             if f.shape == (len(xyz), 4):

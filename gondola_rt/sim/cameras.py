@@ -193,12 +193,11 @@ class SimCameras:
         """(K,H,W) uint8 per-view labels: 2 = object to manipulate, 3 = target location, 0 else."""
         if self.last_segmentation is None:
             raise RuntimeError("label_images needs a read() first")
-        lab = np.zeros(self.last_segmentation.shape, np.uint8)
-        if location_names:
-            lab[self.masks_for(location_names)] = 3
-        if object_names:
-            lab[self.masks_for(object_names)] = 2
-        return lab
+        from gondola_rt.fusion.cloud import paint_label_images
+
+        return paint_label_images(self.last_segmentation.shape,
+                                  objects=self.masks_for(object_names) if object_names else None,
+                                  locations=self.masks_for(location_names) if location_names else None)
 
     def close(self) -> None:
         pass

@@ -81,19 +81,11 @@ class SimContext:
                  cameras: Sequence[str] | None = None, device: str | None = None) -> None:
         from gondola_rt.cell import load_cell
         from gondola_rt.fusion import Fusion, FusionParams
-        from gondola_rt.robot_shapes import shapes_for_cell
         from gondola_rt.safety import SafetyEnvelope
 
         self.cell = load_cell(cell)
-        ws = self.cell.workspace
-        self.fusion_params = FusionParams(
-            workspace_min=tuple(float(v) for v in ws.min),
-            workspace_max=tuple(float(v) for v in ws.max),
-            table_height=self.cell.fusion_table_height,
-            num_threads=fusion_threads,
-        )
-        shapes, _ = shapes_for_cell(self.cell)
-        self.fusion = Fusion(self.fusion_params, shapes.robot_model())
+        self.fusion_params = FusionParams.for_cell(self.cell, num_threads=fusion_threads)
+        self.fusion = Fusion.for_cell(self.cell, self.fusion_params)
         self.envelope = SafetyEnvelope.from_cell(self.cell)
         self.cameras = tuple(cameras) if cameras else None
         self.providers: dict[str, list[str]] = {}

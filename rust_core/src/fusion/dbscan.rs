@@ -1,6 +1,6 @@
 //! DBSCAN clean-up of the label-2 and label-3 points (step 6) on a uniform grid of cell = eps.
 
-use crate::error::{CoreError, Result};
+use crate::fusion::error::{FusionError, Result};
 use crate::fusion::voxel::KeyMap;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -13,16 +13,19 @@ pub struct DbscanParams {
 impl DbscanParams {
     pub fn new(eps: f64, min_points: usize, keep_ratio: f64) -> Result<DbscanParams> {
         if !(eps.is_finite() && eps > 0.0) {
-            return Err(CoreError::input(
+            return Err(FusionError::input(
                 "dbscan_eps",
                 format!("must be finite and > 0 metres, got {eps}"),
             ));
         }
         if min_points == 0 {
-            return Err(CoreError::input("dbscan_min_points", "must be >= 1, got 0"));
+            return Err(FusionError::input(
+                "dbscan_min_points",
+                "must be >= 1, got 0",
+            ));
         }
         if !(0.0..=1.0).contains(&keep_ratio) {
-            return Err(CoreError::input(
+            return Err(FusionError::input(
                 "dbscan_keep_ratio",
                 format!("must be in [0, 1], got {keep_ratio}"),
             ));
@@ -139,7 +142,7 @@ fn kept_members(pts: &[[f64; 3]], params: DbscanParams) -> Vec<bool> {
 /// Relabels in place: label-2 and label-3 points outside their kept clusters become 0.
 pub fn dbscan_clean(xyz: &[f32], label: &mut [u8], params: DbscanParams) -> Result<()> {
     if xyz.len() != 3 * label.len() {
-        return Err(CoreError::input(
+        return Err(FusionError::input(
             "xyz",
             format!(
                 "expected (N,3) for N={} labels, got {} values",
@@ -164,7 +167,7 @@ pub fn dbscan_clean(xyz: &[f32], label: &mut [u8], params: DbscanParams) -> Resu
             })
             .collect();
         if let Some(p) = pts.iter().find(|p| p.iter().any(|x| !x.is_finite())) {
-            return Err(CoreError::input(
+            return Err(FusionError::input(
                 "xyz",
                 format!("points must be finite, found {p:?}"),
             ));

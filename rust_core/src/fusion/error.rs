@@ -1,10 +1,11 @@
-//! Errors of the fusion core. The Python layer maps `Input` to `ValueError` and `Internal`
-//! to `gondola_rt._core.FusionError`.
+//! Errors of the fusion core. `Input` is bad input and names the argument or array and what was
+//! expected; `Internal` is a failure that valid input should never cause. Python sees both as
+//! `gondola_rt.errors.FusionError` (a ValueError).
 
 use thiserror::Error;
 
 #[derive(Debug, Error, PartialEq)]
-pub enum CoreError {
+pub enum FusionError {
     /// Bad argument: names the argument and the expected form.
     #[error("{arg}: {msg}")]
     Input { arg: String, msg: String },
@@ -13,13 +14,13 @@ pub enum CoreError {
     Internal(String),
 }
 
-impl CoreError {
+impl FusionError {
     pub fn input(arg: impl Into<String>, msg: impl Into<String>) -> Self {
-        CoreError::Input {
+        FusionError::Input {
             arg: arg.into(),
             msg: msg.into(),
         }
     }
 }
 
-pub type Result<T> = std::result::Result<T, CoreError>;
+pub type Result<T> = std::result::Result<T, FusionError>;

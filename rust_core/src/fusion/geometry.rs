@@ -1,6 +1,6 @@
 //! Rigid transforms as plain row-major 3x4 arrays for the hot loops, with validation.
 
-use crate::error::{CoreError, Result};
+use crate::fusion::error::{FusionError, Result};
 use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
 
 /// A rigid transform `a_from_b` stored as rows `[r00 r01 r02 t0, r10 .. t1, r20 .. t2]`.
@@ -21,13 +21,13 @@ impl Rigid {
     /// Validates a row-major 4x4 as a rigid transform (finite, last row 0 0 0 1, R orthonormal with det +1).
     pub fn from_4x4(v: &[f64], arg: &str) -> Result<Rigid> {
         if v.len() != 16 {
-            return Err(CoreError::input(
+            return Err(FusionError::input(
                 arg,
                 format!("expected 16 values of a 4x4 matrix, got {}", v.len()),
             ));
         }
         if let Some(bad) = v.iter().find(|x| !x.is_finite()) {
-            return Err(CoreError::input(
+            return Err(FusionError::input(
                 arg,
                 format!("must be finite, found {bad}"),
             ));
@@ -35,7 +35,7 @@ impl Rigid {
         let last = [v[12], v[13], v[14], v[15]];
         let want = [0.0, 0.0, 0.0, 1.0];
         if last.iter().zip(want).any(|(a, b)| (a - b).abs() > 1e-6) {
-            return Err(CoreError::input(
+            return Err(FusionError::input(
                 arg,
                 format!("last row must be [0 0 0 1], got {last:?}"),
             ));
@@ -44,7 +44,7 @@ impl Rigid {
         let det = r.determinant();
         let ortho = (r.transpose() * r - Matrix3::identity()).abs().max();
         if (det - 1.0).abs() > 1e-4 || ortho > 1e-4 {
-            return Err(CoreError::input(
+            return Err(FusionError::input(
                 arg,
                 format!("rotation part must be orthonormal with det +1 (a rigid, invertible pose); got det {det:.6}, |RᵀR−I| {ortho:.2e}"),
             ));
@@ -134,7 +134,7 @@ impl Intrinsics {
                     cy: *cy,
                 })
             }
-            _ => Err(CoreError::input(
+            _ => Err(FusionError::input(
                 arg,
                 format!("expected finite fx fy cx cy with fx, fy > 0, got {v:?}"),
             )),
@@ -153,19 +153,19 @@ pub struct Workspace {
 impl Workspace {
     pub fn new(min: [f64; 3], max: [f64; 3], table_height: f64) -> Result<Workspace> {
         if min.iter().chain(max.iter()).any(|x| !x.is_finite()) {
-            return Err(CoreError::input(
+            return Err(FusionError::input(
                 "workspace",
                 format!("bounds must be finite, got min {min:?} max {max:?}"),
             ));
         }
         if (0..3).any(|i| min[i] >= max[i]) {
-            return Err(CoreError::input(
+            return Err(FusionError::input(
                 "workspace",
                 format!("min must be < max on every axis, got min {min:?} max {max:?}"),
             ));
         }
         if !table_height.is_finite() {
-            return Err(CoreError::input(
+            return Err(FusionError::input(
                 "table_height",
                 format!("must be finite, got {table_height}"),
             ));
@@ -218,7 +218,7 @@ mod tests {
         v[0] *= 2.0;
         assert!(matches!(
             Rigid::from_4x4(&v, "pose"),
-            Err(CoreError::Input { .. })
+            Err(FusionError::Input { .. })
         ));
         let mut v = rot_z(0.2, [0.0; 3]);
         v[3] = f64::NAN;

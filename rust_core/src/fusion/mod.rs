@@ -5,9 +5,12 @@
 //! subsampling and policy features); `pipeline` runs them in as few passes as the semantics allow.
 
 pub mod dbscan;
+pub mod error;
 pub mod geometry;
 pub mod pipeline;
 pub mod robot;
 pub mod sample;
 pub mod views;
 pub mod voxel;
+
+pub use error::{FusionError, Result};

@@ -7,8 +7,8 @@
 //! then accumulated in stream order, so results are identical for any thread count.
 //! Steps 6–8 run on the voxels (≈10⁴ points).
 
-use crate::error::{CoreError, Result};
 use crate::fusion::dbscan::{dbscan_clean, DbscanParams};
+use crate::fusion::error::{FusionError, Result};
 use crate::fusion::geometry::Workspace;
 use crate::fusion::robot::{PosedRobot, RobotModel, IN_ARM, IN_GRIPPER, OUTSIDE};
 use crate::fusion::sample::{policy_features, sample_indices};
@@ -33,7 +33,7 @@ impl FusionParams {
         max_points: usize,
     ) -> Result<FusionParams> {
         if max_points == 0 {
-            return Err(CoreError::input("max_points", "must be >= 1, got 0"));
+            return Err(FusionError::input("max_points", "must be >= 1, got 0"));
         }
         GridSpec::for_box(workspace.min, workspace.max, voxel_size)?;
         Ok(FusionParams {
@@ -91,7 +91,7 @@ impl Fuser {
             .num_threads(threads)
             .build()
             .map_err(|e| {
-                CoreError::Internal(format!("cannot start {threads} fusion threads: {e}"))
+                FusionError::Internal(format!("cannot start {threads} fusion threads: {e}"))
             })?;
         Ok(Fuser {
             params,
@@ -124,7 +124,7 @@ impl Fuser {
         let posed = match (&self.robot, world_from_link) {
             (Some(r), Some(poses)) => Some(r.posed(poses)?),
             (Some(r), None) if r.num_links() > 0 => {
-                return Err(CoreError::input(
+                return Err(FusionError::input(
                     "world_from_link",
                     format!(
                     "the fuser has a robot model of {} links, so link poses (L,4,4) are required",
@@ -133,7 +133,7 @@ impl Fuser {
                 ))
             }
             (None, Some(p)) if !p.is_empty() => {
-                return Err(CoreError::input(
+                return Err(FusionError::input(
                     "world_from_link",
                     "given, but the fuser was built without a robot model",
                 ))
@@ -198,7 +198,7 @@ impl Fuser {
         let (head, rest) = self
             .accs
             .split_first_mut()
-            .ok_or_else(|| CoreError::Internal("fuser has no accumulator".into()))?;
+            .ok_or_else(|| FusionError::Internal("fuser has no accumulator".into()))?;
         for other in rest.iter() {
             head.merge(other);
         }

@@ -1,7 +1,7 @@
 //! Robot self-filter: one inflated capsule or box per link. parry3d builds the shapes, gives their
 //! world AABBs and answers exact queries; the hot path culls by AABB and uses closed-form tests.
 
-use crate::error::{CoreError, Result};
+use crate::fusion::error::{FusionError, Result};
 use crate::fusion::geometry::Rigid;
 use nalgebra::{Isometry3, Point3, Vector3};
 use parry3d_f64::query::PointQuery;
@@ -68,7 +68,7 @@ impl RobotModel {
             if got == want {
                 Ok(())
             } else {
-                Err(CoreError::input(
+                Err(FusionError::input(
                     arg,
                     format!("expected {form} for {l} links, got {got} values"),
                 ))
@@ -87,13 +87,13 @@ impl RobotModel {
             )?;
             let (pad, sc) = (padding[i], scale[i]);
             if !pad.is_finite() || pad < 0.0 {
-                return Err(CoreError::input(
+                return Err(FusionError::input(
                     format!("padding[{i}]"),
                     format!("must be finite and >= 0, got {pad}"),
                 ));
             }
             if !sc.is_finite() || sc <= 0.0 {
-                return Err(CoreError::input(
+                return Err(FusionError::input(
                     format!("scale[{i}]"),
                     format!("must be finite and > 0, got {sc}"),
                 ));
@@ -103,7 +103,7 @@ impl RobotModel {
                 SHAPE_CAPSULE => {
                     let (r, h) = (s[0], s[1]);
                     if !(r.is_finite() && r > 0.0 && h.is_finite() && h >= 0.0) {
-                        return Err(CoreError::input(
+                        return Err(FusionError::input(
                             format!("size[{i}]"),
                             format!("capsule needs radius > 0 and half_length >= 0, got {s:?}"),
                         ));
@@ -122,7 +122,7 @@ impl RobotModel {
                 }
                 SHAPE_BOX => {
                     if s.iter().any(|x| !(x.is_finite() && *x > 0.0)) {
-                        return Err(CoreError::input(
+                        return Err(FusionError::input(
                             format!("size[{i}]"),
                             format!("box half extents must be > 0, got {s:?}"),
                         ));
@@ -134,7 +134,7 @@ impl RobotModel {
                     }
                 }
                 k => {
-                    return Err(CoreError::input(
+                    return Err(FusionError::input(
                         format!("kind[{i}]"),
                         format!("must be {SHAPE_CAPSULE} (capsule) or {SHAPE_BOX} (box), got {k}"),
                     ))
@@ -157,7 +157,7 @@ impl RobotModel {
     pub fn posed(&self, world_from_link: &[f64]) -> Result<PosedRobot<'_>> {
         let l = self.links.len();
         if world_from_link.len() != 16 * l {
-            return Err(CoreError::input(
+            return Err(FusionError::input(
                 "world_from_link",
                 format!(
                     "expected ({l},4,4) for the robot's {l} links, got {} values",
@@ -509,7 +509,7 @@ mod tests {
             &[0.0],
             &[1.0],
         );
-        assert!(matches!(e, Err(CoreError::Input { ref arg, .. }) if arg == "kind[0]"));
+        assert!(matches!(e, Err(FusionError::Input { ref arg, .. }) if arg == "kind[0]"));
         let e = RobotModel::new(
             &[SHAPE_BOX],
             &identity(),

@@ -1,6 +1,6 @@
 //! The K camera views of one observation, validated, and their back-projection (steps 1–3).
 
-use crate::error::{CoreError, Result};
+use crate::fusion::error::{FusionError, Result};
 use crate::fusion::geometry::{Intrinsics, Rigid, Workspace};
 
 /// Depth images, (K,H,W) row-major: uint16 with a per-view scale, or float32 metres.
@@ -40,7 +40,7 @@ fn check_labels(labels: &[u8], h: usize, w: usize) -> Result<()> {
     }
     let i = labels.iter().position(bad).unwrap_or(0);
     let (view, rest) = (i / (h * w), i % (h * w));
-    Err(CoreError::input(
+    Err(FusionError::input(
         "labels",
         format!(
             "view {view} pixel (row {}, col {}) has label {}; label images may hold only 0, 2 or 3",
@@ -66,13 +66,13 @@ impl<'a> Views<'a> {
         rgb: Option<&'a [u8]>,
     ) -> Result<Views<'a>> {
         if k == 0 {
-            return Err(CoreError::input(
+            return Err(FusionError::input(
                 "depth",
                 "needs at least one view (K >= 1), got K = 0",
             ));
         }
         if h == 0 || w == 0 {
-            return Err(CoreError::input(
+            return Err(FusionError::input(
                 "depth",
                 format!("images must be non-empty, got H={h} W={w}"),
             ));
@@ -83,13 +83,13 @@ impl<'a> Views<'a> {
             Depth::F32(d) => d.len(),
         };
         if depth_len != n {
-            return Err(CoreError::input(
+            return Err(FusionError::input(
                 "depth",
                 format!("expected {n} values for (K,H,W)=({k},{h},{w}), got {depth_len}"),
             ));
         }
         if intrinsics.len() != 4 * k {
-            return Err(CoreError::input(
+            return Err(FusionError::input(
                 "intrinsics",
                 format!(
                     "expected ({k},4) for K={k} views, got {} values",
@@ -98,7 +98,7 @@ impl<'a> Views<'a> {
             ));
         }
         if world_from_camera.len() != 16 * k {
-            return Err(CoreError::input(
+            return Err(FusionError::input(
                 "world_from_camera",
                 format!(
                     "expected ({k},4,4) for K={k} views, got {} values",
@@ -108,7 +108,7 @@ impl<'a> Views<'a> {
         }
         if let Some(l) = labels {
             if l.len() != n {
-                return Err(CoreError::input(
+                return Err(FusionError::input(
                     "labels",
                     format!(
                         "expected uint8 (K,H,W)=({k},{h},{w}) like depth, got {} values",
@@ -120,7 +120,7 @@ impl<'a> Views<'a> {
         }
         if let Some(c) = rgb {
             if c.len() != 3 * n {
-                return Err(CoreError::input(
+                return Err(FusionError::input(
                     "rgb",
                     format!(
                         "expected uint8 (K,H,W,3)=({k},{h},{w},3) like depth, got {} values",
@@ -131,14 +131,14 @@ impl<'a> Views<'a> {
         }
         let depth_scale = match (depth, depth_scale) {
             (_, Some(s)) if s.len() != k => {
-                return Err(CoreError::input(
+                return Err(FusionError::input(
                     "depth_scale",
                     format!("expected ({k},) one scale per view, got {} values", s.len()),
                 ))
             }
             (_, Some(s)) => {
                 if let Some(bad) = s.iter().find(|x| !(x.is_finite() && **x > 0.0)) {
-                    return Err(CoreError::input(
+                    return Err(FusionError::input(
                         "depth_scale",
                         format!("scales must be finite and > 0, got {bad}"),
                     ));
@@ -371,7 +371,7 @@ mod tests {
         )
         .expect_err("label 1 is not allowed");
         assert!(
-            matches!(err, CoreError::Input { ref arg, ref msg } if arg == "labels" && msg.contains("row 1, col 1"))
+            matches!(err, FusionError::Input { ref arg, ref msg } if arg == "labels" && msg.contains("row 1, col 1"))
         );
         assert!(Views::new(0, 2, 2, Depth::U16(&[]), None, &[], &[], None, None).is_err());
         assert!(Views::new(

@@ -2,7 +2,7 @@
 //! A dense slot grid over the workspace when it fits, a hash map otherwise. Voxels come out in
 //! the order their first point arrived, so the result does not depend on the thread count.
 
-use crate::error::{CoreError, Result};
+use crate::fusion::error::{FusionError, Result};
 use std::collections::HashMap;
 use std::hash::{BuildHasherDefault, Hasher};
 
@@ -61,7 +61,7 @@ impl GridSpec {
         for a in 0..3 {
             let cells = ((max[a] - min[a]) * inv_voxel).floor() + 1.0;
             if cells >= AXIS_LIMIT as f64 {
-                return Err(CoreError::input(
+                return Err(FusionError::input(
                     "voxel_size",
                     format!("{voxel_size} m is too small for the workspace: axis {a} would need {cells} cells (max {AXIS_LIMIT})"),
                 ));
@@ -78,7 +78,7 @@ impl GridSpec {
     pub fn unbounded(origin: [f64; 3], voxel_size: f64) -> Result<GridSpec> {
         check_voxel(voxel_size)?;
         if origin.iter().any(|x| !x.is_finite()) {
-            return Err(CoreError::input(
+            return Err(FusionError::input(
                 "origin",
                 format!("must be finite, got {origin:?}"),
             ));
@@ -168,7 +168,7 @@ fn check_voxel(voxel_size: f64) -> Result<()> {
     if voxel_size.is_finite() && voxel_size > 0.0 {
         Ok(())
     } else {
-        Err(CoreError::input(
+        Err(FusionError::input(
             "voxel_size",
             format!("must be finite and > 0 metres, got {voxel_size}"),
         ))
@@ -337,7 +337,7 @@ pub fn voxel_downsample(
 ) -> Result<Voxels> {
     let n = label.len();
     if xyz.len() != 3 * n || rgb.len() != 3 * n {
-        return Err(CoreError::input(
+        return Err(FusionError::input(
             "xyz/rgb/label",
             format!(
                 "expected xyz (N,3), rgb (N,3), label (N,) with one N, got {} / {} / {n} values",
@@ -352,14 +352,14 @@ pub fn voxel_downsample(
     for i in 0..n {
         let p = [xyz[3 * i], xyz[3 * i + 1], xyz[3 * i + 2]];
         if p.iter().any(|x| !x.is_finite()) {
-            return Err(CoreError::input(
+            return Err(FusionError::input(
                 "xyz",
                 format!("point {i} is not finite: {p:?}"),
             ));
         }
         let key = spec
             .key([p[0] as f64, p[1] as f64, p[2] as f64])
-            .ok_or_else(|| CoreError::input("xyz", format!("point {i} {p:?} is too far from origin {origin:?} for voxel_size {voxel_size}")))?;
+            .ok_or_else(|| FusionError::input("xyz", format!("point {i} {p:?} is too far from origin {origin:?} for voxel_size {voxel_size}")))?;
         acc.add(
             key,
             i as u64,

@@ -12,7 +12,7 @@
 use std::ops::Range;
 use std::sync::Mutex;
 
-use crate::error::{CoreError, Result};
+use crate::int4::error::{Int4Error, Result};
 use crate::int4::q4_matmul::{gemv_columns, Q4Weights, QuantizedRow};
 
 /// Runs tasks 0..tasks, in parallel where the implementation can.
@@ -57,10 +57,10 @@ impl Disjoint {
 
 /// Keeps the first error of parallel tasks.
 #[derive(Default)]
-struct FirstError(Mutex<Option<CoreError>>);
+struct FirstError(Mutex<Option<Int4Error>>);
 
 impl FirstError {
-    fn set(&self, e: CoreError) {
+    fn set(&self, e: Int4Error) {
         if let Ok(mut slot) = self.0.lock() {
             slot.get_or_insert(e);
         }
@@ -70,7 +70,7 @@ impl FirstError {
         match self.0.into_inner() {
             Ok(Some(e)) => Err(e),
             Ok(None) => Ok(()),
-            Err(_) => Err(CoreError::Internal("a parallel task panicked".into())),
+            Err(_) => Err(Int4Error::Internal("a parallel task panicked".into())),
         }
     }
 }
@@ -99,7 +99,7 @@ pub fn gemv_group(
     let mut total = 0;
     for (w, y) in parts.iter() {
         if y.len() != w.n() {
-            return Err(CoreError::input(
+            return Err(Int4Error::input(
                 "Y",
                 format!("expected N={} outputs, got {}", w.n(), y.len()),
             ));
@@ -167,13 +167,13 @@ impl LayerDims {
             || d.head_dim == 0
             || d.intermediate == 0
         {
-            return Err(CoreError::input(
+            return Err(Int4Error::input(
                 "dims",
                 format!("all sizes must be positive: {d:?}"),
             ));
         }
         if !d.heads.is_multiple_of(d.kv_heads) || !d.head_dim.is_multiple_of(2) {
-            return Err(CoreError::input(
+            return Err(Int4Error::input(
                 "dims",
                 format!("heads must be a multiple of kv_heads and head_dim even: {d:?}"),
             ));
@@ -193,7 +193,7 @@ impl LayerDims {
 /// RMSNorm's epsilon must be finite and >= 0.
 pub fn check_eps(eps: f32) -> Result<()> {
     if !(eps.is_finite() && eps >= 0.0) {
-        return Err(CoreError::input(
+        return Err(Int4Error::input(
             "epsilon",
             format!("must be finite and >= 0, got {eps}"),
         ));
@@ -219,7 +219,7 @@ pub struct LayerWeights<'a> {
 
 fn expect_len(name: &str, got: usize, want: usize) -> Result<()> {
     if got != want {
-        return Err(CoreError::input(
+        return Err(Int4Error::input(
             name,
             format!("expected {want} floats, got {got}"),
         ));
@@ -229,7 +229,7 @@ fn expect_len(name: &str, got: usize, want: usize) -> Result<()> {
 
 fn expect_shape(name: &str, w: &Q4Weights, k: usize, n: usize) -> Result<()> {
     if w.k() != k || w.n() != n {
-        return Err(CoreError::input(
+        return Err(Int4Error::input(
             name,
             format!("expected K={k} N={n}, got K={} N={}", w.k(), w.n()),
         ));
@@ -267,7 +267,7 @@ impl<'a> Rope<'a> {
         let half = head_dim / 2;
         if half == 0 || cos.len() != sin.len() || cos.is_empty() || !cos.len().is_multiple_of(half)
         {
-            return Err(CoreError::input(
+            return Err(Int4Error::input(
                 "cos/sin",
                 format!(
                     "expected two equal [positions, {half}] tables, got {} and {} floats",
@@ -286,7 +286,7 @@ impl<'a> Rope<'a> {
     /// Rotates every head of `x` ([heads * head_dim]) to `position`.
     fn rotate(&self, x: &mut [f32], position: usize) -> Result<()> {
         if position >= self.positions() {
-            return Err(CoreError::input(
+            return Err(Int4Error::input(
                 "position_ids",
                 format!(
                     "position {position} is past the {} rows of the RoPE tables",
@@ -368,13 +368,13 @@ pub fn decode_layer(
     expect_len("past_key", cache.key.len(), d.kv_heads * cap * hd)?;
     expect_len("past_value", cache.value.len(), d.kv_heads * cap * hd)?;
     if visible == 0 || visible > cap {
-        return Err(CoreError::input(
+        return Err(Int4Error::input(
             "attention_mask",
             format!("covers {visible} positions, the cache holds 1..={cap}"),
         ));
     }
     if rope.half * 2 != hd {
-        return Err(CoreError::input(
+        return Err(Int4Error::input(
             "cos/sin",
             format!("tables are for head_dim {}, not {hd}", rope.half * 2),
         ));

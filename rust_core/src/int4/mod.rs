@@ -3,4 +3,7 @@
 //! norm + lm_head for one token). Pure Rust; `ort_op` exposes them to onnxruntime.
 
 pub mod decode_layer;
+pub mod error;
 pub mod q4_matmul;
+
+pub use error::{Int4Error, Result};

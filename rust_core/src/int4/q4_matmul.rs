@@ -14,7 +14,7 @@
 use std::ops::Range;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use crate::error::{CoreError, Result};
+use crate::int4::error::{Int4Error, Result};
 
 pub const BLOCK: usize = 32;
 const BLOB: usize = BLOCK / 2;
@@ -33,14 +33,14 @@ pub struct Q4Weights<'a> {
 impl<'a> Q4Weights<'a> {
     pub fn new(packed: &'a [u8], scales: &'a [f32], n: usize, k: usize) -> Result<Self> {
         if n == 0 || k == 0 {
-            return Err(CoreError::input(
+            return Err(Int4Error::input(
                 "MatMulNBits",
                 format!("N and K must be positive, got N={n} K={k}"),
             ));
         }
         let blocks = k.div_ceil(BLOCK);
         if packed.len() != n * blocks * BLOB {
-            return Err(CoreError::input(
+            return Err(Int4Error::input(
                 "B",
                 format!(
                     "expected N*ceil(K/32)*16 = {} bytes for N={n} K={k}, got {}",
@@ -50,7 +50,7 @@ impl<'a> Q4Weights<'a> {
             ));
         }
         if scales.len() != n * blocks {
-            return Err(CoreError::input(
+            return Err(Int4Error::input(
                 "scales",
                 format!(
                     "expected N*ceil(K/32) = {} floats for N={n} K={k}, got {}",
@@ -219,13 +219,13 @@ pub fn gemv_columns(
     y: &mut [f32],
 ) -> Result<()> {
     if row.blocks != w.blocks {
-        return Err(CoreError::input(
+        return Err(Int4Error::input(
             "A",
             format!("row has {} blocks, the weight {}", row.blocks, w.blocks),
         ));
     }
     if cols.end > w.n || cols.start > cols.end || y.len() != cols.len() {
-        return Err(CoreError::input(
+        return Err(Int4Error::input(
             "Y",
             format!("columns {cols:?} of N={} into {} outputs", w.n, y.len()),
         ));
@@ -244,13 +244,13 @@ pub fn gemv_columns(
 /// y = A · W for `m` rows of A (row-major [m, K]), serially.
 pub fn matmul(a: &[f32], m: usize, w: &Q4Weights, y: &mut [f32]) -> Result<()> {
     if a.len() != m * w.k {
-        return Err(CoreError::input(
+        return Err(Int4Error::input(
             "A",
             format!("expected {m}x{} floats, got {}", w.k, a.len()),
         ));
     }
     if y.len() != m * w.n {
-        return Err(CoreError::input(
+        return Err(Int4Error::input(
             "Y",
             format!("expected {m}x{} floats, got {}", w.n, y.len()),
         ));

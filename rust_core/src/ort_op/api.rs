@@ -9,7 +9,7 @@ use ort_sys::{
     OrtValue,
 };
 
-use super::{OpError, OpResult};
+use super::{OpResult, OrtOpError};
 use crate::int4::decode_layer::Parallel;
 
 pub(crate) fn status(api: &OrtApi, code: OrtErrorCode, op: &str, msg: &str) -> OrtStatusPtr {
@@ -27,7 +27,10 @@ pub(crate) unsafe fn check(api: &OrtApi, s: OrtStatusPtr, what: &str) -> OpResul
         .to_string_lossy()
         .into_owned();
     (api.ReleaseStatus)(s.0);
-    Err(OpError(format!("{what}: {msg}")))
+    Err(OrtOpError::Api {
+        call: what.to_string(),
+        msg,
+    })
 }
 
 pub(crate) unsafe fn attr_i64(
@@ -54,7 +57,10 @@ pub(crate) unsafe fn attr_size(
     usize::try_from(v)
         .ok()
         .filter(|&v| v > 0)
-        .ok_or_else(|| OpError(format!("attribute {name:?} must be positive, got {v}")))
+        .ok_or_else(|| OrtOpError::Attribute {
+            name: name.to_string_lossy().into_owned(),
+            msg: format!("must be positive, got {v}"),
+        })
 }
 
 pub(crate) unsafe fn attr_f32(
@@ -100,7 +106,7 @@ impl Tensor {
     }
 }
 
-pub(crate) unsafe fn describe(
+unsafe fn describe(
     api: &OrtApi,
     value: *const OrtValue,
     name: &str,
@@ -118,14 +124,17 @@ pub(crate) unsafe fn describe(
             (api.GetDimensions)(info, dims.as_mut_ptr(), rank),
             name,
         )?;
-        Ok::<_, OpError>(dims)
+        Ok::<_, OrtOpError>(dims)
     })();
     (api.ReleaseTensorTypeAndShapeInfo)(info);
     let shape = shape?;
     let count = shape
         .iter()
         .try_fold(1usize, |acc, &d| usize::try_from(d).ok().map(|d| acc * d))
-        .ok_or_else(|| OpError(format!("{name} has a negative dimension: {shape:?}")))?;
+        .ok_or_else(|| OrtOpError::Tensor {
+            tensor: name.to_string(),
+            msg: format!("has a negative dimension: {shape:?}"),
+        })?;
     let mut data: *mut c_void = std::ptr::null_mut();
     check(
         api,
@@ -150,12 +159,12 @@ pub(crate) unsafe fn input(
         name,
     )?;
     if value.is_null() {
-        return Err(OpError(format!("input {name} is missing")));
+        return Err(OrtOpError::input(name, "is missing"));
     }
     typed(api, value, name, want)
 }
 
-pub(crate) unsafe fn typed(
+unsafe fn typed(
     api: &OrtApi,
     value: *const OrtValue,
     name: &str,
@@ -163,9 +172,10 @@ pub(crate) unsafe fn typed(
 ) -> OpResult<Tensor> {
     let (dtype, t) = describe(api, value, &format!("input {name}"))?;
     if dtype != want {
-        return Err(OpError(format!(
-            "input {name} must be {want:?}, got {dtype:?}"
-        )));
+        return Err(OrtOpError::input(
+            name,
+            format!("must be {want:?}, got {dtype:?}"),
+        ));
     }
     Ok(t)
 }
@@ -179,7 +189,7 @@ pub(crate) unsafe fn is_constant(
     Ok(constant_value(api, info, index)?.is_some())
 }
 
-pub(crate) unsafe fn constant_value(
+unsafe fn constant_value(
     api: &OrtApi,
     info: *const OrtKernelInfo,
     index: usize,
@@ -204,9 +214,7 @@ pub(crate) unsafe fn constant_input(
 ) -> OpResult<Tensor> {
     match constant_value(api, info, index)? {
         Some(value) => typed(api, value, name, want),
-        None => Err(OpError(format!(
-            "input {name} is not a constant initialiser"
-        ))),
+        None => Err(OrtOpError::input(name, "is not a constant initialiser")),
     }
 }
 
@@ -233,7 +241,7 @@ pub(crate) struct OrtParallel<'a> {
     pub ctx: *mut OrtKernelContext,
 }
 
-pub(crate) unsafe extern "system" fn run_task(data: *mut c_void, i: usize) {
+unsafe extern "system" fn run_task(data: *mut c_void, i: usize) {
     // SAFETY: `data` is the &&dyn Fn passed to ParallelFor, alive for its duration.
     let task = &*(data as *const &(dyn Fn(usize) + Sync));
     task(i);

@@ -25,7 +25,7 @@ use super::api::{
     attr_f32, attr_size, constant_input, input, is_constant, output, OrtParallel, Tensor,
 };
 use super::op::OpKind;
-use super::{OpError, OpResult};
+use super::{OpResult, OrtOpError};
 use crate::int4::decode_layer::{
     check_eps, decode_head, decode_layer, LayerCache, LayerDims, LayerWeights, Rope, Scratch,
 };
@@ -40,7 +40,7 @@ use ONNXTensorElementDataType::{
 unsafe fn one_token(api: &OrtApi, ctx: *mut OrtKernelContext, hidden: usize) -> OpResult<Tensor> {
     let t = input(api, ctx, 0, "hidden", F32)?;
     if t.shape != [1, 1, hidden as i64] {
-        return Err(OpError(format!(
+        return Err(OrtOpError::Unsupported(format!(
             "runs one token of batch 1: input hidden must be [1, 1, {hidden}], got {:?}",
             t.shape
         )));
@@ -65,13 +65,18 @@ unsafe fn q4_input<'a>(
     let n = match b.shape.as_slice() {
         [n, b1, 16] if *b1 == blocks && *n > 0 => *n as usize,
         s => {
-            return Err(OpError(format!(
-                "input {name}.B must be [N, {blocks}, 16] for K={k}, got {s:?}"
-            )))
+            return Err(OrtOpError::input(
+                &format!("{name}.B"),
+                format!("must be [N, {blocks}, 16] for K={k}, got {s:?}"),
+            ))
         }
     };
-    Q4Weights::new(b.slice::<u8>(), scales.slice::<f32>(), n, k)
-        .map_err(|e| OpError(format!("{name}: {e}")))
+    Q4Weights::new(b.slice::<u8>(), scales.slice::<f32>(), n, k).map_err(|source| {
+        OrtOpError::Weight {
+            name: name.to_string(),
+            source,
+        }
+    })
 }
 
 /// Output `index`, the past cache with the new row to be written: one buffer bound as past and
@@ -201,9 +206,10 @@ impl OpKind for DecodeLayerQ4 {
         let position = match (positions.shape.as_slice(), positions.slice::<i64>()) {
             ([1, 1], &[p]) if p >= 0 => p as usize,
             (s, v) => {
-                return Err(OpError(format!(
-                    "input position_ids must be one non-negative position [1, 1], got {s:?} {v:?}"
-                )))
+                return Err(OrtOpError::input(
+                    "position_ids",
+                    format!("must be one non-negative position [1, 1], got {s:?} {v:?}"),
+                ))
             }
         };
         let visible = mask.iter().sum::<i64>();
@@ -216,22 +222,29 @@ impl OpKind for DecodeLayerQ4 {
                 *cap as usize
             }
             s => {
-                return Err(OpError(format!(
-                    "input past_key must be [1, {}, capacity, {}], got {s:?}",
-                    d.kv_heads, d.head_dim
-                )))
+                return Err(OrtOpError::input(
+                    "past_key",
+                    format!(
+                        "must be [1, {}, capacity, {}], got {s:?}",
+                        d.kv_heads, d.head_dim
+                    ),
+                ))
             }
         };
         if past_v.shape != past_k.shape {
-            return Err(OpError(format!(
-                "input past_value must match past_key {:?}, got {:?}",
-                past_k.shape, past_v.shape
-            )));
+            return Err(OrtOpError::input(
+                "past_value",
+                format!(
+                    "must match past_key {:?}, got {:?}",
+                    past_k.shape, past_v.shape
+                ),
+            ));
         }
         if visible < 1 || visible as usize > cap {
-            return Err(OpError(format!(
-                "input attention_mask sums to {visible}: expected 1..={cap} (the cache's capacity)"
-            )));
+            return Err(OrtOpError::input(
+                "attention_mask",
+                format!("sums to {visible}: expected 1..={cap} (the cache's capacity)"),
+            ));
         }
         let per_run;
         let LayerInputs { weights, rope } = match &kernel.fixed {
@@ -250,10 +263,7 @@ impl OpKind for DecodeLayerQ4 {
             value,
             capacity: cap,
         };
-        let mut scratch = kernel
-            .scratch
-            .lock()
-            .map_err(|_| OpError("scratch buffer poisoned by an earlier failure".into()))?;
+        let mut scratch = kernel.scratch.lock().map_err(|_| OrtOpError::Poisoned)?;
         let par = OrtParallel { api, ctx };
         decode_layer(
             &par,
@@ -296,10 +306,10 @@ unsafe fn head_inputs<'a>(fetch: &Fetch, hidden: usize, vocab: usize) -> OpResul
     let norm = floats(fetch, 1, "norm")?;
     let lm_head = q4_input(fetch, 2, "lm_head", hidden)?;
     if lm_head.n() != vocab {
-        return Err(OpError(format!(
-            "input lm_head.B has N={}, vocab_size is {vocab}",
-            lm_head.n()
-        )));
+        return Err(OrtOpError::input(
+            "lm_head.B",
+            format!("has N={}, vocab_size is {vocab}", lm_head.n()),
+        ));
     }
     Ok(HeadInputs { norm, lm_head })
 }
@@ -344,10 +354,7 @@ impl OpKind for DecodeHeadQ4 {
             output(api, ctx, 0, "logits", &[1, 1, kernel.vocab as i64])?.slice_mut::<f32>();
         let hidden =
             output(api, ctx, 1, "hidden_states", &[1, 1, kernel.hidden as i64])?.slice_mut::<f32>();
-        let mut row = kernel
-            .row
-            .lock()
-            .map_err(|_| OpError("scratch buffer poisoned by an earlier failure".into()))?;
+        let mut row = kernel.row.lock().map_err(|_| OrtOpError::Poisoned)?;
         decode_head(
             &OrtParallel { api, ctx },
             h,

@@ -8,7 +8,7 @@ use ort_sys::{ONNXTensorElementDataType, OrtApi, OrtKernelContext, OrtKernelInfo
 
 use super::api::{attr_i64, attr_size, input, output, OrtParallel};
 use super::op::OpKind;
-use super::{OpError, OpResult};
+use super::{OpResult, OrtOpError};
 use crate::int4::decode_layer::gemv;
 use crate::int4::q4_matmul::{Q4Weights, QuantizedRow, BLOCK};
 
@@ -36,7 +36,7 @@ impl OpKind for MatMulQ4 {
             attr_i64(api, info, c"block_size")?,
         );
         if bits != 4 || block != BLOCK as i64 {
-            return Err(OpError(format!(
+            return Err(OrtOpError::Unsupported(format!(
                 "supports bits=4 and block_size={BLOCK}, got bits={bits} block_size={block}"
             )));
         }
@@ -50,10 +50,10 @@ impl OpKind for MatMulQ4 {
         let b = input(api, ctx, 1, "B", U8)?.slice::<u8>();
         let scales = input(api, ctx, 2, "scales", F32)?.slice::<f32>();
         if a_t.shape.last().copied() != Some(kernel.k as i64) {
-            return Err(OpError(format!(
-                "input A must end in K={}, got shape {:?}",
-                kernel.k, a_t.shape
-            )));
+            return Err(OrtOpError::input(
+                "A",
+                format!("must end in K={}, got shape {:?}", kernel.k, a_t.shape),
+            ));
         }
         let w = Q4Weights::new(b, scales, kernel.n, kernel.k)?;
         let mut y_shape = a_t.shape.clone();

@@ -10,6 +10,7 @@
 
 mod api;
 mod decode;
+mod error;
 mod matmul_q4;
 mod op;
 
@@ -24,16 +25,8 @@ use op::custom_op;
 const API_VERSION: u32 = 16;
 pub const DOMAIN: &CStr = c"gondola.cpu";
 
-/// A failure inside an op: the message onnxruntime reports, naming the input.
-pub(crate) struct OpError(pub String);
-
-impl From<crate::CoreError> for OpError {
-    fn from(e: crate::CoreError) -> Self {
-        OpError(e.to_string())
-    }
-}
-
-pub(crate) type OpResult<T> = Result<T, OpError>;
+pub use error::OrtOpError;
+pub(crate) use error::Result as OpResult;
 
 static MATMUL_Q4: OrtCustomOp = custom_op::<matmul_q4::MatMulQ4>();
 static DECODE_LAYER_Q4: OrtCustomOp = custom_op::<decode::DecodeLayerQ4>();
@@ -81,6 +74,11 @@ pub unsafe extern "C" fn RegisterCustomOps(
     };
     match steps() {
         Ok(()) => OrtStatusPtr::default(),
-        Err(OpError(msg)) => status(api, OrtErrorCode::ORT_FAIL, "RegisterCustomOps", &msg),
+        Err(e) => status(
+            api,
+            OrtErrorCode::ORT_FAIL,
+            "RegisterCustomOps",
+            &e.to_string(),
+        ),
     }
 }

@@ -10,7 +10,7 @@ use ort_sys::{
 };
 
 use super::api::status;
-use super::{OpError, OpResult, API_VERSION};
+use super::{OpResult, API_VERSION};
 
 /// What an op declares to onnxruntime, beside its kernel.
 pub(crate) trait OpKind {
@@ -43,11 +43,11 @@ pub(super) unsafe extern "system" fn create_kernel_v2<K: OpKind>(
             *kernel = Box::into_raw(Box::new(k)) as *mut c_void;
             OrtStatusPtr::default()
         }
-        Err(OpError(msg)) => status(
+        Err(e) => status(
             api,
             OrtErrorCode::ORT_INVALID_ARGUMENT,
             &op_name::<K>(),
-            &msg,
+            &e.to_string(),
         ),
     }
 }
@@ -60,11 +60,11 @@ pub(super) unsafe extern "system" fn compute_v2<K: OpKind>(
     let kernel = &*(kernel as *const K::Kernel);
     match K::compute(kernel, ctx) {
         Ok(()) => OrtStatusPtr::default(),
-        Err(OpError(msg)) => status(
+        Err(e) => status(
             K::api(kernel),
             OrtErrorCode::ORT_INVALID_ARGUMENT,
             &op_name::<K>(),
-            &msg,
+            &e.to_string(),
         ),
     }
 }

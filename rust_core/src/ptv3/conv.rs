@@ -3,7 +3,7 @@
 //! the same tables: a dense box of cell ids for compact clouds (the common case, and faster) and
 //! a walk over the sorted cells for clouds too wide for one.
 
-use super::error::{Ptv3IndexError, Result};
+use super::error::{Ptv3Error, Result};
 use super::index::Ptv3Params;
 use super::Idx;
 
@@ -230,7 +230,7 @@ impl Cells {
 pub(super) fn unique_conv_table(cells: &Cells, k: usize) -> Result<Vec<Idx>> {
     let n = cells.cell_of.len();
     if cells.len() != n {
-        return Err(Ptv3IndexError::Internal(format!(
+        return Err(Ptv3Error::Internal(format!(
             "pooled stage has {} points in {} cells (cells must be unique after pooling)",
             n,
             cells.len()
@@ -402,9 +402,7 @@ impl DenseBox {
             3 => Ok(self.table_k::<3>(upper, lower, base, gets_lower, none)),
             5 => Ok(self.table_k::<5>(upper, lower, base, gets_lower, none)),
             7 => Ok(self.table_k::<7>(upper, lower, base, gets_lower, none)),
-            _ => Err(Ptv3IndexError::Internal(format!(
-                "dense table for kernel {k}"
-            ))),
+            _ => Err(Ptv3Error::Internal(format!("dense table for kernel {k}"))),
         }
     }
 
@@ -646,7 +644,7 @@ pub(super) fn pooled_rules(grid: &[[i32; 3]], k: usize) -> Result<RuleBook> {
         let grid = filled(&mut scratch.upper, bx.cells, none);
         for (j, &b) in base.iter().enumerate() {
             if grid[b] != none {
-                return Err(Ptv3IndexError::Internal(format!(
+                return Err(Ptv3Error::Internal(format!(
                     "pooled stage: points {} and {j} share a cell (cells must be unique after \
                      pooling)",
                     grid[b]

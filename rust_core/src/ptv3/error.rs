@@ -6,7 +6,7 @@ use thiserror::Error;
 use super::MAX_DEPTH;
 
 #[derive(Debug, Error, PartialEq)]
-pub enum Ptv3IndexError {
+pub enum Ptv3Error {
     #[error("coord: expected at least one point, got 0")]
     Empty,
     #[error("coord: expected (N,3) values, got a buffer of {0} floats")]
@@ -44,4 +44,4 @@ pub enum Ptv3IndexError {
     Internal(String),
 }
 
-pub type Result<T> = std::result::Result<T, Ptv3IndexError>;
+pub type Result<T> = std::result::Result<T, Ptv3Error>;

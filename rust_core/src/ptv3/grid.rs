@@ -2,7 +2,7 @@
 //! with the checks (finite coordinates, a positive grid size) that name the bad input; and grid
 //! pooling between stages: the clusters of one stage's points that become the next stage's points.
 
-use super::error::{Ptv3IndexError, Result};
+use super::error::{Ptv3Error, Result};
 use super::index::Stage;
 use super::{Idx, NUM_ORDERS};
 
@@ -10,10 +10,10 @@ use super::{Idx, NUM_ORDERS};
 /// coordinate (as i64, taken before the cast to i32, so the depth check sees overflowing clouds).
 pub(super) fn grid_cells(coord: &[f32], grid_size: f32) -> Result<(Vec<[i32; 3]>, i64)> {
     if !coord.len().is_multiple_of(3) {
-        return Err(Ptv3IndexError::BadLength(coord.len()));
+        return Err(Ptv3Error::BadLength(coord.len()));
     }
     if !(grid_size.is_finite() && grid_size > 0.0) {
-        return Err(Ptv3IndexError::GridSize(grid_size));
+        return Err(Ptv3Error::GridSize(grid_size));
     }
     let mut min = [f32::INFINITY; 3];
     let mut finite = true;
@@ -26,7 +26,7 @@ pub(super) fn grid_cells(coord: &[f32], grid_size: f32) -> Result<(Vec<[i32; 3]>
     if !finite {
         for (i, p) in coord.chunks_exact(3).enumerate() {
             if let Some((a, &value)) = p.iter().enumerate().find(|(_, v)| !v.is_finite()) {
-                return Err(Ptv3IndexError::NonFinite {
+                return Err(Ptv3Error::NonFinite {
                     point: i,
                     axis: a,
                     value,

@@ -5,7 +5,7 @@
 
 use super::attention::attention_tables;
 use super::conv::{pooled_rules, stage0_dense, stage0_sorted, RuleBook};
-use super::error::{Ptv3IndexError, Result};
+use super::error::{Ptv3Error, Result};
 use super::grid::{grid_cells, pool, Pooled};
 use super::serialize::{all_codes, bit_length, stable_argsort, Order};
 use super::{Idx, MAX_DEPTH, NUM_ORDERS};
@@ -82,7 +82,7 @@ fn check_kernel(arg: &'static str, k: usize) -> Result<()> {
     if k % 2 == 1 && k <= 7 {
         Ok(())
     } else {
-        Err(Ptv3IndexError::Kernel { arg, value: k })
+        Err(Ptv3Error::Kernel { arg, value: k })
     }
 }
 
@@ -90,33 +90,33 @@ fn check_kernel(arg: &'static str, k: usize) -> Result<()> {
 pub fn ptv3_indices(coord: &[f32], orders: &[Order], params: &Ptv3Params) -> Result<Ptv3Index> {
     let stages = params.patch_size.len();
     if stages == 0 {
-        return Err(Ptv3IndexError::NoStages);
+        return Err(Ptv3Error::NoStages);
     }
     if orders.len() != stages {
-        return Err(Ptv3IndexError::OrderCount {
+        return Err(Ptv3Error::OrderCount {
             stages,
             got: orders.len(),
         });
     }
     if let Some(s) = params.patch_size.iter().position(|&p| p == 0) {
-        return Err(Ptv3IndexError::PatchSize { stage: s });
+        return Err(Ptv3Error::PatchSize { stage: s });
     }
     check_kernel("stem_kernel", params.stem_kernel)?;
     check_kernel("kernel", params.kernel)?;
     let (grid0, max_cell) = grid_cells(coord, params.grid_size)?;
     let n = grid0.len();
     if n == 0 {
-        return Err(Ptv3IndexError::Empty);
+        return Err(Ptv3Error::Empty);
     }
     if n > (i32::MAX as usize) / 8 {
-        return Err(Ptv3IndexError::TooMany {
+        return Err(Ptv3Error::TooMany {
             got: n,
             max: (i32::MAX as usize) / 8,
         });
     }
     let depth0 = bit_length(max_cell);
     if depth0 > MAX_DEPTH {
-        return Err(Ptv3IndexError::TooDeep {
+        return Err(Ptv3Error::TooDeep {
             cells: max_cell + 1,
             grid_size: params.grid_size,
             depth: depth0,
@@ -156,7 +156,7 @@ pub fn ptv3_indices(coord: &[f32], orders: &[Order], params: &Ptv3Params) -> Res
     for (&order, &patch) in orders.iter().zip(&params.patch_size).skip(1) {
         let prev = out_stages
             .last()
-            .ok_or_else(|| Ptv3IndexError::Internal("no previous stage".into()))?;
+            .ok_or_else(|| Ptv3Error::Internal("no previous stage".into()))?;
         let Pooled {
             grid,
             depth,

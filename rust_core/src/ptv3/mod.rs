@@ -24,7 +24,7 @@ mod serialize;
 mod tests;
 
 pub use conv::RuleBook;
-pub use error::{Ptv3IndexError, Result};
+pub use error::{Ptv3Error, Result};
 pub use grid::grid_coords;
 pub use index::{ptv3_indices, Ptv3Index, Ptv3Params, Stage};
 pub use serialize::{hilbert_code, z_order_code, Order};

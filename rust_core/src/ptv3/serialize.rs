@@ -3,7 +3,7 @@
 //! into a stage's serialized order. Attention patches and pooling clusters are runs along this
 //! order, so its bit-exactness with PTv3 is what makes the policy graph match.
 
-use super::error::{Ptv3IndexError, Result};
+use super::error::{Ptv3Error, Result};
 use super::{Idx, NUM_ORDERS};
 
 /// Serialisation order, numbered as PTv3's default `order` list.
@@ -25,7 +25,7 @@ impl Order {
             1 => Ok(Order::ZTrans),
             2 => Ok(Order::Hilbert),
             3 => Ok(Order::HilbertTrans),
-            _ => Err(Ptv3IndexError::BadOrder { stage, value }),
+            _ => Err(Ptv3Error::BadOrder { stage, value }),
         }
     }
 

@@ -113,15 +113,15 @@ fn grid_is_float32_trunc() {
 fn errors_name_the_problem() {
     let p = Ptv3Params::default();
     let o = [Order::Z; 5];
-    assert_eq!(ptv3_indices(&[], &o, &p), Err(Ptv3IndexError::Empty));
+    assert_eq!(ptv3_indices(&[], &o, &p), Err(Ptv3Error::Empty));
     assert_eq!(
         ptv3_indices(&[0.0, 1.0], &o, &p),
-        Err(Ptv3IndexError::BadLength(2))
+        Err(Ptv3Error::BadLength(2))
     );
     let nan = ptv3_indices(&[0.0, f32::NAN, 0.0], &o, &p).unwrap_err();
     assert!(matches!(
         nan,
-        Ptv3IndexError::NonFinite {
+        Ptv3Error::NonFinite {
             point: 0,
             axis: 1,
             ..
@@ -129,13 +129,10 @@ fn errors_name_the_problem() {
     ));
     assert_eq!(
         ptv3_indices(&[0.0; 3], &o[..2], &p),
-        Err(Ptv3IndexError::OrderCount { stages: 5, got: 2 })
+        Err(Ptv3Error::OrderCount { stages: 5, got: 2 })
     );
     let far = ptv3_indices(&cloud(&[[0.0; 3], [700.0, 0.0, 0.0]]), &o, &p).unwrap_err();
-    assert!(
-        matches!(far, Ptv3IndexError::TooDeep { depth: 17, .. }),
-        "{far}"
-    );
+    assert!(matches!(far, Ptv3Error::TooDeep { depth: 17, .. }), "{far}");
     assert!(far.to_string().contains("exceeds 16 bits"));
     let bad = Ptv3Params {
         kernel: 4,
@@ -143,11 +140,11 @@ fn errors_name_the_problem() {
     };
     assert!(matches!(
         ptv3_indices(&[0.0; 3], &o, &bad),
-        Err(Ptv3IndexError::Kernel { value: 4, .. })
+        Err(Ptv3Error::Kernel { value: 4, .. })
     ));
     assert!(matches!(
         Order::from_index(3, 7),
-        Err(Ptv3IndexError::BadOrder { stage: 3, value: 7 })
+        Err(Ptv3Error::BadOrder { stage: 3, value: 7 })
     ));
 }
 

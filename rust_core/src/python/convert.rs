@@ -5,10 +5,10 @@
 
 use numpy::ndarray::Array2;
 use numpy::{IntoPyArray, PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArrayMethods};
-use pyo3::exceptions::{PyTypeError, PyValueError};
+use pyo3::exceptions::PyTypeError;
 use pyo3::prelude::*;
 
-use super::FusionError;
+use super::errors::Domain;
 
 pub(super) fn describe(obj: &Bound<'_, PyAny>) -> String {
     match (obj.getattr("dtype"), obj.getattr("shape")) {
@@ -21,172 +21,194 @@ pub(super) fn describe(obj: &Bound<'_, PyAny>) -> String {
     }
 }
 
-/// A borrowed numpy array of exactly dtype T and the given ndim, C-contiguous.
-pub(super) fn borrow<'py, T: numpy::Element>(
-    obj: &Bound<'py, PyAny>,
-    arg: &str,
-    ndim: usize,
-    form: &str,
-) -> PyResult<PyReadonlyArrayDyn<'py, T>> {
-    let arr = obj.cast::<PyArrayDyn<T>>().map_err(|_| {
-        PyTypeError::new_err(format!("{arg}: expected {form}, got {}", describe(obj)))
-    })?;
-    if arr.ndim() != ndim {
-        return Err(PyValueError::new_err(format!(
-            "{arg}: expected {form}, got shape {:?}",
-            arr.shape()
-        )));
-    }
-    let ro = arr
-        .try_readonly()
-        .map_err(|e| PyValueError::new_err(format!("{arg}: {e}")))?;
-    if !ro.is_c_contiguous() {
-        return Err(PyValueError::new_err(format!(
-            "{arg}: must be C-contiguous (use np.ascontiguousarray)"
-        )));
-    }
-    Ok(ro)
-}
-
-/// A small float array (float64 or float32) copied to f64, with its shape checked.
-pub(super) fn floats(
-    obj: &Bound<'_, PyAny>,
-    arg: &str,
-    shape: &[Option<usize>],
-    form: &str,
-) -> PyResult<Vec<f64>> {
-    let (data, dims): (Vec<f64>, Vec<usize>) = if let Ok(a) = obj.cast::<PyArrayDyn<f64>>() {
-        let ro = a.readonly();
-        (ro.as_array().iter().copied().collect(), a.shape().to_vec())
-    } else if let Ok(a) = obj.cast::<PyArrayDyn<f32>>() {
-        let ro = a.readonly();
-        (
-            ro.as_array().iter().map(|x| *x as f64).collect(),
-            a.shape().to_vec(),
-        )
-    } else {
-        return Err(PyTypeError::new_err(format!(
-            "{arg}: expected {form} float64 array, got {}",
-            describe(obj)
-        )));
-    };
-    let ok = dims.len() == shape.len()
-        && dims
-            .iter()
-            .zip(shape)
-            .all(|(d, s)| s.is_none_or(|s| s == *d));
-    if !ok {
-        return Err(PyValueError::new_err(format!(
-            "{arg}: expected {form}, got shape {dims:?}"
-        )));
-    }
-    Ok(data)
-}
-
-// Scalar arguments arrive as Python objects so that a bad one gets an error naming it
-// (pyo3's own conversion errors do not).
-
-pub(super) fn real(obj: Option<&Bound<'_, PyAny>>, arg: &str, default: f64) -> PyResult<f64> {
-    match obj {
-        None => Ok(default),
-        Some(o) if o.is_instance_of::<pyo3::types::PyBool>() => Err(PyTypeError::new_err(format!(
-            "{arg}: expected a real number, got a bool"
-        ))),
-        Some(o) => o.extract::<f64>().map_err(|_| {
-            PyTypeError::new_err(format!(
-                "{arg}: expected a real number, got {}",
-                describe(o)
-            ))
-        }),
-    }
-}
-
-pub(super) fn count(obj: Option<&Bound<'_, PyAny>>, arg: &str, default: u64) -> PyResult<u64> {
-    let Some(o) = obj else { return Ok(default) };
-    if o.is_instance_of::<pyo3::types::PyBool>() {
-        return Err(PyTypeError::new_err(format!(
-            "{arg}: expected a non-negative integer, got a bool"
-        )));
-    }
-    let v: i128 = o.extract().map_err(|_| {
-        PyTypeError::new_err(format!(
-            "{arg}: expected a non-negative integer, got {}",
-            describe(o)
-        ))
-    })?;
-    u64::try_from(v).map_err(|_| {
-        PyValueError::new_err(format!("{arg}: expected an integer in [0, 2^64), got {v}"))
-    })
-}
-
-pub(super) fn size(obj: Option<&Bound<'_, PyAny>>, arg: &str, default: usize) -> PyResult<usize> {
-    let v = count(obj, arg, default as u64)?;
-    usize::try_from(v).map_err(|_| PyValueError::new_err(format!("{arg}: {v} is too large")))
-}
-
-pub(super) fn vec3(obj: &Bound<'_, PyAny>, arg: &str) -> PyResult<[f64; 3]> {
-    let bad = || {
-        PyTypeError::new_err(format!(
-            "{arg}: expected 3 numbers (x, y, z), got {}",
-            describe(obj)
-        ))
-    };
-    let v: Vec<f64> = obj.extract().map_err(|_| bad())?;
-    match v.as_slice() {
-        [x, y, z] => Ok([*x, *y, *z]),
-        _ => Err(PyValueError::new_err(format!(
-            "{arg}: expected 3 numbers (x, y, z), got {}",
-            v.len()
-        ))),
-    }
-}
-
-pub(super) fn int_list(obj: &Bound<'_, PyAny>, arg: &str) -> PyResult<Vec<i64>> {
-    let bad = || {
-        PyTypeError::new_err(format!(
-            "{arg}: expected a sequence of integers, got {}",
-            describe(obj)
-        ))
-    };
-    if obj.is_instance_of::<pyo3::types::PyString>() {
-        return Err(bad());
-    }
-    let items: Vec<Bound<'_, PyAny>> = obj
-        .try_iter()
-        .map_err(|_| bad())?
-        .collect::<PyResult<_>>()?;
-    items
-        .iter()
-        .map(|o| {
-            if o.is_instance_of::<pyo3::types::PyBool>() {
-                return Err(bad());
-            }
-            o.extract::<i64>().map_err(|_| bad())
-        })
-        .collect()
-}
-
-pub(super) fn rows<'py, T: numpy::Element>(
-    py: Python<'py>,
-    v: Vec<T>,
-    cols: usize,
-) -> PyResult<Bound<'py, PyAny>> {
-    let n = v.len().checked_div(cols).unwrap_or(0);
-    let a =
-        Array2::from_shape_vec((n, cols), v).map_err(|e| FusionError::new_err(e.to_string()))?;
-    Ok(a.into_pyarray(py).into_any())
-}
-
 pub(super) fn flat<'py, T: numpy::Element>(py: Python<'py>, v: Vec<T>) -> Bound<'py, PyAny> {
     v.into_pyarray(py).into_any()
 }
 
-pub(super) fn xyz_slice<'a>(a: &'a PyReadonlyArrayDyn<'_, f32>, arg: &str) -> PyResult<&'a [f32]> {
-    if a.ndim() != 2 || a.shape()[1] != 3 {
-        return Err(PyValueError::new_err(format!(
-            "{arg}: expected (N,3) float32, got shape {:?}",
-            a.shape()
-        )));
+// Scalar arguments arrive as Python objects so that a bad one gets an error naming it
+// (pyo3's own conversion errors do not). A bad value raises the domain's class, a bad type
+// a TypeError.
+impl Domain {
+    /// A borrowed numpy array of exactly dtype T and the given ndim, C-contiguous.
+    pub(super) fn borrow<'py, T: numpy::Element>(
+        self,
+        obj: &Bound<'py, PyAny>,
+        arg: &str,
+        ndim: usize,
+        form: &str,
+    ) -> PyResult<PyReadonlyArrayDyn<'py, T>> {
+        let arr = obj.cast::<PyArrayDyn<T>>().map_err(|_| {
+            PyTypeError::new_err(format!("{arg}: expected {form}, got {}", describe(obj)))
+        })?;
+        if arr.ndim() != ndim {
+            return Err(self.value_error(format!(
+                "{arg}: expected {form}, got shape {:?}",
+                arr.shape()
+            )));
+        }
+        let ro = arr
+            .try_readonly()
+            .map_err(|e| self.value_error(format!("{arg}: {e}")))?;
+        if !ro.is_c_contiguous() {
+            return Err(self.value_error(format!(
+                "{arg}: must be C-contiguous (use np.ascontiguousarray)"
+            )));
+        }
+        Ok(ro)
     }
-    Ok(a.as_slice()?)
+
+    /// A small float array (float64 or float32) copied to f64, with its shape checked.
+    pub(super) fn floats(
+        self,
+        obj: &Bound<'_, PyAny>,
+        arg: &str,
+        shape: &[Option<usize>],
+        form: &str,
+    ) -> PyResult<Vec<f64>> {
+        let (data, dims): (Vec<f64>, Vec<usize>) = if let Ok(a) = obj.cast::<PyArrayDyn<f64>>() {
+            let ro = a.readonly();
+            (ro.as_array().iter().copied().collect(), a.shape().to_vec())
+        } else if let Ok(a) = obj.cast::<PyArrayDyn<f32>>() {
+            let ro = a.readonly();
+            (
+                ro.as_array().iter().map(|x| *x as f64).collect(),
+                a.shape().to_vec(),
+            )
+        } else {
+            return Err(PyTypeError::new_err(format!(
+                "{arg}: expected {form} float64 array, got {}",
+                describe(obj)
+            )));
+        };
+        let ok = dims.len() == shape.len()
+            && dims
+                .iter()
+                .zip(shape)
+                .all(|(d, s)| s.is_none_or(|s| s == *d));
+        if !ok {
+            return Err(self.value_error(format!("{arg}: expected {form}, got shape {dims:?}")));
+        }
+        Ok(data)
+    }
+
+    pub(super) fn real(
+        self,
+        obj: Option<&Bound<'_, PyAny>>,
+        arg: &str,
+        default: f64,
+    ) -> PyResult<f64> {
+        match obj {
+            None => Ok(default),
+            Some(o) if o.is_instance_of::<pyo3::types::PyBool>() => Err(PyTypeError::new_err(
+                format!("{arg}: expected a real number, got a bool"),
+            )),
+            Some(o) => o.extract::<f64>().map_err(|_| {
+                PyTypeError::new_err(format!(
+                    "{arg}: expected a real number, got {}",
+                    describe(o)
+                ))
+            }),
+        }
+    }
+
+    pub(super) fn count(
+        self,
+        obj: Option<&Bound<'_, PyAny>>,
+        arg: &str,
+        default: u64,
+    ) -> PyResult<u64> {
+        let Some(o) = obj else { return Ok(default) };
+        if o.is_instance_of::<pyo3::types::PyBool>() {
+            return Err(PyTypeError::new_err(format!(
+                "{arg}: expected a non-negative integer, got a bool"
+            )));
+        }
+        let v: i128 = o.extract().map_err(|_| {
+            PyTypeError::new_err(format!(
+                "{arg}: expected a non-negative integer, got {}",
+                describe(o)
+            ))
+        })?;
+        u64::try_from(v).map_err(|_| {
+            self.value_error(format!("{arg}: expected an integer in [0, 2^64), got {v}"))
+        })
+    }
+
+    pub(super) fn size(
+        self,
+        obj: Option<&Bound<'_, PyAny>>,
+        arg: &str,
+        default: usize,
+    ) -> PyResult<usize> {
+        let v = self.count(obj, arg, default as u64)?;
+        usize::try_from(v).map_err(|_| self.value_error(format!("{arg}: {v} is too large")))
+    }
+
+    pub(super) fn vec3(self, obj: &Bound<'_, PyAny>, arg: &str) -> PyResult<[f64; 3]> {
+        let bad = || {
+            PyTypeError::new_err(format!(
+                "{arg}: expected 3 numbers (x, y, z), got {}",
+                describe(obj)
+            ))
+        };
+        let v: Vec<f64> = obj.extract().map_err(|_| bad())?;
+        match v.as_slice() {
+            [x, y, z] => Ok([*x, *y, *z]),
+            _ => Err(self.value_error(format!(
+                "{arg}: expected 3 numbers (x, y, z), got {}",
+                v.len()
+            ))),
+        }
+    }
+
+    pub(super) fn int_list(self, obj: &Bound<'_, PyAny>, arg: &str) -> PyResult<Vec<i64>> {
+        let bad = || {
+            PyTypeError::new_err(format!(
+                "{arg}: expected a sequence of integers, got {}",
+                describe(obj)
+            ))
+        };
+        if obj.is_instance_of::<pyo3::types::PyString>() {
+            return Err(bad());
+        }
+        let items: Vec<Bound<'_, PyAny>> = obj
+            .try_iter()
+            .map_err(|_| bad())?
+            .collect::<PyResult<_>>()?;
+        items
+            .iter()
+            .map(|o| {
+                if o.is_instance_of::<pyo3::types::PyBool>() {
+                    return Err(bad());
+                }
+                o.extract::<i64>().map_err(|_| bad())
+            })
+            .collect()
+    }
+
+    pub(super) fn rows<'py, T: numpy::Element>(
+        self,
+        py: Python<'py>,
+        v: Vec<T>,
+        cols: usize,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let n = v.len().checked_div(cols).unwrap_or(0);
+        let a =
+            Array2::from_shape_vec((n, cols), v).map_err(|e| self.value_error(e.to_string()))?;
+        Ok(a.into_pyarray(py).into_any())
+    }
+
+    pub(super) fn xyz_slice<'a>(
+        self,
+        a: &'a PyReadonlyArrayDyn<'_, f32>,
+        arg: &str,
+    ) -> PyResult<&'a [f32]> {
+        if a.ndim() != 2 || a.shape()[1] != 3 {
+            return Err(self.value_error(format!(
+                "{arg}: expected (N,3) float32, got shape {:?}",
+                a.shape()
+            )));
+        }
+        Ok(a.as_slice()?)
+    }
 }

@@ -3,12 +3,12 @@
 
 use numpy::ndarray::Array3;
 use numpy::{IntoPyArray, PyArrayDyn, PyReadonlyArrayDyn, PyUntypedArrayMethods};
-use pyo3::exceptions::{PyTypeError, PyValueError};
+use pyo3::exceptions::PyTypeError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
-use super::convert::{borrow, count, describe, flat, floats, real, rows, size, vec3, xyz_slice};
-use super::FusionError;
+use super::convert::{describe, flat};
+use super::errors::Domain;
 use crate::fusion::dbscan::{self, DbscanParams};
 use crate::fusion::geometry::Workspace;
 use crate::fusion::pipeline::{self, FusedCloud, FusionParams};
@@ -16,6 +16,9 @@ use crate::fusion::robot::{self, RobotModel as CoreRobot};
 use crate::fusion::sample;
 use crate::fusion::views::{Depth, Views};
 use crate::fusion::voxel;
+
+/// Bad values raise gondola_rt.errors.FusionError.
+const ARGS: Domain = Domain::Fusion;
 
 struct ViewArrays<'py> {
     k: usize,
@@ -41,11 +44,11 @@ impl<'py> ViewArrays<'py> {
     ) -> PyResult<ViewArrays<'py>> {
         let form = "(K,H,W) uint16 or float32 depth";
         let (depth_u16, depth_f32, shape) = if depth.cast::<PyArrayDyn<u16>>().is_ok() {
-            let d = borrow::<u16>(depth, "depth", 3, form)?;
+            let d = ARGS.borrow::<u16>(depth, "depth", 3, form)?;
             let s = d.shape().to_vec();
             (Some(d), None, s)
         } else if depth.cast::<PyArrayDyn<f32>>().is_ok() {
-            let d = borrow::<f32>(depth, "depth", 3, form)?;
+            let d = ARGS.borrow::<f32>(depth, "depth", 3, form)?;
             let s = d.shape().to_vec();
             (None, Some(d), s)
         } else {
@@ -56,17 +59,15 @@ impl<'py> ViewArrays<'py> {
         };
         let (k, h, w) = (shape[0], shape[1], shape[2]);
         if k == 0 {
-            return Err(PyValueError::new_err(
-                "depth: needs at least one view (K >= 1), got K = 0",
-            ));
+            return Err(ARGS.value_error("depth: needs at least one view (K >= 1), got K = 0"));
         }
-        let intr = floats(
+        let intr = ARGS.floats(
             intrinsics,
             "intrinsics",
             &[Some(k), Some(4)],
             &format!("({k},4) fx fy cx cy"),
         )?;
-        let poses = floats(
+        let poses = ARGS.floats(
             world_from_camera,
             "world_from_camera",
             &[Some(k), Some(4), Some(4)],
@@ -74,9 +75,9 @@ impl<'py> ViewArrays<'py> {
         )?;
         let labels = match labels {
             Some(l) => {
-                let a = borrow::<u8>(l, "labels", 3, &format!("({k},{h},{w}) uint8"))?;
+                let a = ARGS.borrow::<u8>(l, "labels", 3, &format!("({k},{h},{w}) uint8"))?;
                 if a.shape() != [k, h, w] {
-                    return Err(PyValueError::new_err(format!(
+                    return Err(ARGS.value_error(format!(
                         "labels: expected ({k},{h},{w}) like depth, got {:?}",
                         a.shape()
                     )));
@@ -87,9 +88,9 @@ impl<'py> ViewArrays<'py> {
         };
         let rgb = match rgb {
             Some(c) => {
-                let a = borrow::<u8>(c, "rgb", 4, &format!("({k},{h},{w},3) uint8"))?;
+                let a = ARGS.borrow::<u8>(c, "rgb", 4, &format!("({k},{h},{w},3) uint8"))?;
                 if a.shape() != [k, h, w, 3] {
-                    return Err(PyValueError::new_err(format!(
+                    return Err(ARGS.value_error(format!(
                         "rgb: expected ({k},{h},{w},3) like depth, got {:?}",
                         a.shape()
                     )));
@@ -99,7 +100,7 @@ impl<'py> ViewArrays<'py> {
             None => None,
         };
         let depth_scale = match depth_scale {
-            Some(s) => Some(floats(
+            Some(s) => Some(ARGS.floats(
                 s,
                 "depth_scale",
                 &[Some(k)],
@@ -125,7 +126,7 @@ impl<'py> ViewArrays<'py> {
         let depth = match (&self.depth_u16, &self.depth_f32) {
             (Some(d), _) => Depth::U16(d.as_slice()?),
             (None, Some(d)) => Depth::F32(d.as_slice()?),
-            (None, None) => return Err(FusionError::new_err("depth array lost")),
+            (None, None) => return Err(ARGS.value_error("depth array lost")),
         };
         let labels = match &self.labels {
             Some(l) => Some(l.as_slice()?),
@@ -151,10 +152,10 @@ impl<'py> ViewArrays<'py> {
 
 fn cloud_dict<'py>(py: Python<'py>, c: FusedCloud) -> PyResult<Bound<'py, PyDict>> {
     let d = PyDict::new(py);
-    d.set_item("xyz", rows(py, c.xyz, 3)?)?;
-    d.set_item("rgb", rows(py, c.rgb, 3)?)?;
+    d.set_item("xyz", ARGS.rows(py, c.xyz, 3)?)?;
+    d.set_item("rgb", ARGS.rows(py, c.rgb, 3)?)?;
     d.set_item("label", flat(py, c.label))?;
-    d.set_item("features", rows(py, c.features, 4)?)?;
+    d.set_item("features", ARGS.rows(py, c.features, 4)?)?;
     d.set_item("centroid", flat(py, c.centroid.to_vec()))?;
     d.set_item("num_points", c.num_points)?;
     d.set_item("num_voxels", c.num_voxels)?;
@@ -184,20 +185,20 @@ impl PyRobotModel {
         padding: &Bound<'_, PyAny>,
         scale: &Bound<'_, PyAny>,
     ) -> PyResult<Self> {
-        let kind = borrow::<u8>(kind, "kind", 1, "(L,) uint8")?;
+        let kind = ARGS.borrow::<u8>(kind, "kind", 1, "(L,) uint8")?;
         let l = kind.len();
-        let gripper = borrow::<bool>(gripper, "gripper", 1, "(L,) bool")?;
-        let lfs = floats(
+        let gripper = ARGS.borrow::<bool>(gripper, "gripper", 1, "(L,) bool")?;
+        let lfs = ARGS.floats(
             link_from_shape,
             "link_from_shape",
             &[Some(l), Some(4), Some(4)],
             &format!("({l},4,4)"),
         )?;
-        let size = floats(size, "size", &[Some(l), Some(3)], &format!("({l},3)"))?;
-        let padding = floats(padding, "padding", &[Some(l)], &format!("({l},)"))?;
-        let scale = floats(scale, "scale", &[Some(l)], &format!("({l},)"))?;
+        let size = ARGS.floats(size, "size", &[Some(l), Some(3)], &format!("({l},3)"))?;
+        let padding = ARGS.floats(padding, "padding", &[Some(l)], &format!("({l},)"))?;
+        let scale = ARGS.floats(scale, "scale", &[Some(l)], &format!("({l},)"))?;
         if gripper.len() != l {
-            return Err(PyValueError::new_err(format!(
+            return Err(ARGS.value_error(format!(
                 "gripper: expected ({l},) bool, got {:?}",
                 gripper.shape()
             )));
@@ -224,7 +225,7 @@ impl PyRobotModel {
         world_from_link: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyAny>> {
         let l = self.inner.num_links();
-        let poses = floats(
+        let poses = ARGS.floats(
             world_from_link,
             "world_from_link",
             &[Some(l), Some(4), Some(4)],
@@ -236,8 +237,8 @@ impl PyRobotModel {
             .iter()
             .flat_map(|(lo, hi)| lo.iter().chain(hi.iter()).copied())
             .collect();
-        let a = Array3::from_shape_vec((l, 2, 3), v)
-            .map_err(|e| FusionError::new_err(e.to_string()))?;
+        let a =
+            Array3::from_shape_vec((l, 2, 3), v).map_err(|e| ARGS.value_error(e.to_string()))?;
         Ok(a.into_pyarray(py).into_any())
     }
 
@@ -269,14 +270,14 @@ impl PyRobotModel {
         exact: bool,
     ) -> PyResult<Bound<'py, PyAny>> {
         let l = self.inner.num_links();
-        let poses = floats(
+        let poses = ARGS.floats(
             world_from_link,
             "world_from_link",
             &[Some(l), Some(4), Some(4)],
             &format!("({l},4,4)"),
         )?;
-        let pts = borrow::<f32>(xyz, "xyz", 2, "(N,3) float32")?;
-        let pts = xyz_slice(&pts, "xyz")?;
+        let pts = ARGS.borrow::<f32>(xyz, "xyz", 2, "(N,3) float32")?;
+        let pts = ARGS.xyz_slice(&pts, "xyz")?;
         let posed = self.inner.posed(&poses)?;
         let out = py.detach(|| pipeline::classify_points(&posed, pts, exact));
         Ok(flat(py, out))
@@ -307,20 +308,20 @@ impl PyFuser {
         robot: Option<&Bound<'_, PyAny>>,
     ) -> PyResult<Self> {
         let ws = Workspace::new(
-            vec3(workspace_min, "workspace_min")?,
-            vec3(workspace_max, "workspace_max")?,
-            real(Some(table_height), "table_height", 0.0)?,
+            ARGS.vec3(workspace_min, "workspace_min")?,
+            ARGS.vec3(workspace_max, "workspace_max")?,
+            ARGS.real(Some(table_height), "table_height", 0.0)?,
         )?;
         let db = DbscanParams::new(
-            real(dbscan_eps, "dbscan_eps", 0.02)?,
-            size(dbscan_min_points, "dbscan_min_points", 5)?,
-            real(dbscan_keep_ratio, "dbscan_keep_ratio", 0.3)?,
+            ARGS.real(dbscan_eps, "dbscan_eps", 0.02)?,
+            ARGS.size(dbscan_min_points, "dbscan_min_points", 5)?,
+            ARGS.real(dbscan_keep_ratio, "dbscan_keep_ratio", 0.3)?,
         )?;
         let params = FusionParams::new(
             ws,
-            real(voxel_size, "voxel_size", 0.01)?,
+            ARGS.real(voxel_size, "voxel_size", 0.01)?,
             db,
-            size(max_points, "max_points", 4096)?,
+            ARGS.size(max_points, "max_points", 4096)?,
         )?;
         let robot = match robot {
             Some(r) if !r.is_none() => Some(
@@ -337,7 +338,7 @@ impl PyFuser {
             ),
             _ => None,
         };
-        let inner = pipeline::Fuser::new(params, robot, size(num_threads, "num_threads", 0)?)?;
+        let inner = pipeline::Fuser::new(params, robot, ARGS.size(num_threads, "num_threads", 0)?)?;
         Ok(PyFuser { inner })
     }
 
@@ -360,7 +361,7 @@ impl PyFuser {
         world_from_link: Option<&Bound<'py, PyAny>>,
         seed: Option<&Bound<'py, PyAny>>,
     ) -> PyResult<Bound<'py, PyDict>> {
-        let seed = count(seed, "seed", 0)?;
+        let seed = ARGS.count(seed, "seed", 0)?;
         let arrays = ViewArrays::extract(
             depth,
             intrinsics,
@@ -373,7 +374,7 @@ impl PyFuser {
         let links = match world_from_link {
             Some(p) => {
                 let l = self.inner.robot().map(|r| r.num_links()).unwrap_or(0);
-                Some(floats(
+                Some(ARGS.floats(
                     p,
                     "world_from_link",
                     &[Some(l), Some(4), Some(4)],
@@ -401,7 +402,7 @@ fn backproject<'py>(
     depth_scale: Option<&Bound<'py, PyAny>>,
     num_threads: Option<&Bound<'py, PyAny>>,
 ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>, Bound<'py, PyAny>)> {
-    let num_threads = size(num_threads, "num_threads", 0)?;
+    let num_threads = ARGS.size(num_threads, "num_threads", 0)?;
     let arrays = ViewArrays::extract(
         depth,
         intrinsics,
@@ -414,9 +415,13 @@ fn backproject<'py>(
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(num_threads)
         .build()
-        .map_err(|e| FusionError::new_err(format!("cannot start threads: {e}")))?;
+        .map_err(|e| ARGS.value_error(format!("cannot start threads: {e}")))?;
     let (xyz, rgb, label) = py.detach(|| pipeline::backproject_all(&views, &pool))?;
-    Ok((rows(py, xyz, 3)?, rows(py, rgb, 3)?, flat(py, label)))
+    Ok((
+        ARGS.rows(py, xyz, 3)?,
+        ARGS.rows(py, rgb, 3)?,
+        flat(py, label),
+    ))
 }
 
 #[pyfunction]
@@ -428,12 +433,12 @@ fn crop_mask<'py>(
     table_height: &Bound<'py, PyAny>,
 ) -> PyResult<Bound<'py, PyAny>> {
     let ws = Workspace::new(
-        vec3(workspace_min, "workspace_min")?,
-        vec3(workspace_max, "workspace_max")?,
-        real(Some(table_height), "table_height", 0.0)?,
+        ARGS.vec3(workspace_min, "workspace_min")?,
+        ARGS.vec3(workspace_max, "workspace_max")?,
+        ARGS.real(Some(table_height), "table_height", 0.0)?,
     )?;
-    let pts = borrow::<f32>(xyz, "xyz", 2, "(N,3) float32")?;
-    let pts = xyz_slice(&pts, "xyz")?;
+    let pts = ARGS.borrow::<f32>(xyz, "xyz", 2, "(N,3) float32")?;
+    let pts = ARGS.xyz_slice(&pts, "xyz")?;
     let mask = py.detach(|| pipeline::crop_mask(pts, &ws));
     Ok(flat(py, mask))
 }
@@ -447,15 +452,15 @@ fn voxel_downsample<'py>(
     voxel_size: &Bound<'py, PyAny>,
     origin: &Bound<'py, PyAny>,
 ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>, Bound<'py, PyAny>)> {
-    let voxel_size = real(Some(voxel_size), "voxel_size", 0.0)?;
-    let origin = vec3(origin, "origin")?;
-    let pts = borrow::<f32>(xyz, "xyz", 2, "(N,3) float32")?;
-    let pts = xyz_slice(&pts, "xyz")?;
+    let voxel_size = ARGS.real(Some(voxel_size), "voxel_size", 0.0)?;
+    let origin = ARGS.vec3(origin, "origin")?;
+    let pts = ARGS.borrow::<f32>(xyz, "xyz", 2, "(N,3) float32")?;
+    let pts = ARGS.xyz_slice(&pts, "xyz")?;
     let n = pts.len() / 3;
-    let colours = borrow::<u8>(rgb, "rgb", 2, &format!("({n},3) uint8"))?;
-    let labels = borrow::<u8>(label, "label", 1, &format!("({n},) uint8"))?;
+    let colours = ARGS.borrow::<u8>(rgb, "rgb", 2, &format!("({n},3) uint8"))?;
+    let labels = ARGS.borrow::<u8>(label, "label", 1, &format!("({n},) uint8"))?;
     if colours.shape() != [n, 3] || labels.shape() != [n] {
-        return Err(PyValueError::new_err(format!(
+        return Err(ARGS.value_error(format!(
             "rgb/label: expected ({n},3) and ({n},) to match xyz, got {:?} and {:?}",
             colours.shape(),
             labels.shape()
@@ -463,7 +468,11 @@ fn voxel_downsample<'py>(
     }
     let (c, l) = (colours.as_slice()?, labels.as_slice()?);
     let v = py.detach(|| voxel::voxel_downsample(pts, c, l, voxel_size, origin))?;
-    Ok((rows(py, v.xyz, 3)?, rows(py, v.rgb, 3)?, flat(py, v.label)))
+    Ok((
+        ARGS.rows(py, v.xyz, 3)?,
+        ARGS.rows(py, v.rgb, 3)?,
+        flat(py, v.label),
+    ))
 }
 
 #[pyfunction]
@@ -477,16 +486,16 @@ fn dbscan_clean<'py>(
     keep_ratio: Option<&Bound<'py, PyAny>>,
 ) -> PyResult<Bound<'py, PyAny>> {
     let params = DbscanParams::new(
-        real(eps, "eps", 0.02)?,
-        size(min_points, "min_points", 5)?,
-        real(keep_ratio, "keep_ratio", 0.3)?,
+        ARGS.real(eps, "eps", 0.02)?,
+        ARGS.size(min_points, "min_points", 5)?,
+        ARGS.real(keep_ratio, "keep_ratio", 0.3)?,
     )?;
-    let pts = borrow::<f32>(xyz, "xyz", 2, "(N,3) float32")?;
-    let pts = xyz_slice(&pts, "xyz")?;
+    let pts = ARGS.borrow::<f32>(xyz, "xyz", 2, "(N,3) float32")?;
+    let pts = ARGS.xyz_slice(&pts, "xyz")?;
     let n = pts.len() / 3;
-    let labels = borrow::<u8>(label, "label", 1, &format!("({n},) uint8"))?;
+    let labels = ARGS.borrow::<u8>(label, "label", 1, &format!("({n},) uint8"))?;
     if labels.len() != n {
-        return Err(PyValueError::new_err(format!(
+        return Err(ARGS.value_error(format!(
             "label: expected ({n},) to match xyz, got {:?}",
             labels.shape()
         )));
@@ -504,18 +513,15 @@ fn sample_indices<'py>(
     seed: &Bound<'py, PyAny>,
 ) -> PyResult<Bound<'py, PyAny>> {
     let (n, max_points, seed) = (
-        size(Some(n), "n", 0)?,
-        size(Some(max_points), "max_points", 0)?,
-        count(Some(seed), "seed", 0)?,
+        ARGS.size(Some(n), "n", 0)?,
+        ARGS.size(Some(max_points), "max_points", 0)?,
+        ARGS.count(Some(seed), "seed", 0)?,
     );
     if max_points == 0 {
-        return Err(PyValueError::new_err("max_points: must be >= 1, got 0"));
+        return Err(ARGS.value_error("max_points: must be >= 1, got 0"));
     }
     if n > u32::MAX as usize {
-        return Err(PyValueError::new_err(format!(
-            "n: at most {} points, got {n}",
-            u32::MAX
-        )));
+        return Err(ARGS.value_error(format!("n: at most {} points, got {n}", u32::MAX)));
     }
     Ok(flat(py, sample::sample_indices(n, max_points, seed)))
 }
@@ -526,16 +532,14 @@ fn policy_features<'py>(
     xyz: &Bound<'py, PyAny>,
     table_height: &Bound<'py, PyAny>,
 ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
-    let table_height = real(Some(table_height), "table_height", 0.0)?;
+    let table_height = ARGS.real(Some(table_height), "table_height", 0.0)?;
     if !table_height.is_finite() {
-        return Err(PyValueError::new_err(format!(
-            "table_height: must be finite, got {table_height}"
-        )));
+        return Err(ARGS.value_error(format!("table_height: must be finite, got {table_height}")));
     }
-    let pts = borrow::<f32>(xyz, "xyz", 2, "(N,3) float32")?;
-    let pts = xyz_slice(&pts, "xyz")?;
+    let pts = ARGS.borrow::<f32>(xyz, "xyz", 2, "(N,3) float32")?;
+    let pts = ARGS.xyz_slice(&pts, "xyz")?;
     let (f, c) = sample::policy_features(pts, table_height);
-    Ok((rows(py, f, 4)?, flat(py, c.to_vec())))
+    Ok((ARGS.rows(py, f, 4)?, flat(py, c.to_vec())))
 }
 
 /// Adds the fusion classes, functions and constants to the module.
