@@ -1,4 +1,4 @@
-"""Typed front of the Rust fusion core: parameters, the fused cloud, and the per-observation call.
+"""Typed front of the Rust fusion core: parameters and the per-observation call.
 
 The work happens in `gondola_rt._core` (see docs/fusion.md for the exact semantics); this module
 only validates the boundary into dataclasses and keeps one `_core.Fuser` (with its scratch grids)
@@ -7,13 +7,17 @@ alive across frames.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from gondola_rt.fusion.cloud import FusedCloud
 from gondola_rt.interfaces import Observation
+
+if TYPE_CHECKING:  # pragma: no cover
+    from gondola_rt.cell import Cell
 
 
 def _core() -> Any:
@@ -50,29 +54,12 @@ class FusionParams:
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise ValueError(f"FusionParams.{name}: expected a positive integer, got {v!r}")
 
-
-@dataclass(frozen=True)
-class FusedCloud:
-    """The policy's input: ≤ max_points labelled voxels (0 obstacle, 1 robot, 2 object, 3 target)."""
-
-    xyz: NDArray[np.float32]  # (N,3) world metres
-    rgb: NDArray[np.uint8]  # (N,3)
-    label: NDArray[np.uint8]  # (N,)
-    features: NDArray[np.float32]  # (N,4): xyz - centroid, z - table height
-    centroid: NDArray[np.float32]  # (3,)
-    num_points: int = 0  # points that entered the voxel grid
-    num_voxels: int = 0  # voxels before sampling
-    timings_ms: dict[str, float] = field(default_factory=dict)
-
-    def __len__(self) -> int:
-        return int(self.label.shape[0])
-
-    def label_counts(self) -> dict[int, int]:
-        counts = np.bincount(self.label, minlength=4)
-        return {i: int(c) for i, c in enumerate(counts[:4])}
-
-    def points_with(self, label: int) -> NDArray[np.float32]:
-        return self.xyz[self.label == label]
+    @classmethod
+    def for_cell(cls, cell: "Cell", **overrides: Any) -> "FusionParams":
+        """The cell file's workspace box and fusion table height; `overrides` set the other fields."""
+        ws = cell.workspace
+        return cls(workspace_min=tuple(float(v) for v in ws.min), workspace_max=tuple(float(v) for v in ws.max),
+                   table_height=cell.fusion_table_height, **overrides)
 
 
 class Fusion:
@@ -94,6 +81,14 @@ class Fusion:
             robot=robot_model,
         )
         self._has_robot = robot_model is not None
+
+    @classmethod
+    def for_cell(cls, cell: "Cell", params: FusionParams | None = None) -> "Fusion":
+        """A fuser whose self-filter is the cell's robot (its URDF shapes and inflation)."""
+        from gondola_rt.robot_shapes import shapes_for_cell
+
+        shapes, _ = shapes_for_cell(cell)
+        return cls(params or FusionParams.for_cell(cell), shapes.robot_model())
 
     @property
     def num_threads(self) -> int:
@@ -134,20 +129,3 @@ class Fusion:
             world_from_link=obs.world_from_link if self._has_robot else None,
             seed=seed,
         )
-
-
-def label_images(
-    object_masks: NDArray[np.bool_] | None,
-    location_masks: NDArray[np.bool_] | None,
-    shape: tuple[int, int, int],
-) -> NDArray[np.uint8]:
-    """Per-view uint8 label images from a plan's masks: 2 object, 3 location (object wins)."""
-    out = np.zeros(shape, dtype=np.uint8)
-    for masks, value, name in ((location_masks, 3, "location_masks"), (object_masks, 2, "object_masks")):
-        if masks is None:
-            continue
-        m = np.asarray(masks)
-        if m.shape != shape:
-            raise ValueError(f"{name}: expected (K,H,W)={shape} like the depth images, got {m.shape}")
-        out[m.astype(bool)] = value
-    return out
