@@ -266,7 +266,7 @@ def _episode(r: RobotRun, instruction: str, planner: Any, arm: Any, gripper: Any
     from gondola_rt.loop import run_episode
     from gondola_rt.policy import GeometricPolicy
     from gondola_rt.record import EpisodeRecorder
-    from gondola_rt.safety import SafetyEnvelope
+    from gondola_rt.loop.safety import SafetyEnvelope
 
     recorder = None
     if r.record is not None:

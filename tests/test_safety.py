@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gondola_rt.safety import EnvelopeLimits, SafetyEnvelope, check_all
+from gondola_rt.loop.safety import EnvelopeLimits, SafetyEnvelope, check_all
 
 DOWN = [1.0, 0.0, 0.0, 0.0]  # xyzw: TCP z along world -z
 

@@ -176,6 +176,13 @@ class Batch:
     gt: torch.Tensor | None        # [P,V,H,W] float ground truth of each [SEG] on its sample's views
     samples: list[Sample]
 
+    def to(self, device: torch.device | str) -> "Batch":
+        for name in ("input_ids", "attention_mask", "labels", "vision", "sam", "gt"):
+            t = getattr(self, name)
+            if t is not None:
+                setattr(self, name, t.to(device))
+        return self
+
 
 def collate(samples: Sequence[Sample], encoded: Sequence[Encoded], frames_vit: Frames, frames_sam: Frames, *,
             seg_id: int, pad_id: int, vit_norm: tuple, sam_norm: tuple, mask_views: int | None,

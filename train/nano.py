@@ -119,13 +119,13 @@ def write_checkpoint(model: GondolaPlanner, cfg_dict: dict, tok, out_dir: str | 
 
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
-    state = {k: v.detach().to(torch.float32).contiguous() for k, v in model.state_dict().items()}
+    state = {k: v.detach().to("cpu", torch.float32).contiguous() for k, v in model.state_dict().items()}
     names = {ck: mod for ck, (mod, _) in expected_tensors(build_empty_planner(model.config)).items()}
     specs = checkpoint_specs(build_empty_planner(model.config), torch.float32)
     write_checkpoint_weights(tmp, specs, lambda s: state[names[s.name]], shards=1)
     cfg = dict(cfg_dict)
-    if extra:
-        cfg["gondola_nano"] = {**cfg.get("gondola_nano", {}), **extra}
+    if extra:  # how it was trained (kept as an unknown key by every reader)
+        cfg["gondola_train"] = {**cfg.get("gondola_train", {}), **extra}
     (tmp / CONFIG_NAME).write_text(json.dumps(cfg, indent=2, sort_keys=True) + "\n")
     _write_tokenizer_files(tmp, tok, TEMPLATE)
     if out.exists():

@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import random
 import sys
 import time
@@ -59,6 +60,7 @@ class Ctx:
     stop_ids: list[int]
     frames_vit: dict
     frames_sam: dict
+    device: torch.device = torch.device("cpu")
 
     @property
     def n_img(self) -> int:
@@ -80,7 +82,7 @@ def make_batch(ctx: Ctx, samples: list[Sample], root: Path, mask_views: int | No
     fv, fs = _frames(ctx, root)
     return collate(samples, enc, fv, fs, seg_id=ctx.seg_id, pad_id=ctx.pad_id,
                    vit_norm=(IMAGENET_MEAN, IMAGENET_STD), sam_norm=(SAM2_MEAN, SAM2_STD),
-                   mask_views=mask_views, rng=rng)
+                   mask_views=mask_views, rng=rng).to(ctx.device)
 
 
 def epoch_order(groups: dict[str, list[Sample]], seed: int, epoch: int) -> list[Sample]:
@@ -128,7 +130,7 @@ def greedy_text(ctx: Ctx, sample: Sample, root: Path, max_new_tokens: int = 40) 
         if nxt in ctx.stop_ids:
             break
         new.append(nxt)
-        e = ctx.model.embed_tokens(torch.tensor([[nxt]]))
+        e = ctx.model.embed_tokens(torch.tensor([[nxt]], device=ctx.device))
         out = lm(inputs_embeds=e, past_key_values=past, use_cache=True)
         past = out.past_key_values
         nxt = int(out.logits[0, -1].argmax())
@@ -165,7 +167,7 @@ def validate(ctx: Ctx, samples: list[Sample], root: Path) -> dict:
             gt = batch.gt > 0.5
             for p_ in range(P):
                 for v in range(V):
-                    iou = mask_iou(pred[p_, v].numpy(), gt[p_, v].numpy())
+                    iou = mask_iou(pred[p_, v].cpu().numpy(), gt[p_, v].cpu().numpy())
                     ious.append(iou)
                     if gt[p_, v].any():
                         ious_vis.append(iou)
@@ -187,12 +189,26 @@ def val_subset(samples: list[Sample], n: int) -> list[Sample]:
 # setup, state
 
 
-def build_ctx(model, tok, cfg: dict) -> Ctx:
+def build_ctx(model, tok, cfg: dict, device: str | torch.device = "cpu") -> Ctx:
     template = chat_template(cfg["template"])
     stop_ids = [tok.token_to_id(w) for w in template.stop_words]
+    pad = tok.token_to_id("<|endoftext|>")
     return Ctx(model=model, tok=tok, cfg=cfg, template=template, seg_id=tok.token_to_id(SEG_TOKEN),
-               ctx_id=tok.token_to_id(IMG_CONTEXT), pad_id=tok.token_to_id("<|endoftext|>"),
-               stop_ids=stop_ids, frames_vit={}, frames_sam={})
+               ctx_id=tok.token_to_id(IMG_CONTEXT), pad_id=stop_ids[0] if pad is None else pad,
+               stop_ids=stop_ids, frames_vit={}, frames_sam={}, device=torch.device(device))
+
+
+def write_export_checkpoint(ctx: Ctx, work: Path, args: argparse.Namespace, extra: dict) -> Path:
+    """WORK/checkpoint in the export layout; LoRA adapters are folded into a copy of the model."""
+    model = ctx.model
+    if args.mode == "lora":
+        import copy
+
+        from .lora import merge_lora
+
+        model = copy.deepcopy(model).cpu()
+        merge_lora(model)
+    return nano.write_checkpoint(model, ctx.cfg, ctx.tok, work / CKPT, extra=extra)
 
 
 def save_state(work: Path, ctx: Ctx, opt, step: int, epoch: int, pos: int, args: argparse.Namespace) -> None:
@@ -202,19 +218,49 @@ def save_state(work: Path, ctx: Ctx, opt, step: int, epoch: int, pos: int, args:
     tmp.replace(work / STATE)
 
 
+def all_reduce_grads(params: list[torch.Tensor], world: int) -> None:
+    """Average the gradients over the processes (a parameter one process left unused counts zero there)."""
+    import torch.distributed as dist
+
+    for p in params:
+        if p.grad is None:
+            p.grad = torch.zeros_like(p)
+        dist.all_reduce(p.grad)
+        p.grad /= world
+
+
+def agree(flag: bool, world: int, device: torch.device) -> bool:
+    """Rank 0's decision on every rank (a wall-time stop must be the same everywhere)."""
+    if world == 1:
+        return bool(flag)
+    import torch.distributed as dist
+
+    t = torch.tensor([1 if flag else 0], device=device)
+    dist.broadcast(t, 0)
+    return bool(t.item())
+
+
 def log_line(work: Path, obj: dict) -> None:
     with open(work / LOG, "a", encoding="utf-8") as f:
         f.write(json.dumps(obj) + "\n")
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    ap = argparse.ArgumentParser(description="Train a Gondola planner from scratch (gondola-nano).")
+    ap = argparse.ArgumentParser(description="Train a Gondola planner: from scratch (gondola-nano) or the paper's "
+                                             "LoRA fine-tuning of a checkpoint.")
+    ap.add_argument("--mode", choices=("scratch", "lora"), default="scratch",
+                    help="scratch: every weight from random init (gondola-nano); lora: fine-tune --init-checkpoint "
+                         "with frozen encoders and LoRA on the LLM (the paper's recipe)")
+    ap.add_argument("--init-checkpoint", type=Path, default=None, help="lora: the checkpoint to fine-tune (Sa2VA layout)")
+    ap.add_argument("--lora-rank", type=int, default=128)
+    ap.add_argument("--grad-accum", type=int, default=1, help="micro-batches per optimizer step")
+    ap.add_argument("--device", default="cpu", help="torch device: cpu or cuda (torchrun: one GPU per process)")
     ap.add_argument("--data", type=Path, required=True, help="training dataset folder (gondola-rt data build)")
     ap.add_argument("--val-data", type=Path, required=True, help="validation dataset folder (held-out seeds)")
     ap.add_argument("--out", type=Path, required=True, help="work folder: checkpoint/, train_state.pt, log.jsonl")
     ap.add_argument("--epochs", type=int, default=6)
     ap.add_argument("--batch-size", type=int, default=8)
-    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--lr", type=float, default=None, help="default: 1e-3 (scratch), 2e-5 (lora)")
     ap.add_argument("--weight-decay", type=float, default=0.01)
     ap.add_argument("--warmup", type=int, default=30, help="linear warm-up steps, then cosine to lr/10")
     ap.add_argument("--mask-views", type=int, default=2,
@@ -242,7 +288,24 @@ TINY = dict(llm=dict(hidden_size=32, num_hidden_layers=1, num_attention_heads=2,
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    if args.lr is None:
+        args.lr = 1e-3 if args.mode == "scratch" else 2e-5
+    if args.mode == "lora" and args.init_checkpoint is None:
+        print("error: --mode lora needs --init-checkpoint DIR (the Sa2VA-layout checkpoint to fine-tune)", file=sys.stderr)
+        return 2
+    if args.grad_accum < 1:
+        print(f"error: --grad-accum must be >= 1, got {args.grad_accum}", file=sys.stderr)
+        return 2
     torch.set_num_threads(args.threads)
+    world, rank = int(os.environ.get("WORLD_SIZE", "1")), int(os.environ.get("RANK", "0"))
+    device = torch.device(args.device)
+    if device.type == "cuda":
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+        torch.cuda.set_device(device)
+    if world > 1:
+        import torch.distributed as dist
+
+        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
     work: Path = args.out
     work.mkdir(parents=True, exist_ok=True)
     state_file = work / STATE
@@ -259,32 +322,51 @@ def main(argv: list[str] | None = None) -> int:
     from tokenizers import Tokenizer
 
     tok_file = work / TOKENIZER
-    if args.resume:
-        tok = Tokenizer.from_file(str(tok_file))
-        state = torch.load(state_file, map_location="cpu", weights_only=False)
-        cfg = state["config"]
+    state = torch.load(state_file, map_location="cpu", weights_only=False) if args.resume else None
+    if args.mode == "lora":
+        from export.gondola.checkpoint import load_checkpoint
+
+        from .lora import add_lora, freeze_for_lora
+
+        loaded = load_checkpoint(args.init_checkpoint)
+        model, tok = loaded.model.train(), loaded.tokenizer
+        cfg = json.loads((args.init_checkpoint / "config.json").read_text(encoding="utf-8"))
+        torch.manual_seed(args.seed)
+        add_lora(model.language_model, args.lora_rank)
+        freeze_for_lora(model)
+        if rank == 0 and not args.resume:
+            tok.save(str(tok_file))
     else:
-        tok = nano.build_tokenizer(corpus(groups), args.bpe_vocab)
-        tok.save(str(tok_file))
-        bos, eos = nano.special_ids(tok)
-        cfg = nano.nano_config_dict(tok.get_vocab_size(), bos, eos, **(TINY if args.tiny else {}))
-        state = None
-    model = nano.init_model(cfg, args.seed)
-    ctx = build_ctx(model, tok, cfg)
-    opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay, betas=(0.9, 0.95))
+        if args.resume:
+            tok = Tokenizer.from_file(str(tok_file))
+            cfg = state["config"]
+        else:
+            tok = nano.build_tokenizer(corpus(groups), args.bpe_vocab)
+            if rank == 0:
+                tok.save(str(tok_file))
+            bos, eos = nano.special_ids(tok)
+            cfg = nano.nano_config_dict(tok.get_vocab_size(), bos, eos, **(TINY if args.tiny else {}))
+        model = nano.init_model(cfg, args.seed)
+    model.to(device)
+    ctx = build_ctx(model, tok, cfg, device)
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=args.weight_decay, betas=(0.9, 0.95))
     step, epoch, pos = 0, 0, 0
     if state is not None:
         model.load_state_dict(state["model"])
-        if cfg["tie_word_embeddings"]:
+        if cfg.get("tie_word_embeddings") and args.mode == "scratch":
             model.language_model.tie_weights()
         opt.load_state_dict(state["optimizer"])
         step, epoch, pos = state["step"], state["epoch"], state["pos"]
-        print(f"resumed from {state_file}: step {step}, epoch {epoch}, position {pos}")
+        if rank == 0:
+            print(f"resumed from {state_file}: step {step}, epoch {epoch}, position {pos}")
     counts = {k: len(v) for k, v in groups.items()}
-    steps_per_epoch = math.ceil(len(epoch_order(groups, args.seed, 0)) / args.batch_size)
+    micro = args.batch_size * world  # samples of one micro-step over all processes
+    steps_per_epoch = math.ceil(len(epoch_order(groups, args.seed, 0)) / (micro * args.grad_accum))
     total = steps_per_epoch * args.epochs
     val = val_subset(val_groups["planning"], args.val_max)
-    print(f"data: {counts} (train), {len(val)} validation lines; {sum(nano.parameter_count(model).values()):,} "
+    say = print if rank == 0 else (lambda *a, **k: None)
+    say(f"data: {counts} (train), {len(val)} validation lines; {sum(nano.parameter_count(model).values()):,} "
           f"parameters; {steps_per_epoch} steps/epoch x {args.epochs} epochs; loaded in "
           f"{time.perf_counter() - t_load:.1f} s", flush=True)
 
@@ -296,52 +378,68 @@ def main(argv: list[str] | None = None) -> int:
     last_val: dict = {}
     while epoch < args.epochs and not stopped:
         order = epoch_order(groups, args.seed, epoch)
-        bar = tqdm(total=steps_per_epoch, initial=pos // args.batch_size, desc=f"epoch {epoch + 1}/{args.epochs}",
-                   disable=args.no_progress, dynamic_ncols=True, file=sys.stdout)
+        bar = tqdm(total=steps_per_epoch, initial=pos // (micro * args.grad_accum), desc=f"epoch {epoch + 1}/{args.epochs}",
+                   disable=args.no_progress or rank != 0, dynamic_ncols=True, file=sys.stdout)
         while pos < len(order):
-            samples = order[pos:pos + args.batch_size]
-            rng = random.Random(args.seed * 1_000_003 + step)
-            batch = make_batch(ctx, samples, args.data, args.mask_views or None, rng)
             lr = lr_at(step, total, args.lr, args.warmup)
             for g in opt.param_groups:
                 g["lr"] = lr
-            out = forward(model, batch, ctx_id=ctx.ctx_id, seg_id=ctx.seg_id)
             opt.zero_grad(set_to_none=True)
-            out.loss.backward()
-            gnorm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0))
+            for k in range(args.grad_accum):
+                if pos >= len(order):
+                    break
+                samples = order[pos:pos + micro]
+                pos += len(samples)
+                seen += len(samples)
+                rng = random.Random(args.seed * 1_000_003 + step * args.grad_accum + k)
+                mine = samples[rank::world] or samples[:1]  # a short last batch: a rank repeats one sample
+                batch = make_batch(ctx, mine, args.data, args.mask_views or None, rng)
+                out = forward(model, batch, ctx_id=ctx.ctx_id, seg_id=ctx.seg_id)
+                (out.loss / args.grad_accum if args.grad_accum > 1 else out.loss).backward()
+            if world > 1:
+                all_reduce_grads(params, world)
+            gnorm = float(torch.nn.utils.clip_grad_norm_(params, 1.0))
             opt.step()
             step += 1
-            pos += len(samples)
-            seen += len(samples)
             el = time.perf_counter() - t0
             bar.update(1)
             bar.set_postfix(loss=f"{out.parts['loss']:.3f}", plan=f"{out.parts['plan']:.3f}",
                             dice=f"{out.parts.get('dice', float('nan')):.3f}", sps=f"{seen / el:.2f}")
-            if step % args.log_every == 0:
+            if step % args.log_every == 0 and rank == 0:
                 log_line(work, {"step": step, "epoch": epoch, "lr": lr, "grad_norm": gnorm,
                                 "samples_per_s": seen / el, **out.parts})
-            if step % args.save_every == 0:
+            if step % args.save_every == 0 and rank == 0:
                 save_state(work, ctx, opt, step, epoch, pos, args)
-            if (args.max_minutes and el > args.max_minutes * 60) or (args.max_steps and step >= args.max_steps):
+            if agree((args.max_minutes and el > args.max_minutes * 60) or (args.max_steps and step >= args.max_steps), world, device):
                 stopped = True
                 break
         bar.close()
         if not stopped:
             epoch, pos = epoch + 1, 0
-        save_state(work, ctx, opt, step, epoch, pos, args)
-        nano.write_checkpoint(model, cfg, tok, work / CKPT, extra={"step": step, "epoch": epoch, "seed": args.seed})
         tv = time.perf_counter()
-        last_val = validate(ctx, val, args.val_data)
-        last_val.update(step=step, epoch=epoch, val_s=time.perf_counter() - tv)
-        log_line(work, {"validation": last_val})
-        print(f"validation after step {step}: act {last_val['act_acc']:.3f} obj {last_val['obj_acc']:.3f} "
-              f"grd IoU {last_val['grd_iou']:.3f} (visible {last_val['grd_iou_visible']:.3f}) on {last_val['n']} "
-              f"held-out lines ({last_val['val_s']:.0f} s)", flush=True)
+        if rank == 0:
+            save_state(work, ctx, opt, step, epoch, pos, args)
+            write_export_checkpoint(ctx, work, args, {"step": step, "epoch": epoch, "seed": args.seed, "mode": args.mode})
+            last_val = validate(ctx, val, args.val_data)
+            last_val.update(step=step, epoch=epoch, val_s=time.perf_counter() - tv)
+            log_line(work, {"validation": last_val})
+            print(f"validation after step {step}: act {last_val['act_acc']:.3f} obj {last_val['obj_acc']:.3f} "
+                  f"grd IoU {last_val['grd_iou']:.3f} (visible {last_val['grd_iou_visible']:.3f}) on {last_val['n']} "
+                  f"held-out lines ({last_val['val_s']:.0f} s)", flush=True)
+        if world > 1:
+            import torch.distributed as dist
+
+            dist.barrier()
         t0 += time.perf_counter() - tv  # validation time is not training time
-    summary = {"step": step, "epoch": epoch, "train_s": time.perf_counter() - t0, "validation": last_val,
-               "checkpoint": str(work / CKPT)}
-    (work / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    print(f"checkpoint: {work / CKPT}")
+    if rank == 0:
+        summary = {"step": step, "epoch": epoch, "train_s": time.perf_counter() - t0, "validation": last_val,
+                   "checkpoint": str(work / CKPT), "mode": args.mode, "world_size": world}
+        (work / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        print(f"checkpoint: {work / CKPT}")
+    if world > 1:
+        import torch.distributed as dist
+
+        dist.destroy_process_group()
     return 0
 
 

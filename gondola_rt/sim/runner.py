@@ -81,7 +81,7 @@ class SimContext:
                  cameras: Sequence[str] | None = None, device: str | None = None) -> None:
         from gondola_rt.cell import load_cell
         from gondola_rt.fusion import Fusion, FusionParams
-        from gondola_rt.safety import SafetyEnvelope
+        from gondola_rt.loop.safety import SafetyEnvelope
 
         self.cell = load_cell(cell)
         self.fusion_params = FusionParams.for_cell(self.cell, num_threads=fusion_threads)

@@ -93,3 +93,49 @@ def test_resume_continues_from_the_saved_step(synthetic_dataset, tmp_path):
     for name, t in b["model"].items():
         np.testing.assert_allclose(a["model"][name].numpy(), t.numpy(), rtol=1e-5, atol=1e-6, err_msg=name)
     assert (tmp_path / "a" / "checkpoint" / "model.safetensors").is_file()
+
+
+def test_lora_mode_fine_tunes_a_checkpoint_with_frozen_encoders(synthetic_dataset, tmp_path):
+    from export.gondola.tiny import write_tiny_checkpoint
+
+    init = write_tiny_checkpoint(tmp_path / "init", preset="tiny-a", seed=0)
+    args = ["--data", str(synthetic_dataset), "--val-data", str(synthetic_dataset), "--epochs", "1",
+            "--batch-size", "2", "--val-max", "1", "--no-progress", "--threads", "1", "--max-steps", "2"]
+    assert main(["--mode", "lora", "--out", str(tmp_path / "no-init"), *args]) == 2  # needs --init-checkpoint
+    assert main(["--mode", "lora", "--init-checkpoint", str(init), "--lora-rank", "4", "--lr", "1e-3",
+                 "--out", str(tmp_path / "w"), *args]) == 0
+    before = load_checkpoint(init).model.state_dict()
+    after = load_checkpoint(tmp_path / "w" / "checkpoint").model.state_dict()  # strict: Sa2VA names only
+    assert after.keys() == before.keys()
+    changed = {k for k in before if not torch.equal(before[k], after[k])}
+    assert not any(k.startswith("vision_model.") or ".image_encoder." in k for k in changed)
+    assert any(".self_attn.q_proj." in k for k in changed)  # LoRA folded in
+    assert any(".sam_mask_decoder." in k for k in changed)
+    assert any(k.startswith("mlp1.") for k in changed)
+
+
+def test_two_processes_equal_one_with_gradient_accumulation(synthetic_dataset, tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    common = ["--data", str(synthetic_dataset), "--val-data", str(synthetic_dataset), "--tiny", "--epochs", "1",
+              "--batch-size", "1", "--val-max", "1", "--no-progress", "--threads", "1", "--bpe-vocab", "400",
+              "--max-steps", "2", "--mask-views", "0"]
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    env = {**os.environ, "PYTHONPATH": root + os.pathsep + os.environ.get("PYTHONPATH", ""), "OMP_NUM_THREADS": "1"}
+    run = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                          "-m", "train.train_planner", *common, "--out", str(tmp_path / "ddp")],
+                         cwd=root, env=env, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert main([*common, "--grad-accum", "2", "--out", str(tmp_path / "accum")]) == 0
+    a = torch.load(tmp_path / "ddp" / STATE, weights_only=False)
+    b = torch.load(tmp_path / "accum" / STATE, weights_only=False)
+    assert a["step"] == b["step"] == 2 and a["pos"] == b["pos"] == 4
+    init = nano.init_model(b["config"], 0).state_dict()
+    names = [n for n in init if init[n].is_floating_point()]
+    moved = torch.cat([(b["model"][n] - init[n]).flatten() for n in names]).norm()
+    apart = torch.cat([(a["model"][n] - b["model"][n]).flatten() for n in names]).norm()
+    # Adam's first steps amplify rounding in near-zero gradients a little; a wrong all-reduce or
+    # sample split moves the weights as far apart as the training moved them
+    assert apart < 0.01 * moved, (float(apart), float(moved))

@@ -23,7 +23,7 @@ from gondola_rt.interfaces import Arm, Cameras, FrameTimeout, Gripper, KeyPoses,
 from gondola_rt.plan_text import ACTIONS, LOCATION_LABEL, OBJECT_LABEL, PlanParseError, validate_slots
 from gondola_rt.fusion.cloud import paint_label_images
 from gondola_rt.policy import GroundingError
-from gondola_rt.safety import SafetyEnvelope
+from gondola_rt.loop.safety import SafetyEnvelope
 from gondola_rt.util.fields import field_of
 
 log = logging.getLogger(__name__)
