@@ -308,7 +308,8 @@ def _add_data(sub: "argparse._SubParsersAction") -> None:
     # dests are prefixed like calibrate's: the top level has --seed/--episodes/--jobs/--out too
     data = sub.add_parser(
         "data",
-        help="the Gondola training datasets from the pybullet stand-in: build, validate, stats, show",
+        help="the Gondola training datasets from the pybullet stand-in or real demonstrations: build, "
+        "record-demo, from-demo, validate, stats, show",
         description="Robot grounded planning, multi-view referring expressions and pseudo long-horizon tasks from "
         "demonstrations of the scripted expert (oracle planner + geometric policy) on the training split "
         "(docs/datasets.md). Exit status: 0 done (validate: valid), 1 failed (validate: problems found), 2 bad "

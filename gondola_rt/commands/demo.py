@@ -44,6 +44,16 @@ def record(args: argparse.Namespace) -> int:
     except (CellOptionError, DemoRecordError) as e:
         print(f"gondola-rt data record-demo: {e}", file=sys.stderr)
         return 2
+    from pathlib import Path
+
+    from gondola_rt.data.demo_record import TRAJECTORY
+    from gondola_rt.record import JSONL
+
+    taken = [p for p in (Path(cfg.out) / JSONL, Path(cfg.out) / TRAJECTORY) if p.is_file() and p.stat().st_size]
+    if taken:  # refused before any device is opened
+        print(f"gondola-rt data record-demo: --out {cfg.out} already holds a recording ({taken[0].name}); record "
+              "into a new folder", file=sys.stderr)
+        return 2
     from gondola_rt.drivers.realsense import RealSenseCameras
     from gondola_rt.drivers.rg6 import RG6Gripper
     from gondola_rt.drivers.ur5 import UR5Arm
