@@ -2,7 +2,10 @@
 //! attributes, typed input and output tensors, constant initialisers, and the session's intra-op
 //! thread pool as a `Parallel`.
 
+use std::any::Any;
 use std::ffi::{c_void, CStr, CString};
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::Mutex;
 
 use ort_sys::{
     ONNXTensorElementDataType, OrtApi, OrtErrorCode, OrtKernelContext, OrtKernelInfo, OrtStatusPtr,
@@ -241,10 +244,25 @@ pub(crate) struct OrtParallel<'a> {
     pub ctx: *mut OrtKernelContext,
 }
 
+/// What ParallelFor hands each task: the task, and the first panic of any of them, which is
+/// resumed on the calling thread (inside compute's guard) once all have run.
+struct Tasks<'a> {
+    task: &'a (dyn Fn(usize) + Sync),
+    panic: Mutex<Option<Box<dyn Any + Send>>>,
+}
+
+/// # Safety
+/// Called by onnxruntime's ParallelFor with the `data` OrtParallel::run passed, a `Tasks` alive
+/// until ParallelFor returns.
 unsafe extern "system" fn run_task(data: *mut c_void, i: usize) {
-    // SAFETY: `data` is the &&dyn Fn passed to ParallelFor, alive for its duration.
-    let task = &*(data as *const &(dyn Fn(usize) + Sync));
-    task(i);
+    // SAFETY: `data` is the &Tasks passed to ParallelFor, alive for its duration.
+    let tasks = unsafe { &*(data as *const Tasks) };
+    // A panic must not unwind into onnxruntime's thread pool (that aborts): keep it for run().
+    if let Err(payload) = catch_unwind(AssertUnwindSafe(|| (tasks.task)(i))) {
+        if let Ok(mut slot) = tasks.panic.lock() {
+            slot.get_or_insert(payload);
+        }
+    }
 }
 
 impl Parallel for OrtParallel<'_> {
@@ -253,8 +271,13 @@ impl Parallel for OrtParallel<'_> {
             (0..tasks).for_each(task);
             return;
         }
-        let data = &task as *const &(dyn Fn(usize) + Sync) as *mut c_void;
-        // SAFETY: onnxruntime calls run_task(data, i) for every i < tasks and returns after all.
+        let shared = Tasks {
+            task,
+            panic: Mutex::new(None),
+        };
+        let data = &shared as *const Tasks as *mut c_void;
+        // SAFETY: onnxruntime calls run_task(data, i) for every i < tasks and returns after all;
+        // `shared` outlives the call.
         let failed = unsafe {
             check(
                 self.api,
@@ -262,6 +285,9 @@ impl Parallel for OrtParallel<'_> {
                 "ParallelFor",
             )
         };
+        if let Ok(Some(payload)) = shared.panic.into_inner() {
+            std::panic::resume_unwind(payload);
+        }
         if failed.is_err() {
             (0..tasks).for_each(task);
         }

@@ -52,7 +52,7 @@ pub unsafe extern "C" fn RegisterCustomOps(
         return OrtStatusPtr::default();
     };
     let mut domain = std::ptr::null_mut();
-    let mut steps = || -> OpResult<()> {
+    let steps = || -> OpResult<()> {
         check(
             api,
             (api.CreateCustomOpDomain)(DOMAIN.as_ptr(), &mut domain),
@@ -72,7 +72,10 @@ pub unsafe extern "C" fn RegisterCustomOps(
             "AddCustomOpDomain",
         )
     };
-    match steps() {
+    // As every entry point onnxruntime calls: a panic becomes an error status, not an abort.
+    let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(steps))
+        .unwrap_or_else(|payload| Err(OrtOpError::Panicked(op::panic_message(payload.as_ref()))));
+    match outcome {
         Ok(()) => OrtStatusPtr::default(),
         Err(e) => status(
             api,
