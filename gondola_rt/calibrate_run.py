@@ -20,7 +20,7 @@ centred on the TCP; the exact mount is solved). Then:
 and writes nothing. When no robot answers (or ur_rtde is not installed) the dry run goes on
 offline: it plans the poses from the cell's home joints, renders the board on the nominally
 mounted gripper into every calibrated camera where the cell file puts it
-(`gondola_rt.calibration_synthetic`), detects it, solves and prints the same report; still nothing
+(`gondola_rt.cell.synthetic_board`), detects it, solves and prints the same report; still nothing
 is written. Exit status: 0 written (or dry run done), 1 failed (the message says why), 2 bad
 options, 130 interrupted (the arm is stopped and the control script ended).
 """
@@ -36,8 +36,8 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from gondola_rt import kinematics as kin
-from gondola_rt.calibration import (
+from gondola_rt.cell import kinematics as kin
+from gondola_rt.cell.calibration import (
     BoardSpec,
     CalibrationError,
     CalibrationResult,
@@ -183,7 +183,7 @@ def _report(r: CalibrateRun, res: CalibrationResult, say: Callable[[str], None])
 def offline_dry_run(r: CalibrateRun, say: Callable[[str], None] = print) -> tuple[int, CalibrationResult]:
     """The dry run without a robot: the planned poses reached exactly, the captures rendered
     (`calibration_synthetic`) from the cell file's cameras, detected, solved and reported; nothing written."""
-    from gondola_rt.calibration_synthetic import BoardCameras, OfflineArm
+    from gondola_rt.cell.synthetic_board import BoardCameras, OfflineArm
 
     arm = OfflineArm(r.cell)
     q0 = arm.joints()

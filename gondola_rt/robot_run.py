@@ -126,7 +126,7 @@ def _action_chunk(values: list[str] | None) -> int:
 
 def resolve(args: argparse.Namespace) -> RobotRun:
     """Check the options of a --robot run (no device is touched)."""
-    from gondola_rt.cell_option import CellOptionError, choose_cell
+    from gondola_rt.cell.option import CellOptionError, choose_cell
     from gondola_rt.util.suggest import did_you_mean
 
     if args.robot != "ur5":

@@ -188,7 +188,7 @@ def _outputs(args: Any, specs: Sequence[Any], settings: dict[str, Any]) -> tuple
 
 def resolve(args: Any) -> SimRun:
     """Check the --sim options against the registered tasks, the cell files and the results files."""
-    from gondola_rt.cell_option import CellOptionError, choose_cell
+    from gondola_rt.cell.option import CellOptionError, choose_cell
     from gondola_rt.sim.runner import plan_episodes, record_dir
     from gondola_rt.sim.tasks import all_tasks
 

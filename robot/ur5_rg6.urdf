@@ -2,7 +2,7 @@
 <!--
   UR5 (CB3) + OnRobot RG6-like parallel gripper, primitive shapes only, for gondola-rt.
 
-  Frames (see gondola_rt/kinematics.py):
+  Frames (see gondola_rt/cell/kinematics.py):
   * base_link = the UR controller base frame (world of the cell), z up; the robot stands on the
     table top at z = 0.
   * each arm link's frame sits on its joint axis at DH frame (i-1) * Rz(q_i) * Tz(d_i), using the
@@ -15,7 +15,7 @@
     pad face from the centre plane, so gripper width = left + right (RG6 stroke 0-0.160 m).
 
   Every link has exactly one collision element and its visual is the same primitive, so the
-  rendered robot is exactly what gondola_rt.robot_shapes turns into the fusion self-filter
+  rendered robot is exactly what gondola_rt.cell.robot_shapes turns into the fusion self-filter
   (cylinder -> capsule, box -> box). Masses: UR5 datasheet per link (ur_description), RG6 1.25 kg.
   Inertias are those of the solid primitive about its centre.
 -->

@@ -1,10 +1,10 @@
-"""Eye-to-hand calibration (`gondola_rt.calibration`, `gondola-rt calibrate`) on synthetic data.
+"""Eye-to-hand calibration (`gondola_rt.cell.calibration`, `gondola-rt calibrate`) on synthetic data.
 
 The ground truth is the cell file's cameras; the board sits on the tool with a mount that is
 not the nominal one. Captures come from the planned poses, as (a) board corners projected
 directly into the cameras plus pixel noise (detection-free), (b) ChArUco images rendered by
 `CharucoBoard.generateImage` and warped into each camera by the homography of its pose (the real
-detector runs on them; `gondola_rt.calibration_synthetic`), (c) the whole `gondola-rt calibrate`
+detector runs on them; `gondola_rt.cell.synthetic_board`), (c) the whole `gondola-rt calibrate`
 run with the arm moved through ur_rtde against the UR emulator and the cameras rendering the board
 where the emulator's TCP is, and (d) its dry run offline, with no controller to reach.
 """
@@ -20,9 +20,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gondola_rt import calibration_synthetic as synthetic
-from gondola_rt import kinematics as kin
-from gondola_rt.calibration import (
+from gondola_rt.cell import synthetic_board as synthetic
+from gondola_rt.cell import kinematics as kin
+from gondola_rt.cell.calibration import (
     BoardSpec,
     CalibrationError,
     Capture,

@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gondola_rt import kinematics as kin
+from gondola_rt.cell import kinematics as kin
 from gondola_rt.cell import CellError, load_cell, robot_dir, save_cell
-from gondola_rt.robot_shapes import parse_urdf, shapes_for_cell
+from gondola_rt.cell.robot_shapes import parse_urdf, shapes_for_cell
 
 ROBOT = robot_dir()
 

@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent / "peers"))
 import ur_emulator as emu_mod  # noqa: E402
 from rg6_server import RG6Server  # noqa: E402
 
-from gondola_rt import kinematics as kin  # noqa: E402
+from gondola_rt.cell import kinematics as kin  # noqa: E402
 from gondola_rt.cell import load_cell  # noqa: E402
 from gondola_rt.cli import main  # noqa: E402
 from gondola_rt.record import load_episode  # noqa: E402

@@ -83,6 +83,26 @@ def test_the_graph_reads_relative_and_from_imports():
     assert "gondola_rt.sim.arm" in graph["gondola_rt.sim"]  # `from .arm import SimArm`
 
 
+def test_every_gondola_rt_import_names_a_module_that_exists():
+    modules = _modules()
+    bad = []
+    for name, path in modules.items():
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), str(path))):
+            if isinstance(node, ast.ImportFrom) and node.level:
+                bad.append(f"{path.relative_to(PACKAGE.parent)}:{node.lineno}: relative import (write gondola_rt.…)")
+            elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith("gondola_rt"):
+                if node.module not in modules and node.module != "gondola_rt._core":
+                    bad.append(f"{path.relative_to(PACKAGE.parent)}:{node.lineno}: no module {node.module}")
+                elif node.module == "gondola_rt":
+                    bad += [f"{path.relative_to(PACKAGE.parent)}:{node.lineno}: no module gondola_rt.{a.name}"
+                            for a in node.names if a.name not in ("_core", "__version__")
+                            and f"gondola_rt.{a.name}" not in modules]
+            elif isinstance(node, ast.Import):
+                bad += [f"{path.relative_to(PACKAGE.parent)}:{node.lineno}: no module {a.name}" for a in node.names
+                        if a.name.startswith("gondola_rt.") and a.name not in modules and a.name != "gondola_rt._core"]
+    assert not bad, "\n".join(bad)
+
+
 def test_no_import_cycle_in_gondola_rt():
     cycle = find_cycle(import_graph())
     assert cycle is None, "import cycle: " + " -> ".join(cycle)

@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from gondola_rt import kinematics as kin
+from gondola_rt.cell import kinematics as kin
 from gondola_rt.cell import robot_dir
-from gondola_rt.robot_shapes import FINGER_JOINTS, RobotPoser, parse_urdf, robot_shapes
+from gondola_rt.cell.robot_shapes import FINGER_JOINTS, RobotPoser, parse_urdf, robot_shapes
 
 URDF = robot_dir() / "ur5_rg6.urdf"
 

@@ -10,10 +10,10 @@ import pytest
 
 import pybullet  # noqa: F401  (a missing extra is a failure, not a skip)
 
-from gondola_rt import kinematics as kin  # noqa: E402
+from gondola_rt.cell import kinematics as kin  # noqa: E402
 from gondola_rt.cell import load_cell  # noqa: E402
 from gondola_rt.interfaces import Observation  # noqa: E402
-from gondola_rt.robot_shapes import SHAPE_BOX  # noqa: E402
+from gondola_rt.cell.robot_shapes import SHAPE_BOX  # noqa: E402
 from gondola_rt.sim.arm import SimArm  # noqa: E402
 from gondola_rt.sim.cameras import SimCameras, decode_segmentation  # noqa: E402
 from gondola_rt.sim.gripper import SimGripper  # noqa: E402
@@ -63,7 +63,7 @@ def _box_face_distance(pts: np.ndarray, size, position, quat) -> tuple[np.ndarra
 
 
 def test_importing_the_package_does_not_import_pybullet() -> None:
-    code = ("import sys, gondola_rt, gondola_rt.cell, gondola_rt.kinematics, gondola_rt.robot_shapes, "
+    code = ("import sys, gondola_rt, gondola_rt.cell, gondola_rt.cell.kinematics, gondola_rt.cell.robot_shapes, "
             "gondola_rt.sim; assert 'pybullet' not in sys.modules, 'pybullet imported eagerly'")
     subprocess.run([sys.executable, "-c", code], check=True)
 

@@ -10,7 +10,7 @@ import numpy as np
 import pybullet  # noqa: F401 - required by the sim: fail, not skip, without it
 import pytest
 
-from gondola_rt import kinematics as kin
+from gondola_rt.cell import kinematics as kin
 from gondola_rt.cell import load_cell
 from gondola_rt.sim.follow import TwinArm, TwinGripper
 from gondola_rt.sim.world import SimCell

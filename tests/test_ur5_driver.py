@@ -26,7 +26,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent / "peers"))
 import ur_emulator as emu_mod  # noqa: E402
 
-from gondola_rt import kinematics as kin  # noqa: E402
+from gondola_rt.cell import kinematics as kin  # noqa: E402
 from gondola_rt.cell import load_cell  # noqa: E402
 
 HOST = emu_mod.LOOPBACK

@@ -34,7 +34,7 @@ def _stdin_commands(q: "queue.Queue[str]") -> threading.Thread:
 
 
 def record(args: argparse.Namespace) -> int:
-    from gondola_rt.cell_option import CellOptionError, choose_cell
+    from gondola_rt.cell.option import CellOptionError, choose_cell
     from gondola_rt.data.demo_record import DemoRecordConfig, DemoRecordError, record_demo
 
     try:

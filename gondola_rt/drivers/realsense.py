@@ -353,7 +353,7 @@ class RealSenseCameras:
         self.arm, self.gripper = arm, gripper
         self._poser = None
         if attached:
-            from gondola_rt.robot_shapes import shapes_for_cell
+            from gondola_rt.cell.robot_shapes import shapes_for_cell
 
             self._poser = shapes_for_cell(cell)[1]
         self.source = source if source is not None else PipelineSource()

@@ -64,9 +64,9 @@ from typing import Any, Callable, Iterator
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .. import kinematics as kin
-from ..safety import SafetyEnvelope, Verdict
-from .dashboard import DashboardClient, DashboardError
+from gondola_rt.cell import kinematics as kin
+from gondola_rt.loop.safety import SafetyEnvelope, Verdict
+from gondola_rt.drivers.dashboard import DashboardClient, DashboardError
 
 log = logging.getLogger(__name__)
 
@@ -504,7 +504,7 @@ class UR5Arm:
 
     def link_poses(self) -> NDArray[np.float64]:
         if self._poser is None:
-            from ..robot_shapes import shapes_for_cell
+            from gondola_rt.cell.robot_shapes import shapes_for_cell
 
             self._poser = shapes_for_cell(self.cell)[1]
         width = self._gripper_width() if self._gripper_width is not None else self.cell.gripper.width_max

@@ -85,7 +85,7 @@ class Fusion:
     @classmethod
     def for_cell(cls, cell: "Cell", params: FusionParams | None = None) -> "Fusion":
         """A fuser whose self-filter is the cell's robot (its URDF shapes and inflation)."""
-        from gondola_rt.robot_shapes import shapes_for_cell
+        from gondola_rt.cell.robot_shapes import shapes_for_cell
 
         shapes, _ = shapes_for_cell(cell)
         return cls(params or FusionParams.for_cell(cell), shapes.robot_model())

@@ -8,10 +8,10 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:  # pragma: no cover
-    from .arm import SimArm
-    from .cameras import SimCameras
-    from .gripper import SimGripper
-    from .world import ArticulatedLink, Part, SimCell, SimObject
+    from gondola_rt.sim.arm import SimArm
+    from gondola_rt.sim.cameras import SimCameras
+    from gondola_rt.sim.gripper import SimGripper
+    from gondola_rt.sim.world import ArticulatedLink, Part, SimCell, SimObject
 
 __all__ = ["SimCell", "SimCameras", "SimArm", "SimGripper", "Part", "ArticulatedLink", "SimObject"]
 
@@ -26,5 +26,5 @@ def __getattr__(name: str):
     if name in _WHERE:
         import importlib
 
-        return getattr(importlib.import_module(f".{_WHERE[name]}", __name__), name)
+        return getattr(importlib.import_module(f"{__name__}.{_WHERE[name]}"), name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -16,8 +16,8 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .. import kinematics as kin
-from .world import ARM_EFFORT_SCALE, SimCell
+from gondola_rt.cell import kinematics as kin
+from gondola_rt.sim.world import ARM_EFFORT_SCALE, SimCell
 
 
 def _trapezoid(t: NDArray[np.float64], v: float, a: float) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:

@@ -16,9 +16,9 @@ from typing import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from ..cell import CameraSpec
-from ..interfaces import Observation
-from .world import SimCell
+from gondola_rt.cell import CameraSpec
+from gondola_rt.interfaces import Observation
+from gondola_rt.sim.world import SimCell
 
 _GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 

@@ -30,9 +30,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .arm import SimArm
-from .gripper import SimGripper
-from .world import SimCell
+from gondola_rt.sim.arm import SimArm
+from gondola_rt.sim.gripper import SimGripper
+from gondola_rt.sim.world import SimCell
 
 log = logging.getLogger(__name__)
 

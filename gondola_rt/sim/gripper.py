@@ -8,7 +8,7 @@ only through contact forces and pad friction: nothing is attached or teleported.
 
 from __future__ import annotations
 
-from .world import SimCell
+from gondola_rt.sim.world import SimCell
 
 
 class SimGripper:

@@ -19,9 +19,9 @@ from typing import Any, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from ..cell import Cell
-from ..kinematics import JOINT_NAMES
-from ..robot_shapes import FINGER_JOINTS, RobotPoser, parse_urdf, robot_shapes
+from gondola_rt.cell import Cell
+from gondola_rt.cell.kinematics import JOINT_NAMES
+from gondola_rt.cell.robot_shapes import FINGER_JOINTS, RobotPoser, parse_urdf, robot_shapes
 
 TIME_STEP = 1.0 / 240.0
 # pybullet's velocity-constraint motors need headroom over the UR's rated joint torques

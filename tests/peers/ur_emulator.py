@@ -32,7 +32,7 @@ It serves, on 127.0.0.1 only, the three interfaces `rtde_control.RTDEControlInte
 
 The arm: a UR5 (CB3, PolyScope 3.15 by default, so ur_rtde runs at 125 Hz) whose joints follow the
 commanded motions — a moveL is a straight TCP line (position lerp, orientation slerp) solved with
-the analytic UR5 IK of `gondola_rt.kinematics`, timed by an online trapezoid under the commanded
+the analytic UR5 IK of `gondola_rt.cell.kinematics`, timed by an online trapezoid under the commanded
 speed/acceleration; a moveJ a joint-space line. Two backends: `kinematic` (the joints are the
 command) and `pybullet` (the pybullet stand-in `gondola_rt.sim.SimCell` is stepped in real time
 with the commands as motor targets; a tracking error over 0.08 rad — the arm is blocked — is a
@@ -96,7 +96,7 @@ _REPO = Path(__file__).resolve().parents[2]
 if str(_REPO) not in sys.path:  # appended: an installed gondola_rt wins over the tree
     sys.path.append(str(_REPO))
 
-from gondola_rt import kinematics as kin  # noqa: E402
+from gondola_rt.cell import kinematics as kin  # noqa: E402
 
 LOOPBACK = "127.0.0.1"
 DEFAULT_PORTS = {"dashboard": 29999, "rtde": 30004, "script": 30003, "secondary": 30002}

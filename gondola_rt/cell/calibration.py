@@ -35,7 +35,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from . import kinematics as kin
+from gondola_rt.cell import kinematics as kin
 
 
 class CalibrationError(ValueError):

@@ -24,7 +24,7 @@ from typing import Any, Mapping
 import numpy as np
 from numpy.typing import NDArray
 
-from .kinematics import is_rigid
+from gondola_rt.cell.kinematics import is_rigid
 
 FORMAT = "gondola-rt-cell/1"
 BUILTIN_CELLS = {"d435x3": "cell_d435x3.json", "gembench4": "cell_gembench4.json"}
@@ -39,7 +39,7 @@ def robot_dir() -> Path:
     env = os.environ.get("GONDOLA_RT_ROBOT_DIR")
     if env:
         return Path(env)
-    here = Path(__file__).resolve().parent.parent / "robot"  # editable install / source tree
+    here = Path(__file__).resolve().parents[2] / "robot"  # editable install / source tree
     if here.is_dir():
         return here
     # a non-editable install has no robot/ beside it: look for a checkout around the cwd

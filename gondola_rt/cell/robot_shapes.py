@@ -20,10 +20,10 @@ from typing import TYPE_CHECKING, Mapping, Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .kinematics import JOINT_NAMES
+from gondola_rt.cell.kinematics import JOINT_NAMES
 
 if TYPE_CHECKING:
-    from .cell import Cell, SelfFilterSpec
+    from gondola_rt.cell.cell_file import Cell, SelfFilterSpec
 
 SHAPE_CAPSULE = 0  # same values as gondola_rt._core.SHAPE_CAPSULE / SHAPE_BOX
 SHAPE_BOX = 1
@@ -267,7 +267,7 @@ class RobotShapes:
         return (self.kind, self.link_from_shape, self.size, self.gripper, self.padding, self.scale)
 
     def robot_model(self):  # -> gondola_rt._core.RobotModel
-        from . import _core  # the Rust extension; imported only when asked for
+        from gondola_rt import _core  # the Rust extension; imported only when asked for
 
         return _core.RobotModel(*self.model_args())
 

@@ -15,8 +15,8 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from gondola_rt import kinematics as kin
-from gondola_rt.calibration import BoardSpec, _cv2, default_tool_from_board
+from gondola_rt.cell import kinematics as kin
+from gondola_rt.cell.calibration import BoardSpec, _cv2, default_tool_from_board
 from gondola_rt.interfaces import Observation
 
 BACKGROUND = 110  # grey level around the board
