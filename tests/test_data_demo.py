@@ -319,3 +319,74 @@ def test_teach_mode_frees_the_arm_for_a_hand_and_refuses_moves(devices, emu):
     assert not emu.state()["teach_mode"]
     with pytest.raises(RuntimeError, match="not in teach mode"):
         emu.hand_move(q0)
+
+
+def test_the_pendant_works_the_gripper_and_the_recorder_sees_it(devices, emu, tmp_path):
+    from gondola_rt.data.demo_record import DemoRecordConfig, load_trajectory, record_demo
+    from gondola_rt.record import load_episode
+
+    cell, arm, gripper, cams, srv = devices
+    commands: "queue.Queue[str]" = queue.Queue()
+    echoed: list[str] = []
+    hand = _Hand(emu, commands, echoed)
+
+    def script(h: _Hand) -> None:
+        h.commands.put("c")  # ignored: the pendant has the gripper
+        srv.emulator.write(16, 0, [400, 0, 16])  # the operator closes it on the Compute Box
+        _wait(lambda: h.seen(": gripper") > 0, "the frame of the gripper change")
+        h.commands.put("q")
+
+    t = hand.run(script)
+    cfg = DemoRecordConfig(out=str(tmp_path / "demo"), instruction="grasp the red cube", rate_hz=20.0,
+                           gripper_control="external")
+    summary = record_demo(cfg, arm, gripper, cams, commands, echo=echoed.append)
+    t.join(5.0)
+    assert hand.error is None, hand.error
+    assert summary.gripper_changes == 1
+    writes = [w for w in srv.emulator.writes if w[1] == 0]
+    assert len(writes) == 1  # only the pendant's: the recorder sent nothing
+    ep = load_episode(tmp_path / "demo")
+    assert [s.info["event"] for s in ep.steps] == ["start", "gripper"]
+    g = load_trajectory(tmp_path / "demo").trajectory.gripper_open
+    assert g[0] and not g[-1] and np.count_nonzero(g[1:] != g[:-1]) == 1
+
+
+def test_annotations_read_rle_polygons_and_boxes_and_name_what_is_wrong(tmp_path):
+    from gondola_rt.data.from_demo import DemoConvertError, load_annotations, load_plans, plan_steps
+
+    m = np.zeros((H, W), bool)
+    m[10:20, 5:9] = True
+    counts = [int(x) for x in rle.counts_of(m)]
+    coco = {"images": [{"id": 7, "file_name": "x/k01_front.png"}, {"id": 8, "file_name": "k01_side.png"}],
+            "categories": [{"id": 1, "name": "red cube"}, {"id": 2, "name": "bowl"}],
+            "annotations": [{"image_id": 7, "category_id": 1, "segmentation": {"size": [H, W], "counts": counts}},
+                            {"image_id": 7, "category_id": 1, "bbox": [100, 50, 10, 5]},
+                            {"image_id": 8, "category_id": 2, "segmentation": [[0, 0, 9, 0, 9, 9, 0, 9]]}]}
+    p = tmp_path / "a.json"
+    p.write_text(json.dumps(coco))
+    got = load_annotations(str(p), ["front", "side"], 3, (H, W))
+    cube = got[(1, "front")]["red cube"]
+    assert cube[10:20, 5:9].all() and cube[50:55, 100:110].all() and cube.sum() == 40 + 50  # RLE + box merged
+    assert got[(1, "side")]["bowl"][0:10, 0:10].all() and set(got) == {(1, "front"), (1, "side")}
+
+    coco["images"][0]["file_name"] = "k09_front.png"
+    p.write_text(json.dumps(coco))
+    with pytest.raises(DemoConvertError, match=r"images\[0\].file_name 'k09_front.png': keystep 9"):
+        load_annotations(str(p), ["front", "side"], 3, (H, W))
+    coco["images"][0]["file_name"] = "front_1.png"
+    p.write_text(json.dumps(coco))
+    with pytest.raises(DemoConvertError, match=r"expected k<NN>_<view>.png"):
+        load_annotations(str(p), ["front", "side"], 3, (H, W))
+    coco["images"][0]["file_name"] = "k01_front.png"
+    coco["annotations"][2].pop("segmentation")
+    p.write_text(json.dumps(coco))
+    with pytest.raises(DemoConvertError, match=r"annotations\[2\].segmentation: no 'segmentation'"):
+        load_annotations(str(p), ["front", "side"], 3, (H, W))
+
+    plans = load_plans(None, "grasp the red cube, move grasped object to bowl, release")
+    assert [x.action for x in plans] == ["grasp", "move grasped object", "release"]
+    steps, of_segment = plan_steps(load_plans(None, "grasp the red cube, grasp the red cube, release"))
+    assert [s.action for s in steps] == ["grasp", "release"] and of_segment == [0, 0, 1]
+    (tmp_path / "bad.json").write_text(json.dumps(["Fly to the moon."]))
+    with pytest.raises(DemoConvertError, match=r"plans\[0\]: 'Fly to the moon.' is not a plan"):
+        load_plans(str(tmp_path / "bad.json"), "")
