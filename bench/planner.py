@@ -346,7 +346,7 @@ def make_inputs(bundle: Path, tokens: int, seed: int = 0) -> Inputs:
 
     from gondola_rt.bundle import read_manifest
     from gondola_rt.interfaces import Plan
-    from gondola_rt.plan_text import format_history
+    from gondola_rt.loop.plan_text import format_history
     from gondola_rt.planner.prompt import build_prompt
 
     rng = np.random.default_rng(seed)

@@ -88,9 +88,9 @@ class Plan:
     def history_text(self) -> str:
         """The plan as plain text for the prompt history (no special tokens).
 
-        The form is `gondola_rt.plan_text.history_text` (the paper's "grasp the rose light bulb").
+        The form is `gondola_rt.loop.plan_text.history_text` (the paper's "grasp the rose light bulb").
         """
-        from gondola_rt.plan_text import PlanParseError, history_text  # lazy: plan_text is optional here
+        from gondola_rt.loop.plan_text import PlanParseError, history_text  # lazy: plan_text is optional here
 
         try:
             return history_text(self.action, self.object_phrase, self.location_phrase)

@@ -19,7 +19,7 @@ from gondola_rt.data import rle
 from gondola_rt.data.build import BuildConfig, build
 from gondola_rt.data.long_horizon import JOIN_TEMPLATES
 from gondola_rt.data.validate import validate
-from gondola_rt.plan_text import history_text, parse_plan
+from gondola_rt.loop.plan_text import history_text, parse_plan
 from gondola_rt.sim.cameras import decode_segmentation
 from gondola_rt.sim.tasks import training_tasks
 from gondola_rt.sim.tasks.train_variations import train_rng

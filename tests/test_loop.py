@@ -9,7 +9,7 @@ import pytest
 
 from gondola_rt.interfaces import FrameTimeout, Observation, Plan
 from gondola_rt.loop import STAGES, label_images, run_episode
-from gondola_rt.plan_text import PlanParseError, format_plan
+from gondola_rt.loop.plan_text import PlanParseError, format_plan
 from gondola_rt.policy import GeometricPolicy, GroundingError
 from gondola_rt.record import EpisodeRecorder, load_episode
 from gondola_rt.loop.safety import EnvelopeLimits, SafetyEnvelope
@@ -391,7 +391,7 @@ def test_runtime_modules_import_no_torch():
     import sys
 
     code = (
-        "import sys, gondola_rt.loop, gondola_rt.record, gondola_rt.loop.safety, gondola_rt.plan_text, gondola_rt.policy; "
+        "import sys, gondola_rt.loop, gondola_rt.record, gondola_rt.loop.safety, gondola_rt.loop.plan_text, gondola_rt.policy; "
         "bad = [m for m in ('torch', 'pybullet', 'rerun') if m in sys.modules]; assert not bad, bad"
     )
     subprocess.run([sys.executable, "-c", code], check=True)

@@ -12,7 +12,7 @@ import torch.nn.functional as F
 import synthetic_bundle as sb
 from gondola_rt.bundle import BundleError
 from gondola_rt.interfaces import Observation, Plan
-from gondola_rt.plan_text import PlanParseError
+from gondola_rt.loop.plan_text import PlanParseError
 from gondola_rt.planner.onnx_planner import STAGES, OnnxPlanner
 from gondola_rt.planner.preprocess import sam2_pixels, vision_pixels
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from gondola_rt.interfaces import Observation, Plan
-from gondola_rt.plan_text import PlanParseError, parse_plan
+from gondola_rt.loop.plan_text import PlanParseError, parse_plan
 from gondola_rt.planner import OraclePlanner
 from gondola_rt.sim.tasks.base import PlanStep
 

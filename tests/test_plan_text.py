@@ -3,7 +3,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from gondola_rt.interfaces import Plan
-from gondola_rt.plan_text import (
+from gondola_rt.loop.plan_text import (
     ACTIONS,
     ParsedPlan,
     PlanParseError,

@@ -11,7 +11,7 @@ import pytest
 import pybullet  # noqa: F401  (a missing extra is a failure, not a skip)
 
 from gondola_rt.cell import load_cell  # noqa: E402
-from gondola_rt.plan_text import ACTIONS, format_plan, parse_plan  # noqa: E402
+from gondola_rt.loop.plan_text import ACTIONS, format_plan, parse_plan  # noqa: E402
 from gondola_rt.sim.arm import SimArm  # noqa: E402
 from gondola_rt.sim.gripper import SimGripper  # noqa: E402
 from gondola_rt.sim.runner import episode_rng  # noqa: E402

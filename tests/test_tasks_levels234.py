@@ -13,7 +13,7 @@ import pytest
 import pybullet  # noqa: F401  (a missing extra is a failure, not a skip)
 
 from gondola_rt.cell import load_cell  # noqa: E402
-from gondola_rt.plan_text import ACTIONS, format_plan, parse_plan  # noqa: E402
+from gondola_rt.loop.plan_text import ACTIONS, format_plan, parse_plan  # noqa: E402
 from gondola_rt.planner.oracle import OraclePlanner  # noqa: E402
 from gondola_rt.policy.geometric import quat_down  # noqa: E402
 from gondola_rt.sim.arm import SimArm  # noqa: E402

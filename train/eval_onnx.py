@@ -30,7 +30,7 @@ from PIL import Image
 
 from gondola_rt.data import rle
 from gondola_rt.interfaces import Observation
-from gondola_rt.plan_text import PlanParseError, history_text
+from gondola_rt.loop.plan_text import PlanParseError, history_text
 
 
 @dataclass(frozen=True)

@@ -29,7 +29,7 @@ from export.gondola.model import GondolaPlanner
 from export.gondola.safetensors_io import write_checkpoint_weights
 from export.gondola.templates import TEMPLATES
 from export.gondola.tiny import SA2VA_TOKENS, _write_tokenizer_files, template_tokens
-from gondola_rt.plan_text import ACTIONS
+from gondola_rt.loop.plan_text import ACTIONS
 
 TEMPLATE = "qwen_chat"
 BPE_VOCAB = 1024

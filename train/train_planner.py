@@ -35,7 +35,7 @@ import torch
 from export.gondola.checkpoint import SEG_TOKEN
 from export.gondola.reference import IMAGENET_MEAN, IMAGENET_STD, SAM2_MEAN, SAM2_STD
 from export.gondola.templates import chat_template
-from gondola_rt.plan_text import PlanParseError, parse_plan
+from gondola_rt.loop.plan_text import PlanParseError, parse_plan
 from gondola_rt.planner.prompt import IMG_CONTEXT
 
 from . import nano

@@ -47,7 +47,7 @@ from gondola_rt.data.records import (
     write_json,
     write_jsonl,
 )
-from gondola_rt.plan_text import LOCATION_LABEL, OBJECT_LABEL, ParsedPlan, PlanParseError, format_plan, parse_history, parse_plan
+from gondola_rt.loop.plan_text import LOCATION_LABEL, OBJECT_LABEL, ParsedPlan, PlanParseError, format_plan, parse_history, parse_plan
 
 REAL_SUFFIX = "+real"
 REAL_LEVEL = 0  # not a GemBench level: a demonstration on the user's cell

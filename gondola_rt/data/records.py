@@ -27,7 +27,7 @@ import numpy as np
 
 from gondola_rt.data import rle
 from gondola_rt.data.expert import Demo, instance_masks
-from gondola_rt.plan_text import ACTIONS, OBJECT_LABEL, LOCATION_LABEL, format_plan, history_text
+from gondola_rt.loop.plan_text import ACTIONS, OBJECT_LABEL, LOCATION_LABEL, format_plan, history_text
 from gondola_rt.planner.prompt import user_text
 
 FORMAT = "gondola-rt-data/1"

@@ -17,7 +17,7 @@ from typing import Any, Iterator
 from gondola_rt.data import rle
 from gondola_rt.data.build import DATASETS, MANIFEST, sha256_file
 from gondola_rt.data.records import FORMAT, IMAGE_TOKEN, REFER_ANSWER, REFER_QUERY
-from gondola_rt.plan_text import PlanParseError, parse_history, parse_plan
+from gondola_rt.loop.plan_text import PlanParseError, parse_history, parse_plan
 
 MAX_PROBLEMS = 200
 

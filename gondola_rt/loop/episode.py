@@ -20,7 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gondola_rt.interfaces import Arm, Cameras, FrameTimeout, Gripper, KeyPoses, Observation, Plan, Planner, Policy
-from gondola_rt.plan_text import ACTIONS, LOCATION_LABEL, OBJECT_LABEL, PlanParseError, validate_slots
+from gondola_rt.loop.plan_text import ACTIONS, LOCATION_LABEL, OBJECT_LABEL, PlanParseError, validate_slots
 from gondola_rt.fusion.cloud import paint_label_images
 from gondola_rt.policy import GroundingError
 from gondola_rt.loop.safety import SafetyEnvelope

@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 
 from gondola_rt.bundle import PLANNER_GRAPHS, Bundle, BundleError, load_bundle
 from gondola_rt.interfaces import Observation, Plan
-from gondola_rt.plan_text import LOCATION_LABEL, OBJECT_LABEL, SEG_TOKEN, ParsedPlan, PlanParseError, format_history, parse_plan
+from gondola_rt.loop.plan_text import LOCATION_LABEL, OBJECT_LABEL, SEG_TOKEN, ParsedPlan, PlanParseError, format_history, parse_plan
 from gondola_rt.planner.generate import Generation, GreedyDecoder
 from gondola_rt.planner.masks import masks_from_logits
 from gondola_rt.planner.preprocess import check_observation, check_rgb, sam2_pixels, vision_pixels

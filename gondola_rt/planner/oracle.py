@@ -15,7 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gondola_rt.interfaces import Observation, Plan
-from gondola_rt.plan_text import ACTIONS, format_plan, validate_slots
+from gondola_rt.loop.plan_text import ACTIONS, format_plan, validate_slots
 from gondola_rt.sim.tasks.base import PlanStep
 
 MasksFn = Callable[[Sequence[str]], NDArray[np.bool_]]

@@ -25,7 +25,7 @@ from export.gondola.checkpoint import load_checkpoint
 from export.gondola.reference import torch_plan_step
 from export.to_onnx import export_bundle
 from gondola_rt.interfaces import Observation
-from gondola_rt.plan_text import PlanParseError
+from gondola_rt.loop.plan_text import PlanParseError
 from gondola_rt.planner.onnx_planner import OnnxPlanner
 
 torch.set_num_threads(1)

@@ -38,7 +38,7 @@ import sys
 import numpy as np
 from gondola_rt.bundle import load_bundle
 from gondola_rt.interfaces import Observation
-from gondola_rt.plan_text import PlanParseError
+from gondola_rt.loop.plan_text import PlanParseError
 from gondola_rt.planner.onnx_planner import OnnxPlanner
 
 load_bundle({str(bundle)!r}, num_threads=1)

@@ -16,7 +16,7 @@ from PIL import Image
 
 from gondola_rt.data import rle
 from gondola_rt.data.records import prompt_text
-from gondola_rt.plan_text import format_plan, history_text
+from gondola_rt.loop.plan_text import format_plan, history_text
 
 VIEWS = ("front", "wrist")
 SIZE = 64
