@@ -17,6 +17,11 @@ FusionError: TypeAlias = _errors.FusionError
 SHAPE_CAPSULE: int  # 0
 SHAPE_BOX: int  # 1
 
+LABELS: dict[str, int]
+"""Point labels by name: OBSTACLE 0, ROBOT 1, OBJECT 2, LOCATION 3 (gondola_rt.labels.Label)."""
+IMAGE_LABELS: tuple[int, ...]
+"""The values a per-view label image may hold: 0 (no mask), 2 (object), 3 (location)."""
+
 class RobotModel:
     """Per-link collision shapes for the robot self-filter, built once (parry3d shapes inside).
 

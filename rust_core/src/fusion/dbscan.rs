@@ -1,6 +1,7 @@
 //! DBSCAN clean-up of the label-2 and label-3 points (step 6) on a uniform grid of cell = eps.
 
 use crate::fusion::error::{FusionError, Result};
+use crate::fusion::labels::{LABEL_LOCATION, LABEL_OBJECT, LABEL_OBSTACLE};
 use crate::fusion::voxel::KeyMap;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -151,7 +152,7 @@ pub fn dbscan_clean(xyz: &[f32], label: &mut [u8], params: DbscanParams) -> Resu
             ),
         ));
     }
-    for target in [2u8, 3u8] {
+    for target in [LABEL_OBJECT, LABEL_LOCATION] {
         let idx: Vec<usize> = (0..label.len()).filter(|i| label[*i] == target).collect();
         if idx.is_empty() {
             continue;
@@ -174,7 +175,7 @@ pub fn dbscan_clean(xyz: &[f32], label: &mut [u8], params: DbscanParams) -> Resu
         }
         for (k, keep) in kept_members(&pts, params).into_iter().enumerate() {
             if !keep {
-                label[idx[k]] = 0;
+                label[idx[k]] = LABEL_OBSTACLE;
             }
         }
     }

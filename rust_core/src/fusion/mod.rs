@@ -1,12 +1,13 @@
 //! Multi-view RGB-D fusion (docs/fusion.md): the K camera views of one observation become the
 //! labelled, voxelised point cloud the motion policy reads. One stage per module, in pipeline
-//! order: `views` (validation, back-projection), `geometry` (transforms, workspace crop),
+//! order: `labels` (the point labels they share), `views` (validation, back-projection), `geometry` (transforms, workspace crop),
 //! `robot` (the self-filter), `voxel` (downsampling), `dbscan` (clean-up), `sample` (seeded
 //! subsampling and policy features); `pipeline` runs them in as few passes as the semantics allow.
 
 pub mod dbscan;
 pub mod error;
 pub mod geometry;
+pub mod labels;
 pub mod pipeline;
 pub mod robot;
 pub mod sample;

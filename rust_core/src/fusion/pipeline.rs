@@ -10,6 +10,7 @@
 use crate::fusion::dbscan::{dbscan_clean, DbscanParams};
 use crate::fusion::error::{FusionError, Result};
 use crate::fusion::geometry::Workspace;
+use crate::fusion::labels::LABEL_ROBOT;
 use crate::fusion::robot::{PosedRobot, RobotModel, IN_ARM, IN_GRIPPER, OUTSIDE};
 use crate::fusion::sample::{policy_features, sample_indices};
 use crate::fusion::views::Views;
@@ -176,7 +177,7 @@ impl Fuser {
                                 };
                                 match class {
                                     IN_ARM => return,
-                                    IN_GRIPPER => label = 1,
+                                    IN_GRIPPER => label = LABEL_ROBOT,
                                     _ => {}
                                 }
                             }

@@ -2,6 +2,7 @@
 
 use crate::fusion::error::{FusionError, Result};
 use crate::fusion::geometry::{Intrinsics, Rigid, Workspace};
+use crate::fusion::labels::{LABEL_LOCATION, LABEL_NO_MASK, LABEL_OBJECT, LABEL_ROBOT};
 
 /// Depth images, (K,H,W) row-major: uint16 with a per-view scale, or float32 metres.
 #[derive(Debug, Clone, Copy)]
@@ -9,9 +10,6 @@ pub enum Depth<'a> {
     U16(&'a [u16]),
     F32(&'a [f32]),
 }
-
-/// Point labels from the label images (0 obstacle, 2 object, 3 target location).
-pub const ALLOWED_IMAGE_LABELS: [u8; 3] = [0, 2, 3];
 
 #[derive(Debug, Clone)]
 pub struct Views<'a> {
@@ -30,7 +28,8 @@ pub struct Views<'a> {
 
 /// Label images may hold only these values; one vectorisable pass finds any other.
 fn check_labels(labels: &[u8], h: usize, w: usize) -> Result<()> {
-    let bad = |x: &u8| *x == 1 || *x > 3;
+    // labels::IMAGE_LABELS: everything up to LABEL_LOCATION but the robot's label
+    let bad = |x: &u8| *x == LABEL_ROBOT || *x > LABEL_LOCATION;
     // An OR-fold per chunk vectorises; `any` with its early exit does not.
     let clean = labels
         .chunks(4096)
@@ -43,10 +42,11 @@ fn check_labels(labels: &[u8], h: usize, w: usize) -> Result<()> {
     Err(FusionError::input(
         "labels",
         format!(
-            "view {view} pixel (row {}, col {}) has label {}; label images may hold only 0, 2 or 3",
+            "view {view} pixel (row {}, col {}) has label {}; label images may hold only \
+             {LABEL_NO_MASK} (no mask), {LABEL_OBJECT} (object) or {LABEL_LOCATION} (location)",
             rest / w,
             rest % w,
-            labels[i]
+            labels[i],
         ),
     ))
 }
@@ -178,10 +178,10 @@ impl<'a> Views<'a> {
         self.k * self.h * self.w
     }
 
-    /// Label of stream pixel `i` (0 without label images).
+    /// Label of stream pixel `i` (LABEL_NO_MASK without label images).
     #[inline(always)]
     pub fn label(&self, i: usize) -> u8 {
-        self.labels.map_or(0, |l| l[i])
+        self.labels.map_or(LABEL_NO_MASK, |l| l[i])
     }
 
     /// Colour of stream pixel `i` (black without colour images).
@@ -352,6 +352,18 @@ mod tests {
         let mut got = vec![];
         views.for_each_pixel(0, 0..2, |i, p| got.push((i, p)));
         assert_eq!(got, vec![(3, [0.5, 0.5, 0.5])]);
+    }
+
+    #[test]
+    fn label_images_accept_exactly_the_image_labels() {
+        for v in 0..=u8::MAX {
+            let ok = check_labels(&[v], 1, 1).is_ok();
+            assert_eq!(
+                ok,
+                crate::fusion::labels::IMAGE_LABELS.contains(&v),
+                "label {v}"
+            );
+        }
     }
 
     #[test]

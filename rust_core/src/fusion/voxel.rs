@@ -1,8 +1,10 @@
-//! Voxel downsampling (step 5): mean xyz and rgb per voxel, label by priority 2 > 3 > 1 > 0.
+//! Voxel downsampling (step 5): mean xyz and rgb per voxel, label by priority object > location >
+//! robot > obstacle (2 > 3 > 1 > 0).
 //! A dense slot grid over the workspace when it fits, a hash map otherwise. Voxels come out in
 //! the order their first point arrived, so the result does not depend on the thread count.
 
 use crate::fusion::error::{FusionError, Result};
+use crate::fusion::labels::{LABEL_LOCATION, LABEL_OBJECT, LABEL_OBSTACLE, LABEL_ROBOT};
 use std::collections::HashMap;
 use std::hash::{BuildHasherDefault, Hasher};
 
@@ -15,14 +17,15 @@ const AXIS_LIMIT: i64 = 1 << AXIS_BITS;
 #[inline(always)]
 pub fn label_rank(label: u8) -> u8 {
     match label {
-        2 => 3,
-        3 => 2,
-        1 => 1,
+        LABEL_OBJECT => 3,
+        LABEL_LOCATION => 2,
+        LABEL_ROBOT => 1,
         _ => 0,
     }
 }
 
-const LABEL_OF_RANK: [u8; 4] = [0, 1, 3, 2];
+/// The inverse of `label_rank`.
+const LABEL_OF_RANK: [u8; 4] = [LABEL_OBSTACLE, LABEL_ROBOT, LABEL_LOCATION, LABEL_OBJECT];
 
 /// Multiplicative hash for voxel keys (keys are structured integers; SipHash is needlessly slow).
 #[derive(Default)]

@@ -5,12 +5,13 @@ use numpy::ndarray::Array3;
 use numpy::{IntoPyArray, PyArrayDyn, PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::exceptions::PyTypeError;
 use pyo3::prelude::*;
-use pyo3::types::PyDict;
+use pyo3::types::{PyDict, PyTuple};
 
 use super::convert::{describe, flat};
 use super::errors::Domain;
 use crate::fusion::dbscan::{self, DbscanParams};
 use crate::fusion::geometry::Workspace;
+use crate::fusion::labels;
 use crate::fusion::pipeline::{self, FusedCloud, FusionParams};
 use crate::fusion::robot::{self, RobotModel as CoreRobot};
 use crate::fusion::sample;
@@ -546,6 +547,12 @@ fn policy_features<'py>(
 pub(super) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("SHAPE_CAPSULE", robot::SHAPE_CAPSULE)?;
     m.add("SHAPE_BOX", robot::SHAPE_BOX)?;
+    let names = PyDict::new(m.py());
+    for (name, value) in labels::LABELS {
+        names.set_item(name, value)?;
+    }
+    m.add("LABELS", names)?;
+    m.add("IMAGE_LABELS", PyTuple::new(m.py(), labels::IMAGE_LABELS)?)?;
     m.add_class::<PyRobotModel>()?;
     m.add_class::<PyFuser>()?;
     m.add_function(wrap_pyfunction!(backproject, m)?)?;
