@@ -390,3 +390,22 @@ def test_annotations_read_rle_polygons_and_boxes_and_name_what_is_wrong(tmp_path
     (tmp_path / "bad.json").write_text(json.dumps(["Fly to the moon."]))
     with pytest.raises(DemoConvertError, match=r"plans\[0\]: 'Fly to the moon.' is not a plan"):
         load_plans(str(tmp_path / "bad.json"), "")
+
+
+def test_a_protective_stop_ends_the_recording_with_an_error(devices, emu, tmp_path):
+    from gondola_rt.data.demo_record import DemoRecordConfig, DemoRecordError, record_demo
+    from gondola_rt.record import load_episode
+
+    cell, arm, gripper, cams, _ = devices
+    commands: "queue.Queue[str]" = queue.Queue()
+    echoed: list[str] = []
+    hand = _Hand(emu, commands, echoed)
+    t = hand.run(lambda h: h.emu.inject("protective_stop"))
+    cfg = DemoRecordConfig(out=str(tmp_path / "demo"), instruction="grasp the red cube", rate_hz=20.0)
+    with pytest.raises(DemoRecordError, match="free-drive ended by the controller: .*PROTECTIVE_STOP"):
+        record_demo(cfg, arm, gripper, cams, commands, echo=echoed.append)
+    t.join(5.0)
+    assert hand.error is None, hand.error
+    assert not emu.state()["teach_mode"] and not arm.teaching
+    ep = load_episode(tmp_path / "demo")
+    assert ep.end["status"] == "error" and "PROTECTIVE_STOP" in ep.end["reason"]

@@ -7,7 +7,9 @@ two threads until the operator ends the demonstration:
   pose) with the gripper state, and appends one line per sample to `trajectory.jsonl` (the dense
   trajectory that `keysteps.detect_keysteps` reads). When the arm comes to rest after moving
   (every joint slower than `rest_velocity`) it asks for a camera frame;
-- the **caller's thread** takes those requests and the operator's commands (`o` open, `c`
+- the **caller's thread** checks every `STATUS_PERIOD_S` that the controller still runs the
+  program (a protective stop, the watchdog or a lost connection end free-drive: the recording
+  then stops with an error), takes the sampler's requests and the operator's commands (`o` open, `c`
   close, `k` a frame now, `q` end) and records a camera frame (all views, the robot state) as one
   step of the episode recorder (`gondola_rt.record`) at the start, at each rest, just after each
   gripper command has finished, on `k`, and at the end when the arm moved since the last frame.
@@ -46,6 +48,7 @@ log = logging.getLogger(__name__)
 TRAJECTORY = "trajectory.jsonl"
 FSYNC_EVERY = 10
 KIND = "demonstration"
+STATUS_PERIOD_S = 0.5  # how often the controller is asked whether free-drive still runs
 COMMANDS = {"o": "open", "c": "close", "k": "frame", "q": "end"}
 REST = "rest"  # the sampler's request for a frame
 GRIPPER_SEEN = "gripper_seen"  # the sampler saw an external gripper change
@@ -270,6 +273,13 @@ def record_demo(cfg: DemoRecordConfig, arm: Any, gripper: Any, cameras: Any, com
             echo(f"  gripper {'closed' + (' (holding)' if held else ' (nothing held)') if close else 'opened'}")
         capture("closed" if close else "opened")
 
+    def check_controller() -> None:
+        status = getattr(arm, "status", None)
+        st = status() if status is not None else None
+        if st is not None and not (st.connected and st.program_running and not st.stopped_by_safety):
+            raise DemoRecordError(f"free-drive ended by the controller: {st.describe()}; the recording so far is kept "
+                                  "(check the cell, clear the stop on the pendant, then record again)")
+
     def moved_since_last_frame() -> bool:
         return last_joints is None or float(np.max(np.abs(arm.joints() - last_joints))) > MIN_MOTION
 
@@ -277,10 +287,16 @@ def record_demo(cfg: DemoRecordConfig, arm: Any, gripper: Any, cameras: Any, com
         with arm.teach_mode():
             sampler.start()
             capture("start")
+            next_check = time.monotonic() + STATUS_PERIOD_S
             while True:
                 try:
                     cmd = commands.get(timeout=0.1)
                 except queue.Empty:
+                    cmd = ""
+                if time.monotonic() >= next_check:
+                    check_controller()
+                    next_check = time.monotonic() + STATUS_PERIOD_S
+                if not cmd:
                     continue
                 if cmd == "error":
                     raise DemoRecordError(f"reading the arm failed: {sampler.error}") from sampler.error
