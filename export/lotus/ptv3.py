@@ -39,9 +39,15 @@ class _TapRun(torch.autograd.Function):
         return g.op("Slice", idx, start, end, g.op("Constant", value_t=torch.tensor([0], dtype=torch.int32)))
 
 
-class _ScatterAddRows(torch.autograd.Function):
-    """`y[rows[h]] += upd[h]` for every h (rows may repeat), exported as ScatterND(reduction add),
-    which takes int64 indices: the int32 rows are cast in the graph (a few 10⁴ values)."""
+class _AddRowsOnce(torch.autograd.Function):
+    """`y[rows[h]] += upd[h]` where no row repeats (one tap's run of a rule book), exported as
+    ScatterND(y, rows, GatherND(y, rows) + upd) without reduction.
+
+    Why not one ScatterND(reduction add) over all taps: onnxruntime splits a scatter's updates over
+    its intra-op threads, and with repeated rows (every output row gets one update per occupied
+    tap) concurrent adds to one row race, so the logits changed from run to run at 2 threads. With
+    unique rows each element is written once, and the taps are added in a fixed order: the same
+    sums, bit-identical at any thread count. The int32 rows are cast to ScatterND's int64 in the graph."""
 
     @staticmethod
     def forward(ctx, y: Tensor, rows: Tensor, upd: Tensor) -> Tensor:  # noqa: ARG004
@@ -50,7 +56,7 @@ class _ScatterAddRows(torch.autograd.Function):
     @staticmethod
     def symbolic(g, y, rows, upd):
         idx = g.op("Unsqueeze", g.op("Cast", rows, to_i=7), g.op("Constant", value_t=torch.tensor([1])))  # 7 = INT64
-        return g.op("ScatterND", y, idx, upd, reduction_s="add")
+        return g.op("ScatterND", y, idx, g.op("Add", g.op("GatherND", y, idx), upd))
 
 
 class SubMConv3d(nn.Module):
@@ -102,9 +108,11 @@ class SubMConv3d(nn.Module):
         y = x @ taps[:, centre].t()
         if self.bias is not None:
             y = y + self.bias
-        parts = [torch.index_select(rows, 0, _TapRun.apply(conv_in, conv_off, t)) @ taps[:, t].t()
-                 for t in range(k3) if t != centre]
-        return _ScatterAddRows.apply(y, conv_out, torch.cat(parts))  # conv_out: the runs in tap order, as parts
+        for t in range(k3):  # conv_out[run t]: the output rows of tap t, each once
+            if t != centre:
+                part = torch.index_select(rows, 0, _TapRun.apply(conv_in, conv_off, t)) @ taps[:, t].t()
+                y = _AddRowsOnce.apply(y, _TapRun.apply(conv_out, conv_off, t), part)
+        return y
 
 
 class MLP(nn.Module):
