@@ -12,7 +12,7 @@ from typing import NoReturn, Sequence
 SIM_OPTIONS = ("task", "level", "list_tasks", "episodes", "ac", "record", "out", "jobs", "resume", "overwrite")
 SIM_DEFAULTS = {"seed": 0, "planner": "oracle", "policy": "geometric", "max_steps": 25}
 RUN_OPTIONS = ("cell", "cams", "device")  # --sim and --robot
-DEFAULT_OUT_HELP = "results/sim_results.json"  # gondola_rt.sim_run.DEFAULT_OUT (not imported: --help stays light)
+DEFAULT_OUT_HELP = "results/sim_results.json"  # gondola_rt.commands.sim.DEFAULT_OUT (not imported: --help stays light)
 CELL_NAMES = ("d435x3", "gembench4")  # gondola_rt.cell.BUILTIN_CELLS (not imported: --help stays light)
 
 
@@ -72,7 +72,7 @@ class _Version(argparse.Action):
 
 
 def _fusion_demo(args: argparse.Namespace) -> int:
-    from gondola_rt.fusion_demo import run_demo
+    from gondola_rt.commands.fusion_demo import run_demo
 
     return run_demo(layout=args.layout, threads=args.threads, seed=args.seed)
 
@@ -388,7 +388,7 @@ def _add_data(sub: "argparse._SubParsersAction") -> None:
 
 
 def _calibrate(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
-    from gondola_rt import calibrate_run
+    from gondola_rt.commands import calibrate as calibrate_run
 
     try:
         return calibrate_run.run(args)
@@ -397,7 +397,7 @@ def _calibrate(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int
 
 
 def _sim(parser: argparse.ArgumentParser, args: argparse.Namespace, argv: Sequence[str] | None) -> int:
-    from gondola_rt import sim_run
+    from gondola_rt.commands import sim as sim_run
 
     if args.list_tasks:
         return sim_run.list_tasks()
@@ -438,7 +438,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.robot:
         if args.sim:
             parser.error("--robot and --sim are exclusive")
-        from gondola_rt import robot_run
+        from gondola_rt.commands import robot as robot_run
 
         try:
             return robot_run.run(args)

@@ -242,7 +242,7 @@ def test_gondola_rt_calibrate_dry_run_then_run_through_ur_rtde_writes_the_cell(t
         import rtde_control  # noqa: F401
     except ImportError as e:
         pytest.fail(f"the calibrate run needs ur_rtde ({e})", pytrace=False)
-    from gondola_rt import calibrate_run
+    from gondola_rt.commands import calibrate as calibrate_run
     from gondola_rt.cli import main
 
     # the cell file's extrinsics are a prior 1-3 cm / 1-2 deg off the truth
@@ -361,7 +361,7 @@ def test_offline_dry_run_recovers_a_mount_and_refuses_over_max_rms(capsys):
     """`offline_dry_run` on the calibrate run's own objects; --max-rms applies as on the robot."""
     import argparse
 
-    from gondola_rt import calibrate_run
+    from gondola_rt.commands import calibrate as calibrate_run
 
     args = argparse.Namespace(cal_cell="d435x3", cal_cameras="front_left,overhead", cal_board="7x5",
                               cal_square_mm=40.0, cal_marker_mm=30.0, cal_dict="DICT_5X5_100", cal_poses=10,

@@ -217,7 +217,7 @@ def test_live_dry_run_on_realsense_frames_logs_the_poses_and_sends_nothing(emu, 
 
     from test_realsense_driver import make_rig, world
 
-    from gondola_rt import robot_run
+    from gondola_rt.commands import robot as robot_run
     from gondola_rt.cell import save_cell
     from gondola_rt.interfaces import Plan
     from gondola_rt.fusion.scenes import make_scene

@@ -198,7 +198,7 @@ def test_a_graph_with_the_former_dense_inputs_is_refused(bundle, tmp_path):
 
 def test_sim_option_and_one_episode(bundle, tmp_path):
     from gondola_rt.sim.runner import EpisodeSpec, run_episodes
-    from gondola_rt.sim_run import SimOptionError, _policy_option
+    from gondola_rt.commands.sim import SimOptionError, _policy_option
 
     path, _ = bundle
     assert _policy_option("geometric") == "geometric"

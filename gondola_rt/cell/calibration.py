@@ -1,7 +1,7 @@
 """Eye-to-hand calibration of the static cameras with a ChArUco board on the gripper: the maths.
 
 Pure functions on robot poses and board detections; the procedure that moves the arm and reads
-the cameras is `gondola_rt.calibrate_run` (`gondola-rt calibrate`). OpenCV (>= 4.7, the
+the cameras is `gondola_rt.commands.calibrate` (`gondola-rt calibrate`). OpenCV (>= 4.7, the
 `cv2.aruco.CharucoDetector` API) is imported lazily.
 
 Frames (DESIGN.md): world = the robot base. At capture i the controller reports the TCP pose

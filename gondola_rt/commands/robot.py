@@ -116,12 +116,15 @@ def _bundle(value: str | None) -> Path | None:
 
 
 def _action_chunk(values: list[str] | None) -> int:
-    parts = [p.strip() for v in values or () for p in v.split(",") if p.strip()]
+    from gondola_rt.commands.options import action_chunks, split_values
+
+    parts = split_values(values)
     if len(parts) > 1:
         raise RobotOptionError(f"--ac with --robot takes one value (1 or 5), got {','.join(parts)}")
-    if parts and parts[0] not in ("1", "5"):
-        raise RobotOptionError(f"--ac {parts[0]!r}: the action chunk is 1 (re-plan after every key pose) or 5")
-    return int(parts[0]) if parts else 1
+    try:
+        return (action_chunks(parts) or [1])[0]
+    except ValueError as e:
+        raise RobotOptionError(str(e)) from None
 
 
 def resolve(args: argparse.Namespace) -> RobotRun:

@@ -16,11 +16,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
+from gondola_rt.commands.options import action_chunks, split_values
 from gondola_rt.util.suggest import did_you_mean
 
 RESULTS_FORMAT = "gondola-rt-sim-results/2"
 DEFAULT_OUT = "results/sim_results.json"
-AC_CHOICES = (1, 5)
 
 
 class SimOptionError(ValueError):
@@ -49,13 +49,6 @@ class SimRun:
     settings: dict[str, Any] = field(default_factory=dict)  # what the log's episodes were run with
     done: dict[tuple[str, int, int], dict[str, Any]] = field(default_factory=dict)  # --resume: from the log
     resume: bool = False
-
-
-def _split(values: Sequence[str] | None) -> list[str]:
-    out: list[str] = []
-    for v in values or ():
-        out += [p.strip() for p in v.split(",") if p.strip()]
-    return out
 
 
 def _policy_option(value: str) -> str:
@@ -197,14 +190,14 @@ def resolve(args: Any) -> SimRun:
     policy = _policy_option(args.policy)
     device = _device_option(getattr(args, "device", None), planner, policy)
 
-    names = _split(args.task)
+    names = split_values(args.task)
     unknown = [n for n in names if n not in registry]
     if unknown:
         hint = did_you_mean(unknown[0], registry)
         raise SimOptionError(f"--task: unknown task(s) {', '.join(map(repr, unknown))}{hint} (known: "
                              f"{', '.join(registry)}; --list-tasks describes them)")
     levels: list[int] = []
-    for v in _split(args.level):
+    for v in split_values(args.level):
         if v not in ("1", "2", "3", "4"):
             raise SimOptionError(f"--level {v!r}: levels are 1, 2, 3, 4{did_you_mean(v.lstrip('Ll'), '1234')}")
         levels.append(int(v))
@@ -220,12 +213,10 @@ def resolve(args: Any) -> SimRun:
             if first is not None:
                 names.append(first)
 
-    acs: list[int] = []
-    for v in _split(args.ac) or (["1", "5"] if demo else ["1"]):
-        if not v.isdigit() or int(v) not in AC_CHOICES:
-            raise SimOptionError(f"--ac {v!r}: the action chunk is 1 (re-plan after every key pose) or 5")
-        if int(v) not in acs:
-            acs.append(int(v))
+    try:
+        acs = action_chunks(args.ac) or ([1, 5] if demo else [1])
+    except ValueError as e:
+        raise SimOptionError(str(e)) from None
 
     try:
         cell = choose_cell(args.cell, args.cams)
