@@ -9,7 +9,7 @@ import time
 import pytest
 
 from gondola_rt.cell import load_cell
-from gondola_rt.preflight import CheckResult, all_ok, format_report, preflight
+from gondola_rt.drivers.preflight import CheckResult, all_ok, format_report, preflight
 from peers.realsense_soft import SoftCameraSpec, SoftRig
 from peers.rg6_server import RG6Server, free_port
 
@@ -221,7 +221,7 @@ def test_the_drivers_import_their_libraries_lazily():
     import subprocess
     import sys
 
-    code = ("import sys, gondola_rt.preflight, gondola_rt.drivers.rg6, gondola_rt.drivers.realsense; "
+    code = ("import sys, gondola_rt.drivers.preflight, gondola_rt.drivers.rg6, gondola_rt.drivers.realsense; "
             "print(sorted(m for m in ('pymodbus', 'pyrealsense2') if m in sys.modules))")
     root = __import__("pathlib").Path(__file__).resolve().parents[1]
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True, cwd=root)

@@ -12,7 +12,7 @@ import pytest
 
 from gondola_rt.cell import load_cell
 from gondola_rt.drivers.realsense import RealSenseImportError, import_rs
-from gondola_rt.preflight import preflight
+from gondola_rt.drivers.preflight import preflight
 
 CELL = load_cell("d435x3")
 ROOT = Path(__file__).resolve().parents[1]
@@ -84,7 +84,7 @@ def test_the_gripper_probe_prints_no_pymodbus_log_line():
     # which without a handler would reach stderr through logging's last-resort handler
     code = ("from peers.rg6_server import free_port\n"
             "from gondola_rt.cell import load_cell\n"
-            "from gondola_rt.preflight import preflight\n"
+            "from gondola_rt.drivers.preflight import preflight\n"
             "(r,) = preflight(load_cell('d435x3'), gripper_host='127.0.0.1', gripper_port=free_port(), "
             "robot=False, cameras=False, timeout_s=0.5)\n"
             "print(r.ok, r.message)\n")

@@ -1,4 +1,4 @@
-"""The stand-in as a twin (`gondola_rt.sim.follow`): the sim arm follows the joints a driver reports
+"""The stand-in as a twin (`gondola_rt.sim.twin`): the sim arm follows the joints a driver reports
 every control cycle, and says so when something in the sim blocks it. The driver here is a fake
 that streams a moveL's joint path at the controller's 125 Hz, as UR5Arm's cycle hooks do."""
 
@@ -12,7 +12,7 @@ import pytest
 
 from gondola_rt.cell import kinematics as kin
 from gondola_rt.cell import load_cell
-from gondola_rt.sim.follow import TwinArm, TwinGripper
+from gondola_rt.sim.twin import TwinArm, TwinGripper
 from gondola_rt.sim.world import SimCell
 
 CELL = load_cell("gembench4")

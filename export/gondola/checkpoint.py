@@ -27,7 +27,7 @@ from gondola_rt.bundle import ChatTemplate
 from gondola_rt.planner.prompt import IMG_CONTEXT, IMG_END, IMG_START
 
 from .config import GondolaConfig
-from .empty import empty_weights, meta_parameters
+from export.gondola.meta_weights import empty_weights, meta_parameters
 from .model import GondolaPlanner
 from .safetensors_io import TensorSpec, weight_files
 from .sam2_model import from_checkpoint_name, to_checkpoint_name

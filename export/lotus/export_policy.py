@@ -82,7 +82,7 @@ def export_policy_into(bundle: str | Path, checkpoint: str | Path, *, config: st
     import torch
 
     from export.lotus.onnx_policy import export_policy
-    from export.lotus.text import DEFAULT_ACTIONS, load_clip_text, text_embeddings
+    from export.lotus.clip_text import DEFAULT_ACTIONS, load_clip_text, text_embeddings
 
     bundle, checkpoint = Path(bundle), Path(checkpoint)
     if not checkpoint.is_file():

@@ -28,7 +28,7 @@ import torch
 
 from export.lotus.config import ActionConfig, LotusConfig, PTv3Config, released
 
-from export.lotus.text import DEFAULT_ACTIONS as ACTION_VOCAB
+from export.lotus.clip_text import DEFAULT_ACTIONS as ACTION_VOCAB
 
 PRESETS = ("tiny", "released")
 

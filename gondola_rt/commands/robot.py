@@ -2,7 +2,7 @@
 
 Three ways to run, all through `gondola_rt.loop.run_episode` (the loop the sim uses):
 
-* ``--check``: the preflight (`gondola_rt.preflight`), one line per item with the fix.
+* ``--check``: the preflight (`gondola_rt.drivers.preflight`), one line per item with the fix.
 * the live loop: the UR5 (ur_rtde), the RG6 (Modbus) and the RealSense cameras, the ONNX Gondola
   planner from a model bundle (``--planner BUNDLE``, written by ``export/to_onnx.py``) and the
   geometric policy, for one ``--instruction``. Without a bundle it refuses: the oracle planner
@@ -13,7 +13,7 @@ Three ways to run, all through `gondola_rt.loop.run_episode` (the loop the sim u
   (tests/peers/ur_emulator.py) and the RG6 Modbus emulator (tests/peers/rg6_server.py). A task of
   the sim suite is built in a pybullet `SimCell`; the arm is driven through the REAL ur_rtde
   client (`UR5Arm`) and the gripper through the Modbus driver (`RG6Gripper`), and the sim's robot
-  follows them (`gondola_rt.sim.follow`); the cameras and the oracle planner come from the same
+  follows them (`gondola_rt.sim.twin`); the cameras and the oracle planner come from the same
   simulation, the task's check decides success.
 
 Exit status: 0 success (live: the episode ran to its end without a stop), 1 a safe stop, no
@@ -199,7 +199,7 @@ def resolve(args: argparse.Namespace) -> RobotRun:
 def run(args: argparse.Namespace) -> int:
     r = resolve(args)
     if args.check:
-        from gondola_rt.preflight import all_ok, format_report, preflight
+        from gondola_rt.drivers.preflight import all_ok, format_report, preflight
 
         results = preflight(r.cell, host=r.host, gripper_host=r.gripper_host, gripper_port=r.gripper_port,
                             camera_names=r.cameras)
@@ -370,7 +370,7 @@ def run_sim_cell(r: RobotRun) -> int:
     def body() -> int:
         from gondola_rt.planner.oracle import OraclePlanner
         from gondola_rt.sim.cameras import SimCameras
-        from gondola_rt.sim.follow import TwinArm, TwinGripper
+        from gondola_rt.sim.twin import TwinArm, TwinGripper
         from gondola_rt.sim.runner import episode_rng
         from gondola_rt.sim.tasks import all_tasks
         from gondola_rt.sim.world import SimCell

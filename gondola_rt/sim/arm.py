@@ -96,7 +96,7 @@ class SimArm:
 
     def command_joints(self, q: ArrayLike, qd: ArrayLike | None = None) -> None:
         """Set the joint motor targets (and feed-forward velocities) without stepping: for a
-        driver outside this class that streams joints, e.g. `gondola_rt.sim.follow.TwinArm`."""
+        driver outside this class that streams joints, e.g. `gondola_rt.sim.twin.TwinArm`."""
         q = np.asarray(q, dtype=np.float64)
         self._command(q, np.zeros(6) if qd is None else np.asarray(qd, dtype=np.float64))
 

@@ -15,7 +15,7 @@ from export.gondola.checkpoint import (
     EMBED, LM_HEAD, CheckpointError, build_empty_planner, expected_tensors, load_checkpoint, package_name,
 )
 from export.gondola.config import ConfigError, GondolaConfig, Sam2Config
-from export.gondola.empty import empty_weights, materialize_zeros
+from export.gondola.meta_weights import empty_weights, materialize_zeros
 from export.gondola.sam2_model import build_sam2_model, to_checkpoint_name
 from export.gondola.templates import TEMPLATES, chat_template
 from export.gondola.tiny import PRESETS, preset_config, write_tiny_checkpoint
