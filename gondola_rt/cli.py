@@ -231,6 +231,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_calibrate(sub)
     _add_view(sub)
     _add_data(sub)
+    _add_eval(sub)
     return p
 
 
@@ -385,6 +386,28 @@ def _add_data(sub: "argparse._SubParsersAction") -> None:
         return data_command.run(data, args)
 
     data.set_defaults(func=run)
+
+
+def _add_eval(sub: "argparse._SubParsersAction") -> None:
+    ev = sub.add_parser(
+        "eval",
+        help="a GemBench-style suite of sim episodes (levels x tasks x episodes x seeds), locally or on a Ray cluster",
+        description="Runs every episode of the suite (from --suite FILE.toml and/or the options) in the pybullet "
+        "stand-in, in local worker processes (--jobs) or on a Ray cluster (--ray); each episode goes into the "
+        "episode log as it ends, --resume finishes an interrupted run. Reports per-level success as mean +- std "
+        "over the seeds, per-task rates and per-stage latency (JSON, Markdown, PNG; docs/eval.md). Exit status: "
+        "0 every episode ran, 1 an episode ended in an error, 2 bad options, 130 interrupted.",
+    )
+
+    def run(args: argparse.Namespace) -> int:
+        from gondola_rt.commands import eval as eval_command
+
+        return eval_command.run(ev, args)
+
+    from gondola_rt.commands.eval import add_arguments
+
+    add_arguments(ev, _positive, _count(), _count(zero="no retries"))
+    ev.set_defaults(func=run)
 
 
 def _calibrate(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:

@@ -11,6 +11,7 @@ inside an episode is caught and recorded as a failure with its message; the run 
 from __future__ import annotations
 
 import os
+import socket
 import sys
 import time
 import traceback
@@ -54,6 +55,9 @@ class EpisodeOutcome:
     record_dir: str | None = None
     error: str | None = None  # traceback tail for status "error"
     providers: dict[str, list[str]] = field(default_factory=dict)  # ONNX graph -> the providers its session got
+    state_sha256: str | None = None  # the scene at the end (bodies' poses, joints): equal runs end equal
+    attempts: int = 1  # runs of this episode (a worker that died mid-episode runs it again)
+    worker: str | None = None  # host:pid that ran it
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -67,6 +71,23 @@ def record_dir(root: str | os.PathLike, spec: EpisodeSpec) -> Path:
 def episode_rng(task: str, seed: int) -> np.random.Generator:
     """The scene rng of (task, seed): stable across runs and processes, different per task."""
     return np.random.default_rng([int(seed), zlib.crc32(task.encode())])
+
+
+def scene_digest(sim: Any) -> str:
+    """sha256 of every body's base pose and joint positions, bit for bit."""
+    import hashlib
+
+    p, cid = sim.p, sim.client
+    h = hashlib.sha256()
+    for i in range(p.getNumBodies(physicsClientId=cid)):
+        body = p.getBodyUniqueId(i, physicsClientId=cid)
+        pos, orn = p.getBasePositionAndOrientation(body, physicsClientId=cid)
+        h.update(np.asarray([*pos, *orn], dtype=np.float64).tobytes())
+        n = p.getNumJoints(body, physicsClientId=cid)
+        if n:
+            states = p.getJointStates(body, list(range(n)), physicsClientId=cid)
+            h.update(np.asarray([s[0] for s in states], dtype=np.float64).tobytes())
+    return h.hexdigest()
 
 
 # --- per-process context --------------------------------------------------------------------------
@@ -136,6 +157,7 @@ class SimContext:
             out.reason = f"{type(e).__name__}: {e}"
             out.error = "".join(traceback.format_exception(type(e), e, e.__traceback__)[-3:])
         out.wall_s = time.perf_counter() - t_start
+        out.worker = f"{socket.gethostname()}:{os.getpid()}"
         return out
 
     def _episode(self, cls, spec: EpisodeSpec, out: EpisodeOutcome, rec_dir: Path | None, max_steps: int) -> None:
@@ -179,6 +201,7 @@ class SimContext:
             out.num_steps, out.failed_steps = res.num_steps, res.failed_steps
             out.history = [p.history_text() for p in res.history]
             out.stage_ms = {k: float(sum(v)) for k, v in res.stage_timings_ms().items()}
+            out.state_sha256 = scene_digest(sim)
         finally:
             if recorder is not None:
                 recorder.close()
@@ -187,18 +210,27 @@ class SimContext:
 
 # --- running many episodes ------------------------------------------------------------------------
 
-_WORKER: SimContext | None = None
 
+@dataclass(frozen=True)
+class WorkerConfig:
+    """What every worker is built with and every episode run with (picklable: sent to workers)."""
 
-def _worker_init(cell: str, fusion_threads: int, planner: str = "oracle", policy: str = "geometric",
-                 cameras: Sequence[str] | None = None, device: str | None = None) -> None:
-    global _WORKER
-    _WORKER = SimContext(cell, fusion_threads, planner, policy, cameras, device)
+    cell_path: str
+    cameras: tuple[str, ...] | None = None
+    planner: str = "oracle"
+    policy: str = "geometric"
+    device: str | None = None
+    max_steps: int = 25
+    record_root: str | None = None
+    fusion_threads: int = 0  # 0: all cores (one worker); a backend with N workers sets cores // N
 
+    def context(self) -> SimContext:
+        return SimContext(self.cell_path, self.fusion_threads, self.planner, self.policy, self.cameras, self.device)
 
-def _worker_run(spec: EpisodeSpec, record_root: str | None, max_steps: int) -> EpisodeOutcome:
-    assert _WORKER is not None
-    return _WORKER.run(spec, record_root=record_root, max_steps=max_steps)
+    def failed(self, spec: EpisodeSpec, reason: str, attempts: int) -> EpisodeOutcome:
+        """The outcome of an episode that never ended in a worker (it died every time)."""
+        return EpisodeOutcome(spec.task, 0, spec.seed, spec.action_chunk, False, STATUS_ERROR, reason, error=reason,
+                              attempts=attempts)
 
 
 def plan_episodes(tasks: Sequence[str], episodes: int, seed: int, action_chunks: Sequence[int]) -> list[EpisodeSpec]:
@@ -219,40 +251,21 @@ def run_episodes(
     cameras: Sequence[str] | None = None,
     device: str | None = None,
 ) -> list[EpisodeOutcome]:
-    """Runs the episodes (in `jobs` worker processes when > 1); `progress(done, total, outcome)`
-    as each finishes. Returns the outcomes in the order of `specs`. `cameras`, `device`: see
-    `SimContext`."""
+    """Runs the episodes (in `jobs` worker processes when > 1) with the scheduling engine of
+    `gondola_rt.eval.engine`; `progress(done, total, outcome)` as each finishes. Returns the
+    outcomes in the order of `specs`. `cameras`, `device`: see `SimContext`."""
+    from gondola_rt.eval.engine import make_local
+
     total = len(specs)
     results: dict[int, EpisodeOutcome] = {}
-    if jobs <= 1:
-        ctx = SimContext(cell, planner=planner, policy=policy, cameras=cameras, device=device)
-        for i, spec in enumerate(specs):
-            results[i] = ctx.run(spec, record_root=record_root, max_steps=max_steps)
-            if progress:
-                progress(len(results), total, results[i])
-        return [results[i] for i in range(total)]
+    cfg = WorkerConfig(cell, tuple(cameras) if cameras else None, planner, policy, device, max_steps, record_root)
 
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    def on_result(i: int, o: EpisodeOutcome) -> None:
+        results[i] = o
+        if progress:
+            progress(len(results), total, o)
 
-    threads = max(1, (os.cpu_count() or 1) // jobs)
-    with ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn"), initializer=_worker_init,
-                             initargs=(cell, threads, planner, policy, cameras, device)) as pool:
-        futs = {pool.submit(_worker_run, s, record_root, max_steps): i for i, s in enumerate(specs)}
-        try:
-            for fut in as_completed(futs):
-                i = futs[fut]
-                try:
-                    results[i] = fut.result()
-                except Exception as e:  # a worker died (e.g. a crash inside pybullet)
-                    s = specs[i]
-                    results[i] = EpisodeOutcome(s.task, 0, s.seed, s.action_chunk, False, STATUS_ERROR,
-                                                f"worker failed: {type(e).__name__}: {e}")
-                if progress:
-                    progress(len(results), total, results[i])
-        except KeyboardInterrupt:
-            pool.shutdown(wait=False, cancel_futures=True)
-            raise
+    make_local(jobs).run(specs, cfg, on_result)
     return [results[i] for i in range(total)]
 
 

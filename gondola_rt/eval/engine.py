@@ -1,0 +1,137 @@
+"""How episodes are scheduled: one engine for `gondola-rt eval` and `gondola-rt --sim --jobs`.
+
+A backend runs a list of episode specs with one worker config (`gondola_rt.sim.runner.WorkerConfig`:
+it builds the per-process context and the outcome of an episode that could not run) and calls `on_result(index,
+outcome)` in the calling thread as each episode ends (the caller appends it to the episode log
+there). `SerialBackend` runs them in this process; `LocalBackend` in worker processes on this
+machine (concurrent.futures, spawn), the fusion's threads divided among them; `RayBackend`
+(`gondola_rt.eval.ray_backend`) on a Ray cluster. An exception inside an episode is an outcome
+with status "error" (`SimContext.run`); a worker that dies mid-episode has its episode run again,
+at most `retries` more times, then recorded as an error with the message.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import deque
+from dataclasses import replace
+from typing import Any, Callable, Protocol, Sequence
+
+OnResult = Callable[[int, Any], None]
+DEFAULT_RETRIES = 2
+
+
+class Context(Protocol):
+    def run(self, spec: Any, *, record_root: str | None = None, max_steps: int = 25) -> Any: ...
+
+
+class Config(Protocol):
+    """What every worker is built with (`gondola_rt.sim.runner.WorkerConfig`): picklable."""
+
+    record_root: str | None
+    max_steps: int
+    fusion_threads: int
+
+    def context(self) -> Context: ...
+
+    def failed(self, spec: Any, reason: str, attempts: int) -> Any: ...
+
+
+class Backend(Protocol):
+    name: str
+    workers: int
+
+    def run(self, specs: Sequence[Any], cfg: Config, on_result: OnResult) -> None: ...
+
+
+def threads_per_worker(workers: int, cores: int | None = None) -> int:
+    """The fusion threads of each of `workers` processes sharing this machine's cores."""
+    return max(1, (cores or os.cpu_count() or 1) // max(1, workers))
+
+
+class SerialBackend:
+    """Every episode in this process, one after another."""
+
+    name = "serial"
+    workers = 1
+
+    def run(self, specs: Sequence[Any], cfg: Config, on_result: OnResult) -> None:
+        ctx = cfg.context()
+        for i, spec in enumerate(specs):
+            on_result(i, ctx.run(spec, record_root=cfg.record_root, max_steps=cfg.max_steps))
+
+
+# --- local worker processes -----------------------------------------------------------------------
+
+_CTX: Context | None = None
+_INIT_ERROR: BaseException | None = None
+
+
+def _init(cfg: Config) -> None:
+    global _CTX, _INIT_ERROR
+    try:
+        _CTX = cfg.context()
+    except Exception as e:  # handed back with the first episode: a broken pool would hide it
+        _INIT_ERROR = e
+
+
+def _run(spec: Any, cfg: Config) -> Any:
+    if _INIT_ERROR is not None:
+        raise _INIT_ERROR
+    assert _CTX is not None
+    return _CTX.run(spec, record_root=cfg.record_root, max_steps=cfg.max_steps)
+
+
+class LocalBackend:
+    """`jobs` worker processes on this machine; at most one episode in flight per worker, so a
+    worker that dies charges a retry only to the episodes that were running."""
+
+    name = "local"
+
+    def __init__(self, jobs: int, retries: int = DEFAULT_RETRIES) -> None:
+        self.workers = max(1, int(jobs))
+        self.retries = retries
+
+    def run(self, specs: Sequence[Any], cfg: Config, on_result: OnResult) -> None:
+        import multiprocessing as mp
+        from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+        from concurrent.futures.process import BrokenProcessPool
+
+        if cfg.fusion_threads == 0:
+            cfg = replace(cfg, fusion_threads=threads_per_worker(self.workers))
+        queue = deque(range(len(specs)))
+        attempts = [0] * len(specs)
+        while queue:
+            pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"), initializer=_init,
+                                       initargs=(cfg,))
+            inflight: dict = {}
+            broken = False
+            try:
+                while (queue and not broken) or inflight:
+                    while queue and not broken and len(inflight) < self.workers:
+                        i = queue.popleft()
+                        attempts[i] += 1
+                        inflight[pool.submit(_run, specs[i], cfg)] = i
+                    done, _ = wait(inflight, return_when=FIRST_COMPLETED)
+                    for fut in done:
+                        i = inflight.pop(fut)
+                        try:
+                            out = fut.result()
+                        except BrokenProcessPool as e:  # a worker died (killed, or a crash inside pybullet)
+                            broken = True
+                            if attempts[i] <= self.retries:
+                                queue.appendleft(i)
+                                continue
+                            out = cfg.failed(specs[i], f"worker failed {attempts[i]} times: "
+                                                 f"{type(e).__name__}: {e}", attempts[i])
+                        out.attempts = attempts[i]
+                        on_result(i, out)
+            except BaseException:  # Ctrl-C, or a worker that could not be built
+                pool.shutdown(wait=False, cancel_futures=True)
+                raise
+            pool.shutdown(wait=True, cancel_futures=True)
+
+
+def make_local(jobs: int, retries: int = DEFAULT_RETRIES) -> Backend:
+    """Serial for one job, else worker processes."""
+    return SerialBackend() if jobs <= 1 else LocalBackend(jobs, retries)
