@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from gondola_rt.labels import Label
 from gondola_rt.util.fields import field_of
 
 JSONL = "episode.jsonl"
@@ -281,7 +282,7 @@ def find_episodes(root: str | os.PathLike) -> list[Path]:
 # rerun export (optional)
 
 # label ids of the label images and the fused cloud (gondola_rt.loop: object 2 over location 3)
-LABEL_COLORS = {1: (120, 120, 120), 2: (255, 90, 0), 3: (0, 140, 255)}
+LABEL_COLORS = {Label.ROBOT: (120, 120, 120), Label.OBJECT: (255, 90, 0), Label.LOCATION: (0, 140, 255)}
 MAX_KEY_POSES = 5  # interfaces.KeyPoses
 
 

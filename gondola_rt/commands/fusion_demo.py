@@ -6,10 +6,11 @@ import time
 
 import numpy as np
 
+from gondola_rt.labels import Label
 from gondola_rt.fusion import Fusion, FusionParams
 from gondola_rt.fusion.scenes import make_scene
 
-LABEL_NAMES = {0: "obstacle", 1: "robot (gripper)", 2: "object", 3: "target location"}
+LABEL_NAMES = {Label.OBSTACLE: "obstacle", Label.ROBOT: "robot (gripper)", Label.OBJECT: "object", Label.LOCATION: "target location"}
 
 
 def run_demo(layout: str = "d435x3", threads: int = 0, seed: int = 0) -> int:

@@ -33,6 +33,7 @@ from typing import Any, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from gondola_rt.labels import Label
 from gondola_rt.data import rle
 from gondola_rt.data.records import (
     DEPTH_SCALE,
@@ -47,7 +48,7 @@ from gondola_rt.data.records import (
     write_json,
     write_jsonl,
 )
-from gondola_rt.loop.plan_text import LOCATION_LABEL, OBJECT_LABEL, ParsedPlan, PlanParseError, format_plan, parse_history, parse_plan
+from gondola_rt.loop.plan_text import ParsedPlan, PlanParseError, format_plan, parse_history, parse_plan
 
 REAL_SUFFIX = "+real"
 REAL_LEVEL = 0  # not a GemBench level: a demonstration on the user's cell
@@ -410,8 +411,8 @@ def write_demo_episode(demo: Demo, plans: list[ParsedPlan], masks: dict[tuple[in
             history = [s.history_text() for s in steps[:si]]
             target = format_plan(step.action, step.object_phrase, step.location_phrase)
             mlist = []
-            for role, lab, ph in (("object", OBJECT_LABEL, step.object_phrase),
-                                  ("location", LOCATION_LABEL, step.location_phrase)):
+            for role, lab, ph in (("object", Label.OBJECT, step.object_phrase),
+                                  ("location", Label.LOCATION, step.location_phrase)):
                 if ph is None:
                     continue
                 ms = np.stack([bv.get(ph, np.zeros((h, w), bool)) for bv in by_view])

@@ -25,9 +25,10 @@ from typing import Any
 
 import numpy as np
 
+from gondola_rt.labels import Label
 from gondola_rt.data import rle
 from gondola_rt.data.expert import Demo, instance_masks
-from gondola_rt.loop.plan_text import ACTIONS, OBJECT_LABEL, LOCATION_LABEL, format_plan, history_text
+from gondola_rt.loop.plan_text import ACTIONS, format_plan, history_text
 from gondola_rt.planner.prompt import user_text
 
 FORMAT = "gondola-rt-data/1"
@@ -71,10 +72,10 @@ def plan_masks(step, frame) -> list[dict[str, Any]]:
     """The masks of a plan step's phrases, in [SEG] order (object first, then location)."""
     out = []
     if step.object_phrase is not None:
-        out.append({"role": "object", "label": OBJECT_LABEL, "phrase": step.object_phrase,
+        out.append({"role": "object", "label": Label.OBJECT, "phrase": step.object_phrase,
                     "names": list(step.object_names), "rle": masks_rle(frame.object_masks)})
     if step.location_phrase is not None:
-        out.append({"role": "location", "label": LOCATION_LABEL, "phrase": step.location_phrase,
+        out.append({"role": "location", "label": Label.LOCATION, "phrase": step.location_phrase,
                     "names": list(step.location_names), "rle": masks_rle(frame.location_masks)})
     return out
 

@@ -7,6 +7,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from gondola_rt.labels import Label
+
 
 @dataclass(frozen=True)
 class FusedCloud:
@@ -25,8 +27,8 @@ class FusedCloud:
         return int(self.label.shape[0])
 
     def label_counts(self) -> dict[int, int]:
-        counts = np.bincount(self.label, minlength=4)
-        return {i: int(c) for i, c in enumerate(counts[:4])}
+        counts = np.bincount(self.label, minlength=len(Label))
+        return {i: int(c) for i, c in enumerate(counts[:len(Label)])}
 
     def points_with(self, label: int) -> NDArray[np.float32]:
         return self.xyz[self.label == label]
@@ -34,11 +36,11 @@ class FusedCloud:
 
 def paint_label_images(shape: tuple[int, int, int], *, objects: NDArray[np.bool_] | None = None,
                        locations: NDArray[np.bool_] | None = None) -> NDArray[np.uint8]:
-    """(K,H,W) uint8 label images: 3 where `locations` is set, 2 where `objects` is (written last:
-    the object wins where masks overlap, as the fusion's 2 > 3 priority), 0 elsewhere."""
+    """(K,H,W) uint8 label images: LOCATION where `locations` is set, OBJECT where `objects` is
+    (written last: the object wins where masks overlap, as in the fusion), NO_MASK elsewhere."""
     out = np.zeros(shape, np.uint8)
     if locations is not None:
-        out[np.asarray(locations, dtype=bool)] = 3
+        out[np.asarray(locations, dtype=bool)] = Label.LOCATION
     if objects is not None:
-        out[np.asarray(objects, dtype=bool)] = 2
+        out[np.asarray(objects, dtype=bool)] = Label.OBJECT
     return out

@@ -19,10 +19,11 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from gondola_rt.labels import Label
+
 SHAPE_CAPSULE = 0  # same codes as gondola_rt._core.SHAPE_CAPSULE / SHAPE_BOX
 SHAPE_BOX = 1
 
-LABEL_NONE, LABEL_OBJECT, LABEL_TARGET = 0, 2, 3
 
 _NEAR = 0.02  # hits closer than this to the camera are ignored (near clip plane), metres
 _DEPTH_SCALE = 0.001  # RealSense native: uint16 millimetres
@@ -360,8 +361,8 @@ def _table_primitives(rng: np.random.Generator) -> list[Primitive]:
             "table", "box", _pose(None, (-0.30, 0.0, TABLE_TOP - 0.02)), np.array([0.65, 0.80, 0.02]), 0, (175, 140, 100)
         ),
     ]
-    specs = [("object", "box", LABEL_OBJECT, (205, 30, 30)), ("target", "cylinder", LABEL_TARGET, (40, 80, 205))]
-    specs += [(f"distractor{i}", kind, LABEL_NONE, _DISTRACTOR_COLOURS[i]) for i, kind in enumerate(["box", "cylinder", "cylinder"])]
+    specs = [("object", "box", Label.OBJECT, (205, 30, 30)), ("target", "cylinder", Label.LOCATION, (40, 80, 205))]
+    specs += [(f"distractor{i}", kind, Label.NO_MASK, _DISTRACTOR_COLOURS[i]) for i, kind in enumerate(["box", "cylinder", "cylinder"])]
 
     placed: list[tuple[float, float, float]] = []  # (x, y, footprint radius), avoids overlaps
     for name, kind, label, colour in specs:
@@ -455,7 +456,7 @@ def _add_mask_errors(labels: np.ndarray, seed: int) -> np.ndarray:
     out = labels.copy()
     k, h, w = labels.shape
     vv, uu = np.mgrid[0:h, 0:w]
-    for value in (LABEL_OBJECT, LABEL_TARGET):
+    for value in (Label.OBJECT, Label.LOCATION):
         bleed = _dilate(labels == value, 2) & (out == 0)
         for view in range(k):
             for _ in range(2):

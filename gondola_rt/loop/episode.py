@@ -19,8 +19,9 @@ from typing import Any, Callable, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from gondola_rt.labels import Label
 from gondola_rt.interfaces import Arm, Cameras, FrameTimeout, Gripper, KeyPoses, Observation, Plan, Planner, Policy
-from gondola_rt.loop.plan_text import ACTIONS, LOCATION_LABEL, OBJECT_LABEL, PlanParseError, validate_slots
+from gondola_rt.loop.plan_text import ACTIONS, PlanParseError, validate_slots
 from gondola_rt.fusion.cloud import paint_label_images
 from gondola_rt.policy import GroundingError
 from gondola_rt.loop.safety import SafetyEnvelope
@@ -107,9 +108,9 @@ def _required_masks(plan: Plan) -> list[tuple[int, str, str | None, Any]]:
     want_obj, want_loc = ACTIONS[plan.action]
     out = []
     if want_loc:
-        out.append((LOCATION_LABEL, "location", plan.location_phrase, plan.location_masks))
+        out.append((Label.LOCATION, "location", plan.location_phrase, plan.location_masks))
     if want_obj:  # written last: the object wins where masks overlap (fusion's 2 > 3 priority)
-        out.append((OBJECT_LABEL, "object", plan.object_phrase, plan.object_masks))
+        out.append((Label.OBJECT, "object", plan.object_phrase, plan.object_masks))
     return out
 
 
@@ -127,8 +128,8 @@ def label_images(plan: Plan, obs: Observation) -> NDArray[np.uint8]:
         if not m.any():
             raise GroundingError(f"the {role} phrase {phrase!r} grounded to empty masks in all {shape[0]} views")
         masks_by_label[lab] = m
-    return paint_label_images(shape, objects=masks_by_label.get(OBJECT_LABEL),
-                              locations=masks_by_label.get(LOCATION_LABEL))
+    return paint_label_images(shape, objects=masks_by_label.get(Label.OBJECT),
+                              locations=masks_by_label.get(Label.LOCATION))
 
 
 def _check_cloud(plan: Plan, cloud: Any, labels: NDArray[np.uint8]) -> None:

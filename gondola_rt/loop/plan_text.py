@@ -27,13 +27,13 @@ import re
 from dataclasses import dataclass
 from typing import Iterable, Sequence
 
+from gondola_rt.labels import Label
+
 SEG_TOKEN = "[SEG]"
 P_OPEN = "<p>"
 P_CLOSE = "</p>"
 
 # Point labels of the two phrase roles (DESIGN.md, "Point labels").
-OBJECT_LABEL = 2
-LOCATION_LABEL = 3
 
 # action -> (takes an object phrase, takes a location phrase). All slots are required.
 ACTIONS: dict[str, tuple[bool, bool]] = {
@@ -86,9 +86,9 @@ class ParsedPlan:
         """Point label of each [SEG] in text order (the order of the [SEG] hidden states)."""
         out: list[int] = []
         if self.object_phrase is not None:
-            out.append(OBJECT_LABEL)
+            out.append(Label.OBJECT)
         if self.location_phrase is not None:
-            out.append(LOCATION_LABEL)
+            out.append(Label.LOCATION)
         return tuple(out)
 
     def text(self) -> str:

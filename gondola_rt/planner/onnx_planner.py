@@ -26,9 +26,10 @@ from typing import Any, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from gondola_rt.labels import Label
 from gondola_rt.bundle import PLANNER_GRAPHS, Bundle, BundleError, load_bundle
 from gondola_rt.interfaces import Observation, Plan
-from gondola_rt.loop.plan_text import LOCATION_LABEL, OBJECT_LABEL, SEG_TOKEN, ParsedPlan, PlanParseError, format_history, parse_plan
+from gondola_rt.loop.plan_text import SEG_TOKEN, ParsedPlan, PlanParseError, format_history, parse_plan
 from gondola_rt.planner.generate import Generation, GreedyDecoder
 from gondola_rt.planner.masks import masks_from_logits
 from gondola_rt.planner.preprocess import check_observation, check_rgb, sam2_pixels, vision_pixels
@@ -183,8 +184,8 @@ class OnnxPlanner:
             object_phrase=parsed.object_phrase,
             location_phrase=parsed.location_phrase,
             text=stats.text,
-            object_masks=by_label.get(OBJECT_LABEL),
-            location_masks=by_label.get(LOCATION_LABEL),
+            object_masks=by_label.get(Label.OBJECT),
+            location_masks=by_label.get(Label.LOCATION),
         )
         plan.timings_ms.update(t)
         plan.timings_ms["prompt_tokens"] = float(stats.prompt_tokens)  # counts, not ms

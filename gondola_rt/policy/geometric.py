@@ -22,11 +22,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from gondola_rt.labels import Label
 from gondola_rt.interfaces import KeyPoses
 from gondola_rt.policy.protocol import GroundingError
 from gondola_rt.util.fields import field_of
 
-OBSTACLE, ROBOT, OBJECT, TARGET = 0, 1, 2, 3
 
 
 @dataclass(frozen=True)
@@ -234,7 +234,8 @@ class GeometricPolicy:
         return xyz, label, table
 
     def _points(self, action: str, xyz: NDArray, label: NDArray, want: int) -> NDArray[np.float64]:
-        name = {OBJECT: "object (label 2)", TARGET: "target location (label 3)", ROBOT: "gripper (label 1)"}[want]
+        name = {Label.OBJECT: "object (label 2)", Label.LOCATION: "target location (label 3)",
+                Label.ROBOT: "gripper (label 1)"}[want]
         if len(xyz) == 0:
             raise GroundingError(f"{action!r}: the fused cloud is empty, no {name} points")
         pts = xyz[label == want]
@@ -263,8 +264,8 @@ class GeometricPolicy:
         """The TCP pose the primitive starts from: last executed, else from the gripper points."""
         if self._last_pose is not None:
             return self._last_pose.copy()
-        if len(xyz) and np.count_nonzero(label == ROBOT) >= self.params.min_points:
-            g = xyz[label == ROBOT]
+        if len(xyz) and np.count_nonzero(label == Label.ROBOT) >= self.params.min_points:
+            g = xyz[label == Label.ROBOT]
             # The fingertips (TCP) are the lowest gripper points when pointing down.
             tip = np.array([g[:, 0].mean(), g[:, 1].mean(), np.percentile(g[:, 2], 2)])
             return np.concatenate([tip, quat_down(0.0)])
@@ -281,7 +282,7 @@ class GeometricPolicy:
         if action == "grasp":
             return self._grasp(xyz, label, table, floor)
         if action == "push down":
-            obj = self._points(action, xyz, label, OBJECT)
+            obj = self._points(action, xyz, label, Label.OBJECT)
             fp, top = footprint(obj[:, :2]), float(np.percentile(obj[:, 2], 98))
             yaw = self._grip_yaw(fp)
             above = np.array([*fp.center, top + p.approach_height])
@@ -290,7 +291,7 @@ class GeometricPolicy:
         if action == "push forward":
             return self._push_forward(xyz, label, table, floor)
         if action == "move grasped object":
-            loc = self._points(action, xyz, label, TARGET)
+            loc = self._points(action, xyz, label, Label.LOCATION)
             fp, top = footprint(loc[:, :2]), float(np.percentile(loc[:, 2], 98))
             yaw = yaw_of(self._last_pose[3:]) if self._last_pose is not None else self._grip_yaw(fp)
             place = np.array([*fp.center, max(top + self._hang + p.place_clearance, floor)])
@@ -326,7 +327,7 @@ class GeometricPolicy:
 
     def _grasp(self, xyz: NDArray, label: NDArray, table: float, floor: float) -> list[NDArray]:
         p = self.params
-        obj = self._points("grasp", xyz, label, OBJECT)
+        obj = self._points("grasp", xyz, label, Label.OBJECT)
         fp = footprint(obj[:, :2])
         if fp.width > p.max_grasp_width:
             raise GroundingError(
@@ -349,8 +350,8 @@ class GeometricPolicy:
 
     def _push_forward(self, xyz: NDArray, label: NDArray, table: float, floor: float) -> list[NDArray]:
         p = self.params
-        obj = self._points("push forward", xyz, label, OBJECT)
-        tgt = self._points("push forward", xyz, label, TARGET)
+        obj = self._points("push forward", xyz, label, Label.OBJECT)
+        tgt = self._points("push forward", xyz, label, Label.LOCATION)
         fo, ft = footprint(obj[:, :2]), footprint(tgt[:, :2])
         d = ft.center - fo.center
         dist = float(np.hypot(*d))

@@ -24,6 +24,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from gondola_rt.labels import Label
 from gondola_rt.bundle import FORMAT, MANIFEST, session_options, sha256_file
 from gondola_rt.interfaces import KeyPoses
 from gondola_rt.policy.protocol import GroundingError
@@ -33,12 +34,12 @@ from gondola_rt.policy.geometric import GeometricPolicy
 GRAPH = "policy"
 ORDER_NAMES = ("z", "z-trans", "hilbert", "hilbert-trans")
 OUTPUT_NAMES = ("pos_logits", "rot_logits", "open_logit", "stop_logit")
-OBJECT, TARGET = 2, 3
 # labels an action needs (strict grounding); the network itself runs on any label mix
 NEEDS: dict[str, tuple[int, ...]] = {
-    "grasp": (OBJECT,), "push down": (OBJECT,), "push forward": (OBJECT, TARGET), "move grasped object": (TARGET,),
+    "grasp": (Label.OBJECT,), "push down": (Label.OBJECT,), "push forward": (Label.OBJECT, Label.LOCATION),
+    "move grasped object": (Label.LOCATION,),
 }
-LABEL_NAMES = {OBJECT: "object (label 2)", TARGET: "target location (label 3)"}
+LABEL_NAMES = {Label.OBJECT: "object (label 2)", Label.LOCATION: "target location (label 3)"}
 
 
 class PolicyBundleError(ValueError):
