@@ -2,6 +2,7 @@
 //! Sa2VA-1B LLM) with `decode_layer` (gondola.cpu::DecodeLayerQ4's body), at 1 and 900 cached
 //! positions: the difference is the attention over the cache. Compare the weight bytes with the
 //! machine's bandwidth (`python bench/planner.py` measures the whole step against its baselines).
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tools, not library code: a failed setup may panic
 
 mod common;
 
@@ -109,7 +110,7 @@ fn bench(c: &mut Criterion) {
                         .expect("layer");
                     }
                     black_box(&h);
-                })
+                });
             },
         );
     }

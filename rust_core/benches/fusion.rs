@@ -1,5 +1,6 @@
 //! Criterion benches of the fusion core on a synthetic 3×640×480 scene (a tilted plane with holes).
 //! The side-by-side comparison with numpy and Open3D is `python bench/fusion.py`.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tools, not library code: a failed setup may panic
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use gondola_core::fusion::dbscan::DbscanParams;
@@ -80,7 +81,7 @@ fn bench(c: &mut Criterion) {
             let mut fuser = Fuser::new(params, None, threads).expect("fuser");
             let label = format!("fuse/{name}/threads={}", fuser.threads());
             c.bench_function(&label, |b| {
-                b.iter(|| black_box(fuser.fuse(&views, None, 0).expect("fuse")))
+                b.iter(|| black_box(fuser.fuse(&views, None, 0).expect("fuse")));
             });
         }
     }

@@ -2,6 +2,7 @@
 //! table at 1 cm with ±4 mm jitter, two boxes above it), as the policy calls it at one thread. The
 //! Python-side figure (with the binding) is in `python bench/policy.py`; a cloud from a file:
 //! `rust_core/examples/ptv3_profile.rs`.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tools, not library code: a failed setup may panic
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use gondola_core::ptv3::{ptv3_indices, Order, Ptv3Params};
@@ -41,7 +42,7 @@ fn bench(c: &mut Criterion) {
     ];
     let params = Ptv3Params::default();
     c.bench_function("ptv3_indices 4096 points", |b| {
-        b.iter(|| ptv3_indices(black_box(&coord), &orders, &params))
+        b.iter(|| ptv3_indices(black_box(&coord), &orders, &params));
     });
 }
 

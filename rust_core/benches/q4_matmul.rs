@@ -2,6 +2,7 @@
 //! 24 layers of q/k/v/o/gate/up/down plus the 151936-row lm_head, 0.31 GB of MatMulNBits weights
 //! and scales, far more than the L2 cache. Throughput is in weight bytes; compare it with the
 //! machine's copy bandwidth (`python bench/planner.py` measures both in one run).
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tools, not library code: a failed setup may panic
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 mod common;
@@ -57,7 +58,7 @@ fn bench(c: &mut Criterion) {
                 gemv_columns(row, &q, 0..w.n, &mut y[..w.n]).expect("gemv");
             }
             black_box(&y);
-        })
+        });
     });
     group.finish();
 }

@@ -1,5 +1,6 @@
 //! Runs the fusion a fixed number of times on the bench scene, for instruction-count profiling:
 //! `valgrind --tool=callgrind target/release/examples/fuse_profile 5`.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tools, not library code: a failed setup may panic
 
 use gondola_core::fusion::dbscan::DbscanParams;
 use gondola_core::fusion::geometry::Workspace;

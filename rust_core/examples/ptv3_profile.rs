@@ -1,6 +1,7 @@
 //! Runs the PTv3 index computation on a cloud (raw little-endian f32 xyz triples) a number of
 //! times, for timing and instruction-count profiling:
 //! `valgrind --tool=callgrind target/release/examples/ptv3_profile coord.f32 5`.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tools, not library code: a failed setup may panic
 
 use gondola_core::ptv3::{ptv3_indices, Order, Ptv3Params};
 use std::time::Instant;

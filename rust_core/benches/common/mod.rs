@@ -1,4 +1,5 @@
 //! Random MatMulNBits weights for the int4 benches (q4_matmul.rs, decode_layer.rs).
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tools, not library code: a failed setup may panic
 
 use gondola_core::int4::q4_matmul::{Q4Weights, BLOCK};
 

@@ -69,6 +69,7 @@ impl Rigid {
         ]
     }
 
+    #[must_use]
     pub fn inverse(&self) -> Rigid {
         let m = &self.m;
         let mut out = [[0.0; 4]; 3];
@@ -82,6 +83,7 @@ impl Rigid {
     }
 
     /// `self * other` (apply `other` first).
+    #[must_use]
     pub fn compose(&self, other: &Rigid) -> Rigid {
         let a = &self.m;
         let b = &other.m;

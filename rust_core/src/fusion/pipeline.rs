@@ -82,9 +82,7 @@ impl Fuser {
     /// `threads == 0` means all available cores.
     pub fn new(params: FusionParams, robot: Option<RobotModel>, threads: usize) -> Result<Fuser> {
         let threads = if threads == 0 {
-            std::thread::available_parallelism()
-                .map(|n| n.get())
-                .unwrap_or(1)
+            std::thread::available_parallelism().map_or(1, std::num::NonZero::get)
         } else {
             threads
         };

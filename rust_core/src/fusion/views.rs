@@ -200,7 +200,7 @@ impl<'a> Views<'a> {
         rows: std::ops::Range<usize>,
         emit: F,
     ) {
-        self.for_each_pixel_in(view, rows, None, emit)
+        self.for_each_pixel_in(view, rows, None, emit);
     }
 
     /// As `for_each_pixel`, but only for points inside `crop` (steps 1–2 fused). World z is
@@ -283,7 +283,7 @@ impl<'a> Views<'a> {
                 let z = metres(*d);
                 let wz = m[2][0] * (z * axu) + m[2][1] * (z * ay) + m[2][2] * z + m[2][3];
                 *z_out = z;
-                *k_out = (z > 0.0) & (wz > z_lo) & (wz < z_hi);
+                *k_out = (z > 0.0) && (wz > z_lo) && (wz < z_hi);
             }
             for u in 0..self.w {
                 if !keep[u] {

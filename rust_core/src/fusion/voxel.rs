@@ -131,27 +131,24 @@ impl GridSpec {
         let kx = floor_i64((p[0] - self.origin[0]) * self.inv_voxel);
         let ky = floor_i64((p[1] - self.origin[1]) * self.inv_voxel);
         let kz = floor_i64((p[2] - self.origin[2]) * self.inv_voxel);
-        match self.dims {
-            Some(d) => {
-                // Points come from the cropped box, so 0 <= key < dims by monotonic rounding;
-                // out-of-range keys (points from outside the box) are refused, not wrapped.
-                if kx < 0 || ky < 0 || kz < 0 {
-                    return None;
-                }
-                let (kx, ky, kz) = (kx as u64, ky as u64, kz as u64);
-                if kx >= d[0] || ky >= d[1] || kz >= d[2] {
-                    return None;
-                }
-                Some(kx + d[0] * (ky + d[1] * kz))
+        if let Some(d) = self.dims {
+            // Points come from the cropped box, so 0 <= key < dims by monotonic rounding;
+            // out-of-range keys (points from outside the box) are refused, not wrapped.
+            if kx < 0 || ky < 0 || kz < 0 {
+                return None;
             }
-            None => {
-                let half = AXIS_LIMIT / 2;
-                let (x, y, z) = (kx + half, ky + half, kz + half);
-                if [x, y, z].iter().any(|c| *c < 0 || *c >= AXIS_LIMIT) {
-                    return None;
-                }
-                Some((x as u64) | ((y as u64) << AXIS_BITS) | ((z as u64) << (2 * AXIS_BITS)))
+            let (kx, ky, kz) = (kx as u64, ky as u64, kz as u64);
+            if kx >= d[0] || ky >= d[1] || kz >= d[2] {
+                return None;
             }
+            Some(kx + d[0] * (ky + d[1] * kz))
+        } else {
+            let half = AXIS_LIMIT / 2;
+            let (x, y, z) = (kx + half, ky + half, kz + half);
+            if [x, y, z].iter().any(|c| *c < 0 || *c >= AXIS_LIMIT) {
+                return None;
+            }
+            Some((x as u64) | ((y as u64) << AXIS_BITS) | ((z as u64) << (2 * AXIS_BITS)))
         }
     }
 }

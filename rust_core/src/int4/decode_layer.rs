@@ -50,8 +50,11 @@ impl Disjoint {
     /// No two live ranges may overlap, and the slice `new` took must outlive them.
     #[allow(clippy::mut_from_ref)]
     unsafe fn range(&self, r: Range<usize>) -> &mut [f32] {
-        debug_assert!(r.start <= r.end && r.end <= self.len);
-        std::slice::from_raw_parts_mut(self.ptr.add(r.start), r.end - r.start)
+        // SAFETY: the caller upholds this function's `# Safety` contract.
+        unsafe {
+            debug_assert!(r.start <= r.end && r.end <= self.len);
+            std::slice::from_raw_parts_mut(self.ptr.add(r.start), r.end - r.start)
+        }
     }
 }
 
@@ -546,11 +549,21 @@ fn attend_body(
 
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
-    use std::arch::x86_64::*;
+    use std::arch::x86_64::{
+        __m512, _mm512_add_ps, _mm512_div_ps, _mm512_fmadd_ps, _mm512_fnmadd_ps, _mm512_loadu_ps,
+        _mm512_max_ps, _mm512_min_ps, _mm512_mul_ps, _mm512_permutexvar_ps, _mm512_reduce_add_ps,
+        _mm512_reduce_max_ps, _mm512_roundscale_ps, _mm512_scalef_ps, _mm512_set1_ps,
+        _mm512_set_epi32, _mm512_setzero_ps, _mm512_shuffle_f32x4, _mm512_shuffle_ps,
+        _mm512_storeu_ps, _mm512_sub_ps, _MM_FROUND_NO_EXC, _MM_FROUND_TO_NEAREST_INT,
+    };
 
     pub const LANES: usize = 16;
 
     /// e^x, 16 lanes: exp's polynomial with the 2^n step done by vscalefps.
+    ///
+    /// # Safety
+    /// The CPU must have the target features enabled on this function (its dispatching caller
+    /// checks them at run time), and the slices must have the lengths documented above.
     #[inline]
     #[target_feature(enable = "avx512f,fma")]
     unsafe fn exp16(x: __m512) -> __m512 {
@@ -576,6 +589,10 @@ mod avx512 {
     }
 
     /// As super::attend_group; false (nothing done) unless head_dim is 16 * C, C in 1, 2, 4, 8.
+    ///
+    /// # Safety
+    /// The CPU must have the target features enabled on this function (its dispatching caller
+    /// checks them at run time), and the slices must have the lengths documented above.
     #[target_feature(enable = "avx512f,fma")]
     pub unsafe fn attend_group(
         qs: &[f32],
@@ -586,18 +603,25 @@ mod avx512 {
         scores: &mut [f32],
         out: &mut [f32],
     ) -> bool {
-        match hd {
-            16 => group_c::<1>(qs, keys, values, scale, scores, out),
-            32 => group_c::<2>(qs, keys, values, scale, scores, out),
-            64 => group_c::<4>(qs, keys, values, scale, scores, out),
-            128 => group_c::<8>(qs, keys, values, scale, scores, out),
-            _ => return false,
+        // SAFETY: the caller upholds this function's `# Safety` contract.
+        unsafe {
+            match hd {
+                16 => group_c::<1>(qs, keys, values, scale, scores, out),
+                32 => group_c::<2>(qs, keys, values, scale, scores, out),
+                64 => group_c::<4>(qs, keys, values, scale, scores, out),
+                128 => group_c::<8>(qs, keys, values, scale, scores, out),
+                _ => return false,
+            }
+            true
         }
-        true
     }
 
     /// Scores of every head from one pass over the keys (each key row loaded once for all the
     /// group's heads), softmax per head, then values in batches of up to four heads.
+    ///
+    /// # Safety
+    /// The CPU must have the target features enabled on this function (its dispatching caller
+    /// checks them at run time), and the slices must have the lengths documented above.
     #[inline]
     #[target_feature(enable = "avx512f,fma")]
     unsafe fn group_c<const C: usize>(
@@ -608,66 +632,69 @@ mod avx512 {
         scores: &mut [f32],
         out: &mut [f32],
     ) {
-        let hd = C * LANES;
-        let heads = qs.len() / hd;
-        let rows = scores.len() / heads;
-        debug_assert!(
-            keys.len() >= rows * hd && values.len() >= rows * hd && out.len() == heads * hd
-        );
-        let (qp, kp, sp) = (qs.as_ptr(), keys.as_ptr(), scores.as_mut_ptr());
-        let scale_v = _mm512_set1_ps(scale);
-        let blocked = rows / LANES * LANES;
-        for first in (0..blocked).step_by(LANES) {
-            let block = kp.add(first * hd);
-            for h in 0..heads {
-                let q = qp.add(h * hd);
-                let mut qv = [_mm512_setzero_ps(); C];
-                for (c, v) in qv.iter_mut().enumerate() {
-                    *v = _mm512_loadu_ps(q.add(c * LANES));
-                }
-                let mut dots = [_mm512_setzero_ps(); LANES];
-                for (r, dot) in dots.iter_mut().enumerate() {
-                    let row = block.add(r * hd);
-                    let mut acc = _mm512_mul_ps(qv[0], _mm512_loadu_ps(row));
-                    for (c, v) in qv.iter().enumerate().skip(1) {
-                        acc = _mm512_fmadd_ps(*v, _mm512_loadu_ps(row.add(c * LANES)), acc);
+        // SAFETY: the caller upholds this function's `# Safety` contract.
+        unsafe {
+            let hd = C * LANES;
+            let heads = qs.len() / hd;
+            let rows = scores.len() / heads;
+            debug_assert!(
+                keys.len() >= rows * hd && values.len() >= rows * hd && out.len() == heads * hd
+            );
+            let (qp, kp, sp) = (qs.as_ptr(), keys.as_ptr(), scores.as_mut_ptr());
+            let scale_v = _mm512_set1_ps(scale);
+            let blocked = rows / LANES * LANES;
+            for first in (0..blocked).step_by(LANES) {
+                let block = kp.add(first * hd);
+                for h in 0..heads {
+                    let q = qp.add(h * hd);
+                    let mut qv = [_mm512_setzero_ps(); C];
+                    for (c, v) in qv.iter_mut().enumerate() {
+                        *v = _mm512_loadu_ps(q.add(c * LANES));
                     }
-                    *dot = acc;
+                    let mut dots = [_mm512_setzero_ps(); LANES];
+                    for (r, dot) in dots.iter_mut().enumerate() {
+                        let row = block.add(r * hd);
+                        let mut acc = _mm512_mul_ps(qv[0], _mm512_loadu_ps(row));
+                        for (c, v) in qv.iter().enumerate().skip(1) {
+                            acc = _mm512_fmadd_ps(*v, _mm512_loadu_ps(row.add(c * LANES)), acc);
+                        }
+                        *dot = acc;
+                    }
+                    _mm512_storeu_ps(
+                        sp.add(h * rows + first),
+                        _mm512_mul_ps(sums16(&dots), scale_v),
+                    );
                 }
-                _mm512_storeu_ps(
-                    sp.add(h * rows + first),
-                    _mm512_mul_ps(sums16(&dots), scale_v),
-                );
             }
-        }
-        for p in blocked..rows {
-            let row = kp.add(p * hd);
-            let mut k = [_mm512_setzero_ps(); C];
-            for (c, v) in k.iter_mut().enumerate() {
-                *v = _mm512_loadu_ps(row.add(c * LANES));
-            }
-            for h in 0..heads {
-                let q = qp.add(h * hd);
-                let mut acc = _mm512_mul_ps(_mm512_loadu_ps(q), k[0]);
-                for (c, v) in k.iter().enumerate().skip(1) {
-                    acc = _mm512_fmadd_ps(_mm512_loadu_ps(q.add(c * LANES)), *v, acc);
+            for p in blocked..rows {
+                let row = kp.add(p * hd);
+                let mut k = [_mm512_setzero_ps(); C];
+                for (c, v) in k.iter_mut().enumerate() {
+                    *v = _mm512_loadu_ps(row.add(c * LANES));
                 }
-                *sp.add(h * rows + p) = _mm512_reduce_add_ps(acc) * scale;
+                for h in 0..heads {
+                    let q = qp.add(h * hd);
+                    let mut acc = _mm512_mul_ps(_mm512_loadu_ps(q), k[0]);
+                    for (c, v) in k.iter().enumerate().skip(1) {
+                        acc = _mm512_fmadd_ps(_mm512_loadu_ps(q.add(c * LANES)), *v, acc);
+                    }
+                    *sp.add(h * rows + p) = _mm512_reduce_add_ps(acc) * scale;
+                }
             }
-        }
-        // values: every head of the batch in one pass over the rows, 32 (or 16) dims at a time
-        let mut inv = [0f32; MAX_HEADS];
-        for h0 in (0..heads).step_by(MAX_HEADS) {
-            let batch = MAX_HEADS.min(heads - h0);
-            for (b, slot) in inv.iter_mut().enumerate().take(batch) {
-                *slot = 1.0 / softmax(&mut scores[(h0 + b) * rows..(h0 + b + 1) * rows]);
-            }
-            let (vp, srow) = (values.as_ptr(), scores.as_ptr().add(h0 * rows));
-            let outp = out.as_mut_ptr().add(h0 * hd);
-            if C.is_multiple_of(2) {
-                values_batch::<2>(vp, hd, rows, srow, batch, &inv, outp);
-            } else {
-                values_batch::<1>(vp, hd, rows, srow, batch, &inv, outp);
+            // values: every head of the batch in one pass over the rows, 32 (or 16) dims at a time
+            let mut inv = [0f32; MAX_HEADS];
+            for h0 in (0..heads).step_by(MAX_HEADS) {
+                let batch = MAX_HEADS.min(heads - h0);
+                for (b, slot) in inv.iter_mut().enumerate().take(batch) {
+                    *slot = 1.0 / softmax(&mut scores[(h0 + b) * rows..(h0 + b + 1) * rows]);
+                }
+                let (vp, srow) = (values.as_ptr(), scores.as_ptr().add(h0 * rows));
+                let outp = out.as_mut_ptr().add(h0 * hd);
+                if C.is_multiple_of(2) {
+                    values_batch::<2>(vp, hd, rows, srow, batch, &inv, outp);
+                } else {
+                    values_batch::<1>(vp, hd, rows, srow, batch, &inv, outp);
+                }
             }
         }
     }
@@ -676,6 +703,9 @@ mod avx512 {
     /// registers, leaving room for the value rows.
     const MAX_HEADS: usize = 8;
 
+    /// # Safety
+    /// The CPU must have the target features enabled on this function (its dispatching caller
+    /// checks them at run time), and the slices must have the lengths documented above.
     #[inline]
     #[target_feature(enable = "avx512f,fma")]
     unsafe fn values_batch<const W: usize>(
@@ -687,20 +717,27 @@ mod avx512 {
         inv: &[f32; MAX_HEADS],
         out: *mut f32,
     ) {
-        match batch {
-            1 => values_w::<W, 1>(values, hd, rows, scores, inv, out),
-            2 => values_w::<W, 2>(values, hd, rows, scores, inv, out),
-            3 => values_w::<W, 3>(values, hd, rows, scores, inv, out),
-            4 => values_w::<W, 4>(values, hd, rows, scores, inv, out),
-            5 => values_w::<W, 5>(values, hd, rows, scores, inv, out),
-            6 => values_w::<W, 6>(values, hd, rows, scores, inv, out),
-            7 => values_w::<W, 7>(values, hd, rows, scores, inv, out),
-            _ => values_w::<W, 8>(values, hd, rows, scores, inv, out),
+        // SAFETY: the caller upholds this function's `# Safety` contract.
+        unsafe {
+            match batch {
+                1 => values_w::<W, 1>(values, hd, rows, scores, inv, out),
+                2 => values_w::<W, 2>(values, hd, rows, scores, inv, out),
+                3 => values_w::<W, 3>(values, hd, rows, scores, inv, out),
+                4 => values_w::<W, 4>(values, hd, rows, scores, inv, out),
+                5 => values_w::<W, 5>(values, hd, rows, scores, inv, out),
+                6 => values_w::<W, 6>(values, hd, rows, scores, inv, out),
+                7 => values_w::<W, 7>(values, hd, rows, scores, inv, out),
+                _ => values_w::<W, 8>(values, hd, rows, scores, inv, out),
+            }
         }
     }
 
     /// out[b] = inv[b] * sum_p scores[b][p] * values[p] for B heads (score rows `rows` apart),
     /// W vectors of dims at a time, so each value row is read once for all B heads.
+    ///
+    /// # Safety
+    /// The CPU must have the target features enabled on this function (its dispatching caller
+    /// checks them at run time), and the slices must have the lengths documented above.
     #[inline]
     #[target_feature(enable = "avx512f,fma")]
     unsafe fn values_w<const W: usize, const B: usize>(
@@ -711,31 +748,38 @@ mod avx512 {
         inv: &[f32; MAX_HEADS],
         out: *mut f32,
     ) {
-        for d0 in (0..hd).step_by(W * LANES) {
-            let mut acc = [[_mm512_setzero_ps(); W]; B];
-            for p in 0..rows {
-                let row = values.add(p * hd + d0);
-                let mut v = [_mm512_setzero_ps(); W];
-                for (c, x) in v.iter_mut().enumerate() {
-                    *x = _mm512_loadu_ps(row.add(c * LANES));
-                }
-                for (b, a) in acc.iter_mut().enumerate() {
-                    let w = _mm512_set1_ps(*scores.add(b * rows + p));
-                    for (c, x) in a.iter_mut().enumerate() {
-                        *x = _mm512_fmadd_ps(w, v[c], *x);
+        // SAFETY: the caller upholds this function's `# Safety` contract.
+        unsafe {
+            for d0 in (0..hd).step_by(W * LANES) {
+                let mut acc = [[_mm512_setzero_ps(); W]; B];
+                for p in 0..rows {
+                    let row = values.add(p * hd + d0);
+                    let mut v = [_mm512_setzero_ps(); W];
+                    for (c, x) in v.iter_mut().enumerate() {
+                        *x = _mm512_loadu_ps(row.add(c * LANES));
+                    }
+                    for (b, a) in acc.iter_mut().enumerate() {
+                        let w = _mm512_set1_ps(*scores.add(b * rows + p));
+                        for (c, x) in a.iter_mut().enumerate() {
+                            *x = _mm512_fmadd_ps(w, v[c], *x);
+                        }
                     }
                 }
-            }
-            for (b, a) in acc.iter().enumerate() {
-                let s = _mm512_set1_ps(inv[b]);
-                for (c, x) in a.iter().enumerate() {
-                    _mm512_storeu_ps(out.add(b * hd + d0 + c * LANES), _mm512_mul_ps(*x, s));
+                for (b, a) in acc.iter().enumerate() {
+                    let s = _mm512_set1_ps(inv[b]);
+                    for (c, x) in a.iter().enumerate() {
+                        _mm512_storeu_ps(out.add(b * hd + d0 + c * LANES), _mm512_mul_ps(*x, s));
+                    }
                 }
             }
         }
     }
 
     /// Lane i = the sum of the 16 lanes of v[i]: a shuffle tree halving the vectors each level.
+    ///
+    /// # Safety
+    /// The CPU must have the target features enabled on this function (its dispatching caller
+    /// checks them at run time), and the slices must have the lengths documented above.
     #[inline]
     #[target_feature(enable = "avx512f")]
     unsafe fn sums16(v: &[__m512; LANES]) -> __m512 {
@@ -776,46 +820,60 @@ mod avx512 {
     }
 
     /// gate = gate / (1 + e^-gate) * up, 16 at a time (both lengths a multiple of 16).
+    ///
+    /// # Safety
+    /// The CPU must have the target features enabled on this function (its dispatching caller
+    /// checks them at run time), and the slices must have the lengths documented above.
     #[target_feature(enable = "avx512f,fma")]
     pub unsafe fn silu_mul(gate: &mut [f32], up: &[f32]) {
-        let one = _mm512_set1_ps(1.0);
-        for (g, u) in gate.chunks_exact_mut(LANES).zip(up.chunks_exact(LANES)) {
-            let x = _mm512_loadu_ps(g.as_ptr());
-            let e = exp16(_mm512_sub_ps(_mm512_setzero_ps(), x));
-            let y = _mm512_mul_ps(
-                _mm512_div_ps(x, _mm512_add_ps(one, e)),
-                _mm512_loadu_ps(u.as_ptr()),
-            );
-            _mm512_storeu_ps(g.as_mut_ptr(), y);
+        // SAFETY: the caller upholds this function's `# Safety` contract.
+        unsafe {
+            let one = _mm512_set1_ps(1.0);
+            for (g, u) in gate.chunks_exact_mut(LANES).zip(up.chunks_exact(LANES)) {
+                let x = _mm512_loadu_ps(g.as_ptr());
+                let e = exp16(_mm512_sub_ps(_mm512_setzero_ps(), x));
+                let y = _mm512_mul_ps(
+                    _mm512_div_ps(x, _mm512_add_ps(one, e)),
+                    _mm512_loadu_ps(u.as_ptr()),
+                );
+                _mm512_storeu_ps(g.as_mut_ptr(), y);
+            }
         }
     }
 
     /// scores <- exp(scores - max) in place; returns their sum.
+    ///
+    /// # Safety
+    /// The CPU must have the target features enabled on this function (its dispatching caller
+    /// checks them at run time), and the slices must have the lengths documented above.
     #[inline]
     #[target_feature(enable = "avx512f,fma")]
     unsafe fn softmax(scores: &mut [f32]) -> f32 {
-        let full = scores.len() / LANES * LANES;
-        let sp = scores.as_mut_ptr();
-        let mut maxv = _mm512_set1_ps(f32::MIN);
-        for i in (0..full).step_by(LANES) {
-            maxv = _mm512_max_ps(maxv, _mm512_loadu_ps(sp.add(i)));
+        // SAFETY: the caller upholds this function's `# Safety` contract.
+        unsafe {
+            let full = scores.len() / LANES * LANES;
+            let sp = scores.as_mut_ptr();
+            let mut maxv = _mm512_set1_ps(f32::MIN);
+            for i in (0..full).step_by(LANES) {
+                maxv = _mm512_max_ps(maxv, _mm512_loadu_ps(sp.add(i)));
+            }
+            let max = scores[full..]
+                .iter()
+                .fold(_mm512_reduce_max_ps(maxv), |m, &v| m.max(v));
+            let mv = _mm512_set1_ps(max);
+            let mut sumv = _mm512_setzero_ps();
+            for i in (0..full).step_by(LANES) {
+                let e = exp16(_mm512_sub_ps(_mm512_loadu_ps(sp.add(i)), mv));
+                _mm512_storeu_ps(sp.add(i), e);
+                sumv = _mm512_add_ps(sumv, e);
+            }
+            let mut total = _mm512_reduce_add_ps(sumv);
+            for v in &mut scores[full..] {
+                *v = super::exp(*v - max);
+                total += *v;
+            }
+            total
         }
-        let max = scores[full..]
-            .iter()
-            .fold(_mm512_reduce_max_ps(maxv), |m, &v| m.max(v));
-        let mv = _mm512_set1_ps(max);
-        let mut sumv = _mm512_setzero_ps();
-        for i in (0..full).step_by(LANES) {
-            let e = exp16(_mm512_sub_ps(_mm512_loadu_ps(sp.add(i)), mv));
-            _mm512_storeu_ps(sp.add(i), e);
-            sumv = _mm512_add_ps(sumv, e);
-        }
-        let mut total = _mm512_reduce_add_ps(sumv);
-        for v in scores[full..].iter_mut() {
-            *v = super::exp(*v - max);
-            total += *v;
-        }
-        total
     }
 }
 
@@ -830,12 +888,18 @@ fn silu_mul(gate: &mut [f32], up: &[f32]) {
     silu_mul_body(gate, up);
 }
 
+/// # Safety
+/// The CPU must have the target features enabled on this function (its dispatching caller
+/// checks them at run time), and the slices must have the lengths documented above.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,fma")]
 unsafe fn silu_mul_wide(gate: &mut [f32], up: &[f32]) {
-    let full = gate.len().min(up.len()) / avx512::LANES * avx512::LANES;
-    avx512::silu_mul(&mut gate[..full], &up[..full]);
-    silu_mul_body(&mut gate[full..], &up[full..]);
+    // SAFETY: the caller upholds this function's `# Safety` contract.
+    unsafe {
+        let full = gate.len().min(up.len()) / avx512::LANES * avx512::LANES;
+        avx512::silu_mul(&mut gate[..full], &up[..full]);
+        silu_mul_body(&mut gate[full..], &up[full..]);
+    }
 }
 
 #[inline(always)]
@@ -899,7 +963,7 @@ mod tests {
                     * f64::from(scale)
             })
             .collect();
-        let m = s.iter().cloned().fold(f64::MIN, f64::max);
+        let m = s.iter().copied().fold(f64::MIN, f64::max);
         let e: Vec<f64> = s.iter().map(|v| (v - m).exp()).collect();
         let z: f64 = e.iter().sum();
         (0..hd)

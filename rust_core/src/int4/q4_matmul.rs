@@ -120,12 +120,11 @@ impl QuantizedRow {
         let mut padded = [0f32; BLOCK];
         for b in 0..blocks {
             let src = &a[b * BLOCK..a.len().min((b + 1) * BLOCK)];
-            let x: &[f32; BLOCK] = match src.try_into() {
-                Ok(full) => full,
-                Err(_) => {
-                    padded[..src.len()].copy_from_slice(src);
-                    &padded
-                }
+            let x: &[f32; BLOCK] = if let Ok(full) = src.try_into() {
+                full
+            } else {
+                padded[..src.len()].copy_from_slice(src);
+                &padded
             };
             let (first, size) = group_of(b, blocks);
             let even_at = first * BLOCK + (b - first) * BLOB;
@@ -293,7 +292,16 @@ fn portable_columns(row: &QuantizedRow, w: &Q4Weights, cols: Range<usize>, y: &m
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
     use super::{Q4Weights, QuantizedRow, BLOB, BLOCK, GROUP};
-    use std::arch::x86_64::*;
+    use std::arch::x86_64::{
+        _mm512_abs_ps, _mm512_add_epi32, _mm512_and_si512, _mm512_castps128_ps512,
+        _mm512_cvtepi32_epi8, _mm512_cvtepi32_ps, _mm512_cvtps_epi32, _mm512_dpbusd_epi32,
+        _mm512_fmadd_ps, _mm512_loadu_ps, _mm512_loadu_si512, _mm512_max_ps, _mm512_mul_ps,
+        _mm512_permutex2var_ps, _mm512_permutexvar_ps, _mm512_reduce_add_ps, _mm512_reduce_max_ps,
+        _mm512_set1_epi8, _mm512_set1_ps, _mm512_set_epi32, _mm512_setzero_ps, _mm512_srli_epi16,
+        _mm512_storeu_si512, _mm_add_ps, _mm_add_ss, _mm_and_si128, _mm_cvtepi32_ps, _mm_cvtss_f32,
+        _mm_dpbusd_epi32, _mm_loadu_ps, _mm_loadu_si128, _mm_movehl_ps, _mm_mul_ps, _mm_prefetch,
+        _mm_set1_epi8, _mm_shuffle_ps, _mm_srli_epi16, _mm_storeu_si128, _MM_HINT_T0,
+    };
     use std::ops::Range;
 
     /// Columns processed together: they share the activation loads.
@@ -305,38 +313,49 @@ mod avx512 {
 
     /// As super::quantize_block, 16 lanes at a time; the same products and the same rounding
     /// (vcvtps2dq under the default round-to-nearest-even), so the same bytes.
+    ///
+    /// # Safety
+    /// The CPU must have the target features enabled on this function (its dispatching caller
+    /// checks them at run time), and the slices must have the lengths documented above.
     #[target_feature(enable = "avx512f,avx512bw,avx512vl")]
     pub unsafe fn quantize_block(
         x: &[f32; BLOCK],
         even: &mut [i8],
         odd: &mut [i8],
     ) -> (f32, [i32; BLOB / 4]) {
-        debug_assert!(even.len() >= BLOB && odd.len() >= BLOB);
-        let (x0, x1) = (
-            _mm512_loadu_ps(x.as_ptr()),
-            _mm512_loadu_ps(x.as_ptr().add(16)),
-        );
-        let amax = _mm512_reduce_max_ps(_mm512_max_ps(_mm512_abs_ps(x0), _mm512_abs_ps(x1)));
-        let (scale, inv) = super::scale_of(amax);
-        let inv = _mm512_set1_ps(inv);
-        let evens = _mm512_set_epi32(30, 28, 26, 24, 22, 20, 18, 16, 14, 12, 10, 8, 6, 4, 2, 0);
-        let odds = _mm512_set_epi32(31, 29, 27, 25, 23, 21, 19, 17, 15, 13, 11, 9, 7, 5, 3, 1);
-        let e = _mm512_cvtps_epi32(_mm512_mul_ps(_mm512_permutex2var_ps(x0, evens, x1), inv));
-        let o = _mm512_cvtps_epi32(_mm512_mul_ps(_mm512_permutex2var_ps(x0, odds, x1), inv));
-        _mm_storeu_si128(even.as_mut_ptr() as *mut _, _mm512_cvtepi32_epi8(e));
-        _mm_storeu_si128(odd.as_mut_ptr() as *mut _, _mm512_cvtepi32_epi8(o));
-        let mut lanes = [0i32; 16];
-        _mm512_storeu_si512(lanes.as_mut_ptr() as *mut _, _mm512_add_epi32(e, o));
-        let mut sums = [0i32; BLOB / 4];
-        for (j, s) in sums.iter_mut().enumerate() {
-            *s = lanes[4 * j..4 * j + 4].iter().sum();
+        // SAFETY: the caller upholds this function's `# Safety` contract.
+        unsafe {
+            debug_assert!(even.len() >= BLOB && odd.len() >= BLOB);
+            let (x0, x1) = (
+                _mm512_loadu_ps(x.as_ptr()),
+                _mm512_loadu_ps(x.as_ptr().add(16)),
+            );
+            let amax = _mm512_reduce_max_ps(_mm512_max_ps(_mm512_abs_ps(x0), _mm512_abs_ps(x1)));
+            let (scale, inv) = super::scale_of(amax);
+            let inv = _mm512_set1_ps(inv);
+            let evens = _mm512_set_epi32(30, 28, 26, 24, 22, 20, 18, 16, 14, 12, 10, 8, 6, 4, 2, 0);
+            let odds = _mm512_set_epi32(31, 29, 27, 25, 23, 21, 19, 17, 15, 13, 11, 9, 7, 5, 3, 1);
+            let e = _mm512_cvtps_epi32(_mm512_mul_ps(_mm512_permutex2var_ps(x0, evens, x1), inv));
+            let o = _mm512_cvtps_epi32(_mm512_mul_ps(_mm512_permutex2var_ps(x0, odds, x1), inv));
+            _mm_storeu_si128(even.as_mut_ptr() as *mut _, _mm512_cvtepi32_epi8(e));
+            _mm_storeu_si128(odd.as_mut_ptr() as *mut _, _mm512_cvtepi32_epi8(o));
+            let mut lanes = [0i32; 16];
+            _mm512_storeu_si512(lanes.as_mut_ptr() as *mut _, _mm512_add_epi32(e, o));
+            let mut sums = [0i32; BLOB / 4];
+            for (j, s) in sums.iter_mut().enumerate() {
+                *s = lanes[4 * j..4 * j + 4].iter().sum();
+            }
+            (scale, sums)
         }
-        (scale, sums)
     }
 
     /// Per group of four blocks and column: one 64-byte load gives the even (low nibble) and odd
     /// (high nibble) weights of all four blocks, whose two dot products land in the same int32
     /// lanes (lanes 4g..4g+3 belong to block g), so one scale vector serves both.
+    ///
+    /// # Safety
+    /// The CPU must have the target features enabled on this function (its dispatching caller
+    /// checks them at run time), and the slices must have the lengths documented above.
     #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx512vnni")]
     pub unsafe fn gemv_columns(
         row: &QuantizedRow,
@@ -344,77 +363,81 @@ mod avx512 {
         cols: Range<usize>,
         y: &mut [f32],
     ) {
-        let blocks = w.blocks;
-        let groups = blocks / GROUP;
-        let low = _mm512_set1_epi8(0x0F);
-        let lane_block = _mm512_set_epi32(3, 3, 3, 3, 2, 2, 2, 2, 1, 1, 1, 1, 0, 0, 0, 0);
-        let q = row.q.as_ptr();
-        let asc = row.scale.as_ptr();
-        let off = row.lane_offset.as_ptr();
-        let mut c = cols.start;
-        let mut out = 0;
-        while c < cols.end {
-            let tile = TILE.min(cols.end - c);
-            let mut acc = [_mm512_setzero_ps(); TILE];
-            let mut wp = [std::ptr::null::<u8>(); TILE];
-            let mut sp = [std::ptr::null::<f32>(); TILE];
-            for t in 0..tile {
-                wp[t] = w.packed.as_ptr().add((c + t) * blocks * BLOB);
-                sp[t] = w.scales.as_ptr().add((c + t) * blocks);
-            }
-            for g in 0..groups {
-                let b = g * GROUP;
-                let even = _mm512_loadu_si512(q.add(b * BLOCK) as *const _);
-                let odd = _mm512_loadu_si512(q.add(b * BLOCK + GROUP * BLOB) as *const _);
-                let lane_off = _mm512_loadu_si512(off.add(b * BLOB / 4) as *const _);
-                let a_scale = _mm_loadu_ps(asc.add(b));
+        // SAFETY: the caller upholds this function's `# Safety` contract.
+        unsafe {
+            let blocks = w.blocks;
+            let groups = blocks / GROUP;
+            let low = _mm512_set1_epi8(0x0F);
+            let lane_block = _mm512_set_epi32(3, 3, 3, 3, 2, 2, 2, 2, 1, 1, 1, 1, 0, 0, 0, 0);
+            let q = row.q.as_ptr();
+            let asc = row.scale.as_ptr();
+            let off = row.lane_offset.as_ptr();
+            let mut c = cols.start;
+            let mut out = 0;
+            while c < cols.end {
+                let tile = TILE.min(cols.end - c);
+                let mut acc = [_mm512_setzero_ps(); TILE];
+                let mut wp = [std::ptr::null::<u8>(); TILE];
+                let mut sp = [std::ptr::null::<f32>(); TILE];
                 for t in 0..tile {
-                    // far enough ahead that DRAM latency overlaps the arithmetic (the hardware
-                    // prefetcher alone leaves the kernel at ~60 % of the read bandwidth)
-                    _mm_prefetch::<_MM_HINT_T0>(
-                        wp[t].wrapping_add(b * BLOB + PREFETCH_BYTES) as *const i8
-                    );
-                    if g % 4 == 0 {
+                    wp[t] = w.packed.as_ptr().add((c + t) * blocks * BLOB);
+                    sp[t] = w.scales.as_ptr().add((c + t) * blocks);
+                }
+                for g in 0..groups {
+                    let b = g * GROUP;
+                    let even = _mm512_loadu_si512(q.add(b * BLOCK) as *const _);
+                    let odd = _mm512_loadu_si512(q.add(b * BLOCK + GROUP * BLOB) as *const _);
+                    let lane_off = _mm512_loadu_si512(off.add(b * BLOB / 4) as *const _);
+                    let a_scale = _mm_loadu_ps(asc.add(b));
+                    for t in 0..tile {
+                        // far enough ahead that DRAM latency overlaps the arithmetic (the hardware
+                        // prefetcher alone leaves the kernel at ~60 % of the read bandwidth)
                         _mm_prefetch::<_MM_HINT_T0>(
-                            sp[t].wrapping_add(b + PREFETCH_BYTES / 4) as *const i8
+                            wp[t].wrapping_add(b * BLOB + PREFETCH_BYTES) as *const i8
                         );
+                        if g % 4 == 0 {
+                            _mm_prefetch::<_MM_HINT_T0>(
+                                sp[t].wrapping_add(b + PREFETCH_BYTES / 4) as *const i8
+                            );
+                        }
+                        let bytes = _mm512_loadu_si512(wp[t].add(b * BLOB) as *const _);
+                        let lo = _mm512_and_si512(bytes, low);
+                        let hi = _mm512_and_si512(_mm512_srli_epi16(bytes, 4), low);
+                        let dot =
+                            _mm512_dpbusd_epi32(_mm512_dpbusd_epi32(lane_off, lo, even), hi, odd);
+                        let s = _mm_mul_ps(_mm_loadu_ps(sp[t].add(b)), a_scale);
+                        let s = _mm512_permutexvar_ps(lane_block, _mm512_castps128_ps512(s));
+                        acc[t] = _mm512_fmadd_ps(_mm512_cvtepi32_ps(dot), s, acc[t]);
                     }
-                    let bytes = _mm512_loadu_si512(wp[t].add(b * BLOB) as *const _);
-                    let lo = _mm512_and_si512(bytes, low);
-                    let hi = _mm512_and_si512(_mm512_srli_epi16(bytes, 4), low);
-                    let dot = _mm512_dpbusd_epi32(_mm512_dpbusd_epi32(lane_off, lo, even), hi, odd);
-                    let s = _mm_mul_ps(_mm_loadu_ps(sp[t].add(b)), a_scale);
-                    let s = _mm512_permutexvar_ps(lane_block, _mm512_castps128_ps512(s));
-                    acc[t] = _mm512_fmadd_ps(_mm512_cvtepi32_ps(dot), s, acc[t]);
                 }
-            }
-            let mut sums = [0f32; TILE];
-            for t in 0..tile {
-                sums[t] = _mm512_reduce_add_ps(acc[t]);
-            }
-            let low128 = _mm_set1_epi8(0x0F);
-            for b in groups * GROUP..blocks {
-                let even = _mm_loadu_si128(q.add(b * BLOCK) as *const _);
-                let odd = _mm_loadu_si128(q.add(b * BLOCK + BLOB) as *const _);
-                let lane_off = _mm_loadu_si128(off.add(b * BLOB / 4) as *const _);
+                let mut sums = [0f32; TILE];
                 for t in 0..tile {
-                    let bytes = _mm_loadu_si128(wp[t].add(b * BLOB) as *const _);
-                    let lo = _mm_and_si128(bytes, low128);
-                    let hi = _mm_and_si128(_mm_srli_epi16(bytes, 4), low128);
-                    let dot = _mm_dpbusd_epi32(_mm_dpbusd_epi32(lane_off, lo, even), hi, odd);
-                    let v = _mm_cvtepi32_ps(dot);
-                    let v = _mm_add_ps(v, _mm_movehl_ps(v, v));
-                    let v = _mm_add_ss(v, _mm_shuffle_ps(v, v, 1));
-                    sums[t] += _mm_cvtss_f32(v) * (*sp[t].add(b) * *asc.add(b));
+                    sums[t] = _mm512_reduce_add_ps(acc[t]);
                 }
+                let low128 = _mm_set1_epi8(0x0F);
+                for b in groups * GROUP..blocks {
+                    let even = _mm_loadu_si128(q.add(b * BLOCK) as *const _);
+                    let odd = _mm_loadu_si128(q.add(b * BLOCK + BLOB) as *const _);
+                    let lane_off = _mm_loadu_si128(off.add(b * BLOB / 4) as *const _);
+                    for t in 0..tile {
+                        let bytes = _mm_loadu_si128(wp[t].add(b * BLOB) as *const _);
+                        let lo = _mm_and_si128(bytes, low128);
+                        let hi = _mm_and_si128(_mm_srli_epi16(bytes, 4), low128);
+                        let dot = _mm_dpbusd_epi32(_mm_dpbusd_epi32(lane_off, lo, even), hi, odd);
+                        let v = _mm_cvtepi32_ps(dot);
+                        let v = _mm_add_ps(v, _mm_movehl_ps(v, v));
+                        let v = _mm_add_ss(v, _mm_shuffle_ps(v, v, 1));
+                        sums[t] += _mm_cvtss_f32(v) * (*sp[t].add(b) * *asc.add(b));
+                    }
+                }
+                // element by element: a slice copy of a runtime length is a memcpy call, ~1 ms per
+                // token over the 456k columns of a decode step
+                for (t, &v) in sums.iter().enumerate().take(tile) {
+                    y[out + t] = v;
+                }
+                c += tile;
+                out += tile;
             }
-            // element by element: a slice copy of a runtime length is a memcpy call, ~1 ms per
-            // token over the 456k columns of a decode step
-            for (t, &v) in sums.iter().enumerate().take(tile) {
-                y[out + t] = v;
-            }
-            c += tile;
-            out += tile;
         }
     }
 }
@@ -556,7 +579,7 @@ pub(crate) mod tests {
         let mut rng = Lcg(11);
         for case in 0..200 {
             let mut x = [0f32; BLOCK];
-            for v in x.iter_mut() {
+            for v in &mut x {
                 *v = rng.f32() * 10.0;
             }
             if case % 3 == 0 {

@@ -37,15 +37,22 @@ use ONNXTensorElementDataType::{
 };
 
 /// The hidden state of one token of batch 1: [1, 1, H].
+///
+/// # Safety
+/// `api` must be onnxruntime's API table, and any kernel info or context the one onnxruntime
+/// passed to the create or compute call in progress.
 unsafe fn one_token(api: &OrtApi, ctx: *mut OrtKernelContext, hidden: usize) -> OpResult<Tensor> {
-    let t = input(api, ctx, 0, "hidden", F32)?;
-    if t.shape != [1, 1, hidden as i64] {
-        return Err(OrtOpError::Unsupported(format!(
-            "runs one token of batch 1: input hidden must be [1, 1, {hidden}], got {:?}",
-            t.shape
-        )));
+    // SAFETY: the caller upholds this function's `# Safety` contract.
+    unsafe {
+        let t = input(api, ctx, 0, "hidden", F32)?;
+        if t.shape != [1, 1, hidden as i64] {
+            return Err(OrtOpError::Unsupported(format!(
+                "runs one token of batch 1: input hidden must be [1, 1, {hidden}], got {:?}",
+                t.shape
+            )));
+        }
+        Ok(t)
     }
-    Ok(t)
 }
 
 /// Reads input `index`, named `name`, of the given type: per run from the kernel context, or
@@ -53,35 +60,47 @@ unsafe fn one_token(api: &OrtApi, ctx: *mut OrtKernelContext, hidden: usize) -> 
 type Fetch<'f> = dyn Fn(usize, &str, ONNXTensorElementDataType) -> OpResult<Tensor> + 'f;
 
 /// MatMulNBits weight `name` (B at `index`, scales at index + 1) with K = `k`; N from B's shape.
+///
+/// # Safety
+/// The tensors `fetch` returns must stay alive and unwritten for 'a: this run's inputs, or
+/// the session's initialisers (which outlive its kernels).
 unsafe fn q4_input<'a>(
     fetch: &Fetch,
     index: usize,
     name: &str,
     k: usize,
 ) -> OpResult<Q4Weights<'a>> {
-    let b = fetch(index, &format!("{name}.B"), U8)?;
-    let scales = fetch(index + 1, &format!("{name}.scales"), F32)?;
-    let blocks = k.div_ceil(BLOCK) as i64;
-    let n = match b.shape.as_slice() {
-        [n, b1, 16] if *b1 == blocks && *n > 0 => *n as usize,
-        s => {
-            return Err(OrtOpError::input(
-                &format!("{name}.B"),
-                format!("must be [N, {blocks}, 16] for K={k}, got {s:?}"),
-            ))
-        }
-    };
-    Q4Weights::new(b.slice::<u8>(), scales.slice::<f32>(), n, k).map_err(|source| {
-        OrtOpError::Weight {
-            name: name.to_string(),
-            source,
-        }
-    })
+    // SAFETY: the caller upholds this function's `# Safety` contract.
+    unsafe {
+        let b = fetch(index, &format!("{name}.B"), U8)?;
+        let scales = fetch(index + 1, &format!("{name}.scales"), F32)?;
+        let blocks = k.div_ceil(BLOCK) as i64;
+        let n = match b.shape.as_slice() {
+            [n, b1, 16] if *b1 == blocks && *n > 0 => *n as usize,
+            s => {
+                return Err(OrtOpError::input(
+                    &format!("{name}.B"),
+                    format!("must be [N, {blocks}, 16] for K={k}, got {s:?}"),
+                ))
+            }
+        };
+        Q4Weights::new(b.slice::<u8>(), scales.slice::<f32>(), n, k).map_err(|source| {
+            OrtOpError::Weight {
+                name: name.to_string(),
+                source,
+            }
+        })
+    }
 }
 
 /// Output `index`, the past cache with the new row to be written: one buffer bound as past and
 /// present already holds the past rows; otherwise the past is copied in (and never read through
 /// `past` afterwards, since `present` may alias it).
+///
+/// # Safety
+/// `api` must be onnxruntime's API table, and any kernel info or context the one onnxruntime
+/// passed to the create or compute call in progress.
+/// `past` must be this run's past tensor of f32 with `past.count` elements.
 unsafe fn present<'a>(
     api: &OrtApi,
     ctx: *mut OrtKernelContext,
@@ -89,19 +108,26 @@ unsafe fn present<'a>(
     name: &str,
     past: &Tensor,
 ) -> OpResult<&'a mut [f32]> {
-    let present = output(api, ctx, index, name, &past.shape)?;
-    if present.data != past.data {
-        std::ptr::copy_nonoverlapping(
-            past.data as *const f32,
-            present.data as *mut f32,
-            past.count,
-        );
+    // SAFETY: the caller upholds this function's `# Safety` contract.
+    unsafe {
+        let present = output(api, ctx, index, name, &past.shape)?;
+        if present.data != past.data {
+            std::ptr::copy_nonoverlapping(
+                past.data as *const f32,
+                present.data as *mut f32,
+                past.count,
+            );
+        }
+        Ok(present.slice_mut::<f32>())
     }
-    Ok(present.slice_mut::<f32>())
 }
 
+/// # Safety
+/// The tensors `fetch` returns must stay alive and unwritten for 'a: this run's inputs, or
+/// the session's initialisers (which outlive its kernels).
 unsafe fn floats<'a>(fetch: &Fetch, index: usize, name: &str) -> OpResult<&'a [f32]> {
-    Ok(fetch(index, name, F32)?.slice::<f32>())
+    // SAFETY: the caller upholds this function's `# Safety` contract.
+    unsafe { Ok(fetch(index, name, F32)?.slice::<f32>()) }
 }
 
 /// A layer's inputs from the norms on (weights and RoPE tables), the same on every run.
@@ -113,34 +139,44 @@ struct LayerInputs<'a> {
 /// Input index of the first of LayerInputs (input_norm).
 const FIRST_WEIGHT: usize = 5;
 
+/// # Safety
+/// The tensors `fetch` returns must stay alive and unwritten for 'a: this run's inputs, or
+/// the session's initialisers (which outlive its kernels).
 unsafe fn layer_inputs<'a>(fetch: &Fetch, d: &LayerDims) -> OpResult<LayerInputs<'a>> {
-    let q_width = d.heads * d.head_dim;
-    let weights = LayerWeights {
-        input_norm: floats(fetch, 5, "input_norm")?,
-        post_norm: floats(fetch, 6, "post_norm")?,
-        q: q4_input(fetch, 7, "q", d.hidden)?,
-        q_bias: floats(fetch, 9, "q.bias")?,
-        k: q4_input(fetch, 10, "k", d.hidden)?,
-        k_bias: floats(fetch, 12, "k.bias")?,
-        v: q4_input(fetch, 13, "v", d.hidden)?,
-        v_bias: floats(fetch, 15, "v.bias")?,
-        o: q4_input(fetch, 16, "o", q_width)?,
-        gate: q4_input(fetch, 18, "gate", d.hidden)?,
-        up: q4_input(fetch, 20, "up", d.hidden)?,
-        down: q4_input(fetch, 22, "down", d.intermediate)?,
-    };
-    weights.check(d)?;
-    let rope = Rope::new(
-        floats(fetch, 24, "cos")?,
-        floats(fetch, 25, "sin")?,
-        d.head_dim,
-    )?;
-    Ok(LayerInputs { weights, rope })
+    // SAFETY: the caller upholds this function's `# Safety` contract.
+    unsafe {
+        let q_width = d.heads * d.head_dim;
+        let weights = LayerWeights {
+            input_norm: floats(fetch, 5, "input_norm")?,
+            post_norm: floats(fetch, 6, "post_norm")?,
+            q: q4_input(fetch, 7, "q", d.hidden)?,
+            q_bias: floats(fetch, 9, "q.bias")?,
+            k: q4_input(fetch, 10, "k", d.hidden)?,
+            k_bias: floats(fetch, 12, "k.bias")?,
+            v: q4_input(fetch, 13, "v", d.hidden)?,
+            v_bias: floats(fetch, 15, "v.bias")?,
+            o: q4_input(fetch, 16, "o", q_width)?,
+            gate: q4_input(fetch, 18, "gate", d.hidden)?,
+            up: q4_input(fetch, 20, "up", d.hidden)?,
+            down: q4_input(fetch, 22, "down", d.intermediate)?,
+        };
+        weights.check(d)?;
+        let rope = Rope::new(
+            floats(fetch, 24, "cos")?,
+            floats(fetch, 25, "sin")?,
+            d.head_dim,
+        )?;
+        Ok(LayerInputs { weights, rope })
+    }
 }
 
 /// The inputs `first..` read once at kernel creation when they are all constant initialisers
 /// (each run then reads only the hidden state, mask, position and cache: ~16 µs less per layer
 /// than describing 28 tensors, docs/benchmarks.md); None when any is computed, and each run reads them all.
+///
+/// # Safety
+/// `api` must be onnxruntime's API table, and any kernel info or context the one onnxruntime
+/// passed to this kernel creation; `read` gets tensors of the session's initialisers.
 unsafe fn constants<T>(
     api: &OrtApi,
     info: *const OrtKernelInfo,
@@ -148,12 +184,15 @@ unsafe fn constants<T>(
     count: usize,
     read: impl FnOnce(&Fetch) -> OpResult<T>,
 ) -> OpResult<Option<T>> {
-    for i in first..count {
-        if !is_constant(api, info, i)? {
-            return Ok(None);
+    // SAFETY: the caller upholds this function's `# Safety` contract.
+    unsafe {
+        for i in first..count {
+            if !is_constant(api, info, i)? {
+                return Ok(None);
+            }
         }
+        read(&|i, name, want| constant_input(api, info, i, name, want)).map(Some)
     }
-    read(&|i, name, want| constant_input(api, info, i, name, want)).map(Some)
 }
 
 pub(crate) struct DecodeLayerQ4;
@@ -177,106 +216,117 @@ impl OpKind for DecodeLayerQ4 {
     const OUTPUTS: usize = 3;
     type Kernel = LayerKernel;
 
+    /// # Safety
+    /// `api` must be onnxruntime's API table, and any kernel info or context the one onnxruntime
+    /// passed to the create or compute call in progress.
     unsafe fn create(api: &'static OrtApi, info: *const OrtKernelInfo) -> OpResult<LayerKernel> {
-        let dims = LayerDims {
-            hidden: attr_size(api, info, c"hidden_size")?,
-            heads: attr_size(api, info, c"heads")?,
-            kv_heads: attr_size(api, info, c"kv_heads")?,
-            head_dim: attr_size(api, info, c"head_dim")?,
-            intermediate: attr_size(api, info, c"intermediate_size")?,
-            eps: attr_f32(api, info, c"epsilon")?,
-        };
-        dims.check()?;
-        let fixed = constants(api, info, FIRST_WEIGHT, Self::INPUTS.len(), |f| {
-            layer_inputs(f, &dims)
-        })?;
-        Ok(LayerKernel {
-            api,
-            dims,
-            fixed,
-            scratch: Mutex::new(Scratch::default()),
-        })
+        // SAFETY: the caller upholds this function's `# Safety` contract.
+        unsafe {
+            let dims = LayerDims {
+                hidden: attr_size(api, info, c"hidden_size")?,
+                heads: attr_size(api, info, c"heads")?,
+                kv_heads: attr_size(api, info, c"kv_heads")?,
+                head_dim: attr_size(api, info, c"head_dim")?,
+                intermediate: attr_size(api, info, c"intermediate_size")?,
+                eps: attr_f32(api, info, c"epsilon")?,
+            };
+            dims.check()?;
+            let fixed = constants(api, info, FIRST_WEIGHT, Self::INPUTS.len(), |f| {
+                layer_inputs(f, &dims)
+            })?;
+            Ok(LayerKernel {
+                api,
+                dims,
+                fixed,
+                scratch: Mutex::new(Scratch::default()),
+            })
+        }
     }
 
+    /// # Safety
+    /// `api` must be onnxruntime's API table, and any kernel info or context the one onnxruntime
+    /// passed to the create or compute call in progress.
     unsafe fn compute(kernel: &LayerKernel, ctx: *mut OrtKernelContext) -> OpResult<()> {
-        let (api, d) = (kernel.api, &kernel.dims);
-        let h_in = one_token(api, ctx, d.hidden)?.slice::<f32>();
-        let mask = input(api, ctx, 1, "attention_mask", I64)?.slice::<i64>();
-        let positions = input(api, ctx, 2, "position_ids", I64)?;
-        let position = match (positions.shape.as_slice(), positions.slice::<i64>()) {
-            ([1, 1], &[p]) if p >= 0 => p as usize,
-            (s, v) => {
+        // SAFETY: the caller upholds this function's `# Safety` contract.
+        unsafe {
+            let (api, d) = (kernel.api, &kernel.dims);
+            let h_in = one_token(api, ctx, d.hidden)?.slice::<f32>();
+            let mask = input(api, ctx, 1, "attention_mask", I64)?.slice::<i64>();
+            let positions = input(api, ctx, 2, "position_ids", I64)?;
+            let position = match (positions.shape.as_slice(), positions.slice::<i64>()) {
+                ([1, 1], &[p]) if p >= 0 => p as usize,
+                (s, v) => {
+                    return Err(OrtOpError::input(
+                        "position_ids",
+                        format!("must be one non-negative position [1, 1], got {s:?} {v:?}"),
+                    ))
+                }
+            };
+            let visible = mask.iter().sum::<i64>();
+            let past_k = input(api, ctx, 3, "past_key", F32)?;
+            let past_v = input(api, ctx, 4, "past_value", F32)?;
+            let cap = match past_k.shape.as_slice() {
+                [1, kv, cap, hd]
+                    if *kv == d.kv_heads as i64 && *hd == d.head_dim as i64 && *cap > 0 =>
+                {
+                    *cap as usize
+                }
+                s => {
+                    return Err(OrtOpError::input(
+                        "past_key",
+                        format!(
+                            "must be [1, {}, capacity, {}], got {s:?}",
+                            d.kv_heads, d.head_dim
+                        ),
+                    ))
+                }
+            };
+            if past_v.shape != past_k.shape {
                 return Err(OrtOpError::input(
-                    "position_ids",
-                    format!("must be one non-negative position [1, 1], got {s:?} {v:?}"),
-                ))
-            }
-        };
-        let visible = mask.iter().sum::<i64>();
-        let past_k = input(api, ctx, 3, "past_key", F32)?;
-        let past_v = input(api, ctx, 4, "past_value", F32)?;
-        let cap = match past_k.shape.as_slice() {
-            [1, kv, cap, hd]
-                if *kv == d.kv_heads as i64 && *hd == d.head_dim as i64 && *cap > 0 =>
-            {
-                *cap as usize
-            }
-            s => {
-                return Err(OrtOpError::input(
-                    "past_key",
+                    "past_value",
                     format!(
-                        "must be [1, {}, capacity, {}], got {s:?}",
-                        d.kv_heads, d.head_dim
+                        "must match past_key {:?}, got {:?}",
+                        past_k.shape, past_v.shape
                     ),
-                ))
+                ));
             }
-        };
-        if past_v.shape != past_k.shape {
-            return Err(OrtOpError::input(
-                "past_value",
-                format!(
-                    "must match past_key {:?}, got {:?}",
-                    past_k.shape, past_v.shape
-                ),
-            ));
-        }
-        if visible < 1 || visible as usize > cap {
-            return Err(OrtOpError::input(
-                "attention_mask",
-                format!("sums to {visible}: expected 1..={cap} (the cache's capacity)"),
-            ));
-        }
-        let per_run;
-        let LayerInputs { weights, rope } = match &kernel.fixed {
-            Some(fixed) => fixed,
-            None => {
+            if visible < 1 || visible as usize > cap {
+                return Err(OrtOpError::input(
+                    "attention_mask",
+                    format!("sums to {visible}: expected 1..={cap} (the cache's capacity)"),
+                ));
+            }
+            let per_run;
+            let LayerInputs { weights, rope } = if let Some(fixed) = &kernel.fixed {
+                fixed
+            } else {
                 per_run = layer_inputs(&|i, name, want| input(api, ctx, i, name, want), d)?;
                 &per_run
-            }
-        };
-        let h = output(api, ctx, 0, "hidden", &[1, 1, d.hidden as i64])?.slice_mut::<f32>();
-        h.copy_from_slice(h_in);
-        let key = present(api, ctx, 1, "present_key", &past_k)?;
-        let value = present(api, ctx, 2, "present_value", &past_v)?;
-        let mut cache = LayerCache {
-            key,
-            value,
-            capacity: cap,
-        };
-        let mut scratch = kernel.scratch.lock().map_err(|_| OrtOpError::Poisoned)?;
-        let par = OrtParallel { api, ctx };
-        decode_layer(
-            &par,
-            d,
-            weights,
-            rope,
-            position,
-            visible as usize,
-            h,
-            &mut cache,
-            &mut scratch,
-        )?;
-        Ok(())
+            };
+            let h = output(api, ctx, 0, "hidden", &[1, 1, d.hidden as i64])?.slice_mut::<f32>();
+            h.copy_from_slice(h_in);
+            let key = present(api, ctx, 1, "present_key", &past_k)?;
+            let value = present(api, ctx, 2, "present_value", &past_v)?;
+            let mut cache = LayerCache {
+                key,
+                value,
+                capacity: cap,
+            };
+            let mut scratch = kernel.scratch.lock().map_err(|_| OrtOpError::Poisoned)?;
+            let par = OrtParallel { api, ctx };
+            decode_layer(
+                &par,
+                d,
+                weights,
+                rope,
+                position,
+                visible as usize,
+                h,
+                &mut cache,
+                &mut scratch,
+            )?;
+            Ok(())
+        }
     }
 
     fn api(kernel: &LayerKernel) -> &'static OrtApi {
@@ -302,16 +352,22 @@ struct HeadInputs<'a> {
     lm_head: Q4Weights<'a>,
 }
 
+/// # Safety
+/// The tensors `fetch` returns must stay alive and unwritten for 'a: this run's inputs, or
+/// the session's initialisers (which outlive its kernels).
 unsafe fn head_inputs<'a>(fetch: &Fetch, hidden: usize, vocab: usize) -> OpResult<HeadInputs<'a>> {
-    let norm = floats(fetch, 1, "norm")?;
-    let lm_head = q4_input(fetch, 2, "lm_head", hidden)?;
-    if lm_head.n() != vocab {
-        return Err(OrtOpError::input(
-            "lm_head.B",
-            format!("has N={}, vocab_size is {vocab}", lm_head.n()),
-        ));
+    // SAFETY: the caller upholds this function's `# Safety` contract.
+    unsafe {
+        let norm = floats(fetch, 1, "norm")?;
+        let lm_head = q4_input(fetch, 2, "lm_head", hidden)?;
+        if lm_head.n() != vocab {
+            return Err(OrtOpError::input(
+                "lm_head.B",
+                format!("has N={}, vocab_size is {vocab}", lm_head.n()),
+            ));
+        }
+        Ok(HeadInputs { norm, lm_head })
     }
-    Ok(HeadInputs { norm, lm_head })
 }
 
 impl OpKind for DecodeHeadQ4 {
@@ -320,52 +376,63 @@ impl OpKind for DecodeHeadQ4 {
     const OUTPUTS: usize = 2;
     type Kernel = HeadKernel;
 
+    /// # Safety
+    /// `api` must be onnxruntime's API table, and any kernel info or context the one onnxruntime
+    /// passed to the create or compute call in progress.
     unsafe fn create(api: &'static OrtApi, info: *const OrtKernelInfo) -> OpResult<HeadKernel> {
-        let eps = attr_f32(api, info, c"epsilon")?;
-        check_eps(eps)?;
-        let hidden = attr_size(api, info, c"hidden_size")?;
-        let vocab = attr_size(api, info, c"vocab_size")?;
-        let fixed = constants(api, info, 1, Self::INPUTS.len(), |f| {
-            head_inputs(f, hidden, vocab)
-        })?;
-        Ok(HeadKernel {
-            api,
-            hidden,
-            vocab,
-            eps,
-            fixed,
-            row: Mutex::new(QuantizedRow::new()),
-        })
+        // SAFETY: the caller upholds this function's `# Safety` contract.
+        unsafe {
+            let eps = attr_f32(api, info, c"epsilon")?;
+            check_eps(eps)?;
+            let hidden = attr_size(api, info, c"hidden_size")?;
+            let vocab = attr_size(api, info, c"vocab_size")?;
+            let fixed = constants(api, info, 1, Self::INPUTS.len(), |f| {
+                head_inputs(f, hidden, vocab)
+            })?;
+            Ok(HeadKernel {
+                api,
+                hidden,
+                vocab,
+                eps,
+                fixed,
+                row: Mutex::new(QuantizedRow::new()),
+            })
+        }
     }
 
+    /// # Safety
+    /// `api` must be onnxruntime's API table, and any kernel info or context the one onnxruntime
+    /// passed to the create or compute call in progress.
     unsafe fn compute(kernel: &HeadKernel, ctx: *mut OrtKernelContext) -> OpResult<()> {
-        let api = kernel.api;
-        let h = one_token(api, ctx, kernel.hidden)?.slice::<f32>();
-        let per_run;
-        let HeadInputs { norm, lm_head } = match &kernel.fixed {
-            Some(fixed) => fixed,
-            None => {
+        // SAFETY: the caller upholds this function's `# Safety` contract.
+        unsafe {
+            let api = kernel.api;
+            let h = one_token(api, ctx, kernel.hidden)?.slice::<f32>();
+            let per_run;
+            let HeadInputs { norm, lm_head } = if let Some(fixed) = &kernel.fixed {
+                fixed
+            } else {
                 let fetch = |i, name: &str, want| input(api, ctx, i, name, want);
                 per_run = head_inputs(&fetch, kernel.hidden, kernel.vocab)?;
                 &per_run
-            }
-        };
-        let logits =
-            output(api, ctx, 0, "logits", &[1, 1, kernel.vocab as i64])?.slice_mut::<f32>();
-        let hidden =
-            output(api, ctx, 1, "hidden_states", &[1, 1, kernel.hidden as i64])?.slice_mut::<f32>();
-        let mut row = kernel.row.lock().map_err(|_| OrtOpError::Poisoned)?;
-        decode_head(
-            &OrtParallel { api, ctx },
-            h,
-            norm,
-            kernel.eps,
-            lm_head,
-            hidden,
-            logits,
-            &mut row,
-        )?;
-        Ok(())
+            };
+            let logits =
+                output(api, ctx, 0, "logits", &[1, 1, kernel.vocab as i64])?.slice_mut::<f32>();
+            let hidden = output(api, ctx, 1, "hidden_states", &[1, 1, kernel.hidden as i64])?
+                .slice_mut::<f32>();
+            let mut row = kernel.row.lock().map_err(|_| OrtOpError::Poisoned)?;
+            decode_head(
+                &OrtParallel { api, ctx },
+                h,
+                norm,
+                kernel.eps,
+                lm_head,
+                hidden,
+                logits,
+                &mut row,
+            )?;
+            Ok(())
+        }
     }
 
     fn api(kernel: &HeadKernel) -> &'static OrtApi {

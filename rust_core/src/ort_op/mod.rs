@@ -41,11 +41,14 @@ pub unsafe extern "C" fn RegisterCustomOps(
     options: *mut OrtSessionOptions,
     api_base: *const OrtApiBase,
 ) -> OrtStatusPtr {
-    let Some(base) = api_base.as_ref() else {
+    // SAFETY: onnxruntime passes its API base, valid (or null) for the process's lifetime.
+    let Some(base) = (unsafe { api_base.as_ref() }) else {
         return OrtStatusPtr::default();
     };
-    let api_ptr = (base.GetApi)(API_VERSION);
-    let Some(api) = api_ptr.as_ref() else {
+    // SAFETY: GetApi is onnxruntime's own function; it returns its static table or null.
+    let api_ptr = unsafe { (base.GetApi)(API_VERSION) };
+    // SAFETY: a non-null table returned by GetApi lives as long as the process.
+    let Some(api) = (unsafe { api_ptr.as_ref() }) else {
         // No status can be made without the API. The session then fails on the unknown op; the
         // Python side checks the onnxruntime version before registering (gondola_rt/planner/q4_kernel.py).
         eprintln!("gondola.cpu: this onnxruntime does not offer C API version {API_VERSION} (needs onnxruntime >= 1.16)");
@@ -53,24 +56,28 @@ pub unsafe extern "C" fn RegisterCustomOps(
     };
     let mut domain = std::ptr::null_mut();
     let steps = || -> OpResult<()> {
-        check(
-            api,
-            (api.CreateCustomOpDomain)(DOMAIN.as_ptr(), &mut domain),
-            "CreateCustomOpDomain",
-        )?;
-        for op in [&MATMUL_Q4, &DECODE_LAYER_Q4, &DECODE_HEAD_Q4] {
+        // SAFETY: `options` is the caller's session options (this function's contract); the ops
+        // are statics, and the domain, made here, is never released.
+        unsafe {
             check(
                 api,
-                (api.CustomOpDomain_Add)(domain, op),
-                "CustomOpDomain_Add",
+                (api.CreateCustomOpDomain)(DOMAIN.as_ptr(), &mut domain),
+                "CreateCustomOpDomain",
             )?;
+            for op in [&MATMUL_Q4, &DECODE_LAYER_Q4, &DECODE_HEAD_Q4] {
+                check(
+                    api,
+                    (api.CustomOpDomain_Add)(domain, op),
+                    "CustomOpDomain_Add",
+                )?;
+            }
+            // The domain must outlive every session made from `options`: it is never released.
+            check(
+                api,
+                (api.AddCustomOpDomain)(options, domain),
+                "AddCustomOpDomain",
+            )
         }
-        // The domain must outlive every session made from `options`: it is never released.
-        check(
-            api,
-            (api.AddCustomOpDomain)(options, domain),
-            "AddCustomOpDomain",
-        )
     };
     // As every entry point onnxruntime calls: a panic becomes an error status, not an abort.
     let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(steps))

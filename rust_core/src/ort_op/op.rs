@@ -125,9 +125,10 @@ pub(super) unsafe extern "system" fn create_kernel_v2<K: OpKind>(
     };
     guarded::<K>(api, || {
         let test = TestPanic::from_env();
-        if test == TestPanic::Create {
-            panic!("{TEST_PANIC_VAR}=create: deliberate panic in kernel creation");
-        }
+        assert!(
+            test != TestPanic::Create,
+            "{TEST_PANIC_VAR}=create: deliberate panic in kernel creation"
+        );
         // SAFETY: `info` is the kernel info of this call (the caller's contract).
         let k = unsafe { K::create(api, info) }?;
         let boxed = Box::new(Boxed {
@@ -151,9 +152,10 @@ pub(super) unsafe extern "system" fn compute_v2<K: OpKind>(
     // SAFETY: `kernel` is the Boxed<K::Kernel> create_kernel_v2 made, alive until destroy.
     let boxed = unsafe { &*kernel.cast::<Boxed<K::Kernel>>() };
     guarded::<K>(K::api(&boxed.kernel), || {
-        if boxed.panic_on_compute {
-            panic!("{TEST_PANIC_VAR}=compute: deliberate panic in compute");
-        }
+        assert!(
+            !boxed.panic_on_compute,
+            "{TEST_PANIC_VAR}=compute: deliberate panic in compute"
+        );
         // SAFETY: `ctx` is this run's kernel context (the caller's contract).
         unsafe { K::compute(&boxed.kernel, ctx) }
     })

@@ -488,6 +488,7 @@ impl DenseBox {
             for (c, (dst, &off)) in row.iter_mut().zip(&cols).enumerate() {
                 let start = b.wrapping_add_signed(off);
                 let (up, low) = (&upper[start..start + K], &lower[start..start + K]);
+                #[allow(clippy::comparison_chain)] // three cases of one tap column, read in order
                 if c > mid {
                     dst.copy_from_slice(up);
                 } else if c < mid {

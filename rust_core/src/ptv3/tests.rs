@@ -398,7 +398,7 @@ mod timing {
     /// `cargo test --release -p gondola_core phase_timings -- --ignored --nocapture` with
     /// PTV3_COORD=coord.f32 (raw f32 xyz) prints where the time goes (best of 20 per phase).
     #[test]
-    #[ignore]
+    #[ignore = "a profile, run by hand with PTV3_COORD set"]
     fn phase_timings() {
         let Ok(path) = std::env::var("PTV3_COORD") else {
             return;

@@ -12,16 +12,15 @@ use super::errors::Domain;
 
 pub(super) fn describe(obj: &Bound<'_, PyAny>) -> String {
     match (obj.getattr("dtype"), obj.getattr("shape")) {
-        (Ok(d), Ok(s)) => format!("{} array of shape {}", d, s),
+        (Ok(d), Ok(s)) => format!("{d} array of shape {s}"),
         _ => obj
             .get_type()
             .name()
-            .map(|n| n.to_string())
-            .unwrap_or_else(|_| "object".into()),
+            .map_or_else(|_| "object".into(), |n| n.to_string()),
     }
 }
 
-pub(super) fn flat<'py, T: numpy::Element>(py: Python<'py>, v: Vec<T>) -> Bound<'py, PyAny> {
+pub(super) fn flat<T: numpy::Element>(py: Python<'_>, v: Vec<T>) -> Bound<'_, PyAny> {
     v.into_pyarray(py).into_any()
 }
 
@@ -91,6 +90,9 @@ impl Domain {
         Ok(data)
     }
 
+    // Only TypeErrors (any float is a value): a method all the same, so every argument reads
+    // `ARGS.<kind>(..)`.
+    #[allow(clippy::unused_self)]
     pub(super) fn real(
         self,
         obj: Option<&Bound<'_, PyAny>>,
@@ -161,6 +163,8 @@ impl Domain {
         }
     }
 
+    // Only TypeErrors, as `real`.
+    #[allow(clippy::unused_self)]
     pub(super) fn int_list(self, obj: &Bound<'_, PyAny>, arg: &str) -> PyResult<Vec<i64>> {
         let bad = || {
             PyTypeError::new_err(format!(
@@ -186,12 +190,12 @@ impl Domain {
             .collect()
     }
 
-    pub(super) fn rows<'py, T: numpy::Element>(
+    pub(super) fn rows<T: numpy::Element>(
         self,
-        py: Python<'py>,
+        py: Python<'_>,
         v: Vec<T>,
         cols: usize,
-    ) -> PyResult<Bound<'py, PyAny>> {
+    ) -> PyResult<Bound<'_, PyAny>> {
         let n = v.len().checked_div(cols).unwrap_or(0);
         let a =
             Array2::from_shape_vec((n, cols), v).map_err(|e| self.value_error(e.to_string()))?;

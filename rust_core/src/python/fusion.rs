@@ -151,7 +151,7 @@ impl<'py> ViewArrays<'py> {
     }
 }
 
-fn cloud_dict<'py>(py: Python<'py>, c: FusedCloud) -> PyResult<Bound<'py, PyDict>> {
+fn cloud_dict(py: Python<'_>, c: FusedCloud) -> PyResult<Bound<'_, PyDict>> {
     let d = PyDict::new(py);
     d.set_item("xyz", ARGS.rows(py, c.xyz, 3)?)?;
     d.set_item("rgb", ARGS.rows(py, c.rgb, 3)?)?;
@@ -374,7 +374,10 @@ impl PyFuser {
         let views = arrays.views()?;
         let links = match world_from_link {
             Some(p) => {
-                let l = self.inner.robot().map(|r| r.num_links()).unwrap_or(0);
+                let l = self
+                    .inner
+                    .robot()
+                    .map_or(0, super::super::fusion::robot::RobotModel::num_links);
                 Some(ARGS.floats(
                     p,
                     "world_from_link",
