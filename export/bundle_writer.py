@@ -16,12 +16,11 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import onnx
 
-from export.onnx_graphs import GRAPH_NAMES, ModelDims
-from gondola_rt.bundle import sha256_file  # the loader's checksum, so both sides hash alike
+from export.onnx_graphs import ModelDims
+# the loader's names and checksum, so both sides agree
+from gondola_rt.bundle import FORMAT, MANIFEST, PLANNER_GRAPHS, SUPPORTED_VERSIONS, sha256_file
 
-FORMAT = "gondola-bundle"
-FORMAT_VERSION = 2
-MANIFEST = "manifest.json"
+FORMAT_VERSION = max(SUPPORTED_VERSIONS)  # the newest format this runtime reads
 TOKENIZER = "tokenizer.json"
 PARITY = "parity.json"
 REQUIRED_SPECIAL_TOKENS = ("[SEG]", "<p>", "</p>", "<img>", "</img>", "<IMG_CONTEXT>")
@@ -155,7 +154,7 @@ def copy_tokenizer(info: BundleInfo, root: Path) -> Path:
 
 
 def build_manifest(root: Path, info: BundleInfo, quant: str, graphs: Mapping[str, GraphFiles]) -> dict:
-    missing = [g for g in GRAPH_NAMES if g not in graphs]
+    missing = [g for g in PLANNER_GRAPHS if g not in graphs]
     if missing:
         raise BundleWriteError(f"cannot write the manifest: graphs {missing} were not exported")
     d = info.dims
@@ -168,7 +167,7 @@ def build_manifest(root: Path, info: BundleInfo, quant: str, graphs: Mapping[str
         "created_by": created_by(),
         "source": {"checkpoint": str(info.checkpoint.resolve()), "config_sha256": sha256_file(info.config_file)},
         "quant": quant,
-        "graphs": {name: graph_entry(graphs[name], root) for name in GRAPH_NAMES},
+        "graphs": {name: graph_entry(graphs[name], root) for name in PLANNER_GRAPHS},
         "tokenizer": {"file": TOKENIZER, "sha256": sha256_file(tok)},
         "special_tokens": _check_special_tokens(info.tokenizer, info.special_token_ids, info.stop_token_ids),
         "chat_template": template_entry(info.template),

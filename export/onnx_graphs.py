@@ -21,7 +21,7 @@ import onnx
 import torch
 from torch import nn
 
-GRAPH_NAMES: tuple[str, ...] = ("vision", "embed_tokens", "llm", "seg_proj", "sam2_encoder", "sam2_decoder")
+from gondola_rt.bundle import PLANNER_GRAPHS
 
 # A graph whose weights pass this many bytes is saved with external data (protobuf stops at 2 GiB);
 # the LLM always is, as docs/bundle.md lists it with its `.data` file.
@@ -141,7 +141,7 @@ def graph_spec(name: str, d: ModelDims) -> GraphSpec:
     if name == "sam2_decoder":
         return GraphSpec(name, (*sam_feats("B"), f("prompt_embeds", ("B", 1, c))),
                          (f("low_res_masks", ("B", 3, d.sam2_mask_size, d.sam2_mask_size)), f("iou_predictions", ("B", 3))))
-    raise KeyError(f"unknown graph {name!r}; the bundle's graphs are {GRAPH_NAMES}")
+    raise KeyError(f"unknown graph {name!r}; the bundle's graphs are {PLANNER_GRAPHS}")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -466,7 +466,7 @@ def example_inputs(name: str, d: ModelDims, seed: int = 0) -> tuple[torch.Tensor
     if name == "sam2_decoder":
         c, e = d.sam2_hidden_dim, d.sam2_embed_size
         return (rand(2, c, e, e), rand(2, c // 8, 4 * e, 4 * e), rand(2, c // 4, 2 * e, 2 * e), rand(2, 1, c))
-    raise KeyError(f"unknown graph {name!r}; the bundle's graphs are {GRAPH_NAMES}")
+    raise KeyError(f"unknown graph {name!r}; the bundle's graphs are {PLANNER_GRAPHS}")
 
 
 # ---------------------------------------------------------------------------------------------

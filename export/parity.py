@@ -17,7 +17,8 @@ import onnxruntime as ort
 import torch
 from torch import nn
 
-from export.onnx_graphs import GRAPH_NAMES, ModelDims
+from export.onnx_graphs import ModelDims
+from gondola_rt.bundle import PLANNER_GRAPHS
 
 # ---------------------------------------------------------------------------------------------
 # The tolerance table: TOLERANCES[precision][graph] = {metric: (op, bound)}. Metrics:
@@ -52,7 +53,7 @@ TOLERANCES: dict[str, dict[str, dict[str, tuple[str, float]]]] = {
     "int8": {"vision": {"cosine": (">=", 0.9)}, "sam2_encoder": _INT8_FEATURES,
              "llm": {"logits_cosine": (">=", 0.9)}},
     "int4": {"llm": {"logits_cosine": (">=", 0.7)}},
-    "fp16": {g: {"cosine": (">=", 0.99)} for g in GRAPH_NAMES if g != "llm"}
+    "fp16": {g: {"cosine": (">=", 0.99)} for g in PLANNER_GRAPHS if g != "llm"}
             | {"llm": {"logits_cosine": (">=", 0.99)}, "sam2_encoder": {"cosine": (">=", 0.99), "mask_iou": (">=", 0.8)},
                "sam2_decoder": {"cosine": (">=", 0.99), "mask_iou": (">=", 0.8)}},
 }
@@ -389,7 +390,7 @@ def check_graph(name: str, path: Path, precision: str, refs: References, *, deco
 
     `decoder_path` (for `sam2_encoder`) is an fp32 decoder graph: the mask IoU of the encoder is
     measured through it, torch encoder+decoder being the reference."""
-    if name not in GRAPH_NAMES:
+    if name not in PLANNER_GRAPHS:
         raise KeyError(f"unknown graph {name!r}")
     sess = session(path, threads)
     d = refs.dims

@@ -21,16 +21,17 @@ from pathlib import Path
 
 import onnx
 
-from export.onnx_graphs import EXTERNAL_DATA_BYTES, GRAPH_NAMES, save_graph, weight_bytes
+from export.onnx_graphs import EXTERNAL_DATA_BYTES, save_graph, weight_bytes
+from gondola_rt.bundle import PLANNER_GRAPHS
 
 QUANTS: tuple[str, ...] = ("fp32", "fp16", "int8", "int4")
 
 _INT8_OUTSIDE_LLM = {"vision": "int8", "sam2_encoder": "int8"}
 PLAN: dict[str, dict[str, str]] = {
-    "fp32": {g: "fp32" for g in GRAPH_NAMES},
-    "fp16": {g: "fp16" for g in GRAPH_NAMES},
-    "int8": {g: "fp32" for g in GRAPH_NAMES} | _INT8_OUTSIDE_LLM | {"llm": "int8"},
-    "int4": {g: "fp32" for g in GRAPH_NAMES} | _INT8_OUTSIDE_LLM | {"llm": "int4"},
+    "fp32": {g: "fp32" for g in PLANNER_GRAPHS},
+    "fp16": {g: "fp16" for g in PLANNER_GRAPHS},
+    "int8": {g: "fp32" for g in PLANNER_GRAPHS} | _INT8_OUTSIDE_LLM | {"llm": "int8"},
+    "int4": {g: "fp32" for g in PLANNER_GRAPHS} | _INT8_OUTSIDE_LLM | {"llm": "int4"},
 }
 
 # The op whose presence proves a precision was applied.

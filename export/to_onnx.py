@@ -98,13 +98,14 @@ def _fp32_key(checkpoint: Path, opset: int) -> str:
 def export_fp32_graphs(model, dims, work: Path, opset: int, log: Log, key: str = "") -> dict:
     """torch -> the six fp32 graphs in `work`. A complete set left there by an export with the same
     `key` (checkpoint, config, opset) is reused instead (see `export_bundle(fp32_dir=...)`)."""
-    from export.onnx_graphs import GRAPH_NAMES, ExportedGraph, export_graph, graph_spec
+    from export.onnx_graphs import ExportedGraph, export_graph, graph_spec
+    from gondola_rt.bundle import PLANNER_GRAPHS
 
     marker = work / ".fp32-complete"
     reuse = bool(key) and marker.is_file() and marker.read_text() == key
     out = {}
-    n = len(GRAPH_NAMES)
-    for i, name in enumerate(GRAPH_NAMES, 1):
+    n = len(PLANNER_GRAPHS)
+    for i, name in enumerate(PLANNER_GRAPHS, 1):
         path = work / f"{name}.onnx"
         if reuse and path.is_file():
             data = path.with_name(path.name + ".data")
@@ -136,14 +137,14 @@ def _check(par, name: str, path: Path, precision: str, refs, decoder: Path, thre
 
 def _grade(par, report, graphs: dict, refs, decoder: Path, threads: int | None, log: Log, failure: str) -> None:
     """Grade `graphs` (name -> (path, precision)) into `report`; ExportError on a failed check."""
-    from export.onnx_graphs import GRAPH_NAMES
+    from gondola_rt.bundle import PLANNER_GRAPHS
 
     for name, (path, precision) in graphs.items():
         t0 = time.perf_counter()
         r = _check(par, name, path, precision, refs, decoder, threads)
         report.extend(r)
         against = "torch" if precision == "fp32" else "torch fp32"
-        log(f"[{GRAPH_NAMES.index(name) + 1}/{len(GRAPH_NAMES)}] {name}: parity {precision} vs {against} ... "
+        log(f"[{PLANNER_GRAPHS.index(name) + 1}/{len(PLANNER_GRAPHS)}] {name}: parity {precision} vs {against} ... "
             f"{time.perf_counter() - t0:.1f} s, {'ok' if not r.failures else 'FAIL'}")
     try:
         report.raise_on_failure()
@@ -171,7 +172,8 @@ def export_bundle(checkpoint: str | Path, out: str | Path, quant: str = "fp32", 
     from export import parity as par
     from export.bundle_writer import BundleInfo, GraphFiles, copy_tokenizer, write_manifest
     from export.gondola.checkpoint import load_checkpoint
-    from export.onnx_graphs import GRAPH_NAMES, model_dims
+    from export.onnx_graphs import model_dims
+    from gondola_rt.bundle import PLANNER_GRAPHS
     from export.quantize import precision_plan, quantize_graph
 
     plan = precision_plan(quant)
@@ -193,7 +195,7 @@ def export_bundle(checkpoint: str | Path, out: str | Path, quant: str = "fp32", 
     scratch = Path(tempfile.mkdtemp(prefix=f".{out.name}.fp32-", dir=out.parent))
     work = Path(fp32_dir) if fp32_dir is not None else scratch
     work.mkdir(parents=True, exist_ok=True)
-    n = len(GRAPH_NAMES)
+    n = len(PLANNER_GRAPHS)
     try:
         with torch.no_grad():
             t0 = time.perf_counter()
@@ -207,13 +209,13 @@ def export_bundle(checkpoint: str | Path, out: str | Path, quant: str = "fp32", 
                 t0 = time.perf_counter()
                 refs = par.torch_references(model, dims, fixed_prompt_ids(loaded, actions))
                 log(f"parity: torch references in {time.perf_counter() - t0:.1f} s")
-                _grade(par, report, {g: (fp32[g].path, "fp32") for g in GRAPH_NAMES}, refs,
+                _grade(par, report, {g: (fp32[g].path, "fp32") for g in PLANNER_GRAPHS}, refs,
                        fp32["sam2_decoder"].path, threads, log, "fp32 ONNX does not match torch")
                 seconds["parity_fp32"] = time.perf_counter() - t0
 
             t0 = time.perf_counter()
             files: dict[str, GraphFiles] = {}
-            for i, name in enumerate(GRAPH_NAMES, 1):
+            for i, name in enumerate(PLANNER_GRAPHS, 1):
                 try:
                     q = quantize_graph(name, fp32[name].path, stage, plan[name])
                 except Exception as e:  # QuantizationError, or the quantiser's own failure
@@ -225,7 +227,7 @@ def export_bundle(checkpoint: str | Path, out: str | Path, quant: str = "fp32", 
 
             if refs is not None:
                 t0 = time.perf_counter()
-                _grade(par, report, {g: (files[g].path, plan[g]) for g in GRAPH_NAMES if plan[g] != "fp32"}, refs,
+                _grade(par, report, {g: (files[g].path, plan[g]) for g in PLANNER_GRAPHS if plan[g] != "fp32"}, refs,
                        files["sam2_decoder"].path, threads, log, "quantised graphs are grossly broken")
                 seconds["parity_quant"] = time.perf_counter() - t0
 

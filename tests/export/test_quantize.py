@@ -11,7 +11,8 @@ import pytest
 from onnx import TensorProto, helper
 
 from export import parity
-from export.onnx_graphs import GRAPH_NAMES, weight_bytes
+from export.onnx_graphs import weight_bytes
+from gondola_rt.bundle import PLANNER_GRAPHS
 from export.quantize import PLAN, QuantizationError, op_counts, precision_plan, quantize_graph
 from gondola_rt.bundle import load_bundle
 
@@ -23,7 +24,7 @@ def test_precision_plan_per_quant():
         plan = precision_plan(quant)
         assert plan == {"vision": "int8", "embed_tokens": "fp32", "llm": llm, "seg_proj": "fp32",
                         "sam2_encoder": "int8", "sam2_decoder": "fp32"}
-    assert all(set(p) == set(GRAPH_NAMES) for p in PLAN.values())
+    assert all(set(p) == set(PLANNER_GRAPHS) for p in PLAN.values())
     with pytest.raises(ValueError, match="--quant must be one of"):
         precision_plan("int2")
 
@@ -120,7 +121,7 @@ def test_fp16_bundle_loads_and_reports_parity(tiny_bundle):
     assert {g.precision for g in b.manifest.graphs.values()} == {"fp16"}
     report = json.loads((root / "parity.json").read_text())
     fp16 = [c for c in report["checks"] if c["precision"] == "fp16" and c["fatal"]]
-    assert {c["graph"] for c in fp16} == set(GRAPH_NAMES) and all(c["ok"] for c in fp16)
+    assert {c["graph"] for c in fp16} == set(PLANNER_GRAPHS) and all(c["ok"] for c in fp16)
 
 
 def test_quantised_floors_catch_gross_breakage_only():

@@ -19,7 +19,7 @@ import pytest
 import torch
 
 from export.gondola.checkpoint import load_checkpoint
-from export.onnx_graphs import GRAPH_NAMES
+from gondola_rt.bundle import PLANNER_GRAPHS
 from gondola_rt.bundle import load_bundle, read_manifest
 
 REPO = Path(__file__).resolve().parents[2]
@@ -61,8 +61,8 @@ def test_every_graph_runs_with_the_manifest_io(preset, tiny_bundle):
     bundle = load_bundle(tiny_bundle(preset, "fp32"), num_threads=1)  # manifest, contract, checksums, session I/O
     m = bundle.manifest
     rng = np.random.default_rng(0)
-    assert set(m.graphs) == set(GRAPH_NAMES)
-    for name in GRAPH_NAMES:
+    assert set(m.graphs) == set(PLANNER_GRAPHS)
+    for name in PLANNER_GRAPHS:
         spec = m.graphs[name]
         feeds = {}
         for t in spec.inputs:
@@ -218,7 +218,7 @@ def test_parity_report_is_in_the_bundle_and_within_tolerance(preset, tiny_bundle
     report = json.loads((root / "parity.json").read_text())
     assert report["ok"] and not report["skipped"] and report["quant"] == "fp32"
     fatal = [c for c in report["checks"] if c["fatal"]]
-    assert {c["graph"] for c in fatal} == set(GRAPH_NAMES)
+    assert {c["graph"] for c in fatal} == set(PLANNER_GRAPHS)
     assert all(c["ok"] for c in fatal), [c for c in fatal if not c["ok"]]
     outputs = report["details"]["llm"]["per_output"]
     assert {"logits[prefill]", "logits[decode3]", "logits[chunked prefill]"} <= set(outputs)
@@ -343,7 +343,7 @@ def test_cli_writes_a_bundle_with_progress_lines(tiny_checkpoint, tmp_path):
     r = _cli("--checkpoint", str(tiny_checkpoint("tiny-a")), "--out", str(out), "--skip-parity", "--threads", "1")
     assert r.returncode == 0, r.stderr[-3000:]
     lines = r.stdout.splitlines()
-    for i, name in enumerate(GRAPH_NAMES, 1):
+    for i, name in enumerate(PLANNER_GRAPHS, 1):
         assert any(ln.startswith(f"[{i}/6] {name}: exporting ... ") and ln.endswith(" MB") for ln in lines), r.stdout
     assert json.loads((out / "parity.json").read_text())["skipped"] is True
     load_bundle(out, num_threads=1)
