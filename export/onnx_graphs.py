@@ -1,8 +1,8 @@
 """The six planner graphs of the bundle (docs/bundle.md): one wrapper module and one export per graph.
 
-Every graph is exported with the TorchScript exporter (`dynamo=False`): it is the fast path that was
-measured to work for the Qwen2 decoder with a flat KV cache and for SAM2 (shared/reference/
-onnx_export_facts.md, sections 1 and 4). I/O names and dynamic axes are fixed here, once, and the
+Every graph is exported with the TorchScript exporter (`dynamo=False`): it exports the Qwen2 decoder
+with a flat KV cache and SAM2 quickly and correctly (tests/export/ check each graph against torch).
+I/O names and dynamic axes are fixed here, once, and the
 shapes written into each saved graph are the contract's, so the manifest can read them back.
 """
 

@@ -1,6 +1,6 @@
 """Per-graph precision of a bundle, and the quantisers that produce it from the fp32 graphs.
 
-Recipes as measured in shared/reference/onnx_export_facts.md (section 3 and 4) and bench/planner_levers.py:
+Recipes as measured by bench/planner.py and bench/planner_levers.py (docs/benchmarks.md):
 - int4: MatMulNBits, 4 bits, block 32, symmetric, accuracy_level 4 (int8 activations, 1.5x faster).
   The `llm` graph holds it for decode only: an If on the sequence length runs the int8 graph for
   any call with more than one position (prefill), where MatMulNBits is no faster than fp32 (see

@@ -267,7 +267,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--skip-parity", action="store_true", help="skip the torch/ONNX parity checks (parity.json says so)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing, non-empty --out")
     p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads for the parity runs")
-    from export.lotus.export_policy import add_policy_arguments  # the policy graph (issue 5, docs/policy.md)
+    from export.lotus.export_policy import add_policy_arguments  # the policy graph (docs/policy.md)
 
     add_policy_arguments(p)
     return p
