@@ -33,8 +33,6 @@ SEG_TOKEN = "[SEG]"
 P_OPEN = "<p>"
 P_CLOSE = "</p>"
 
-# Point labels of the two phrase roles (DESIGN.md, "Point labels").
-
 # action -> (takes an object phrase, takes a location phrase). All slots are required.
 ACTIONS: dict[str, tuple[bool, bool]] = {
     "grasp": (True, False),
