@@ -83,14 +83,16 @@ def _run(spec: Any, cfg: Config) -> Any:
 
 
 class LocalBackend:
-    """`jobs` worker processes on this machine; at most one episode in flight per worker, so a
-    worker that dies charges a retry only to the episodes that were running."""
+    """`jobs` worker processes on this machine, each its own single-process pool with one episode
+    in flight, so a worker that dies is known: only its episode is charged a retry, and only its
+    process is started again."""
 
     name = "local"
 
     def __init__(self, jobs: int, retries: int = DEFAULT_RETRIES) -> None:
         self.workers = max(1, int(jobs))
         self.retries = retries
+        self.restarts = 0  # worker processes started again after one died
 
     def run(self, specs: Sequence[Any], cfg: Config, on_result: OnResult) -> None:
         import multiprocessing as mp
@@ -99,37 +101,47 @@ class LocalBackend:
 
         if cfg.fusion_threads == 0:
             cfg = replace(cfg, fusion_threads=threads_per_worker(self.workers))
+        ctx = mp.get_context("spawn")
+
+        def pool() -> ProcessPoolExecutor:
+            return ProcessPoolExecutor(1, mp_context=ctx, initializer=_init, initargs=(cfg,))
+
+        slots = [pool() for _ in range(min(self.workers, len(specs)))]
+        idle = deque(range(len(slots)))
         queue = deque(range(len(specs)))
         attempts = [0] * len(specs)
-        while queue:
-            pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"), initializer=_init,
-                                       initargs=(cfg,))
-            inflight: dict = {}
-            broken = False
-            try:
-                while (queue and not broken) or inflight:
-                    while queue and not broken and len(inflight) < self.workers:
-                        i = queue.popleft()
-                        attempts[i] += 1
-                        inflight[pool.submit(_run, specs[i], cfg)] = i
-                    done, _ = wait(inflight, return_when=FIRST_COMPLETED)
-                    for fut in done:
-                        i = inflight.pop(fut)
-                        try:
-                            out = fut.result()
-                        except BrokenProcessPool as e:  # a worker died (killed, or a crash inside pybullet)
-                            broken = True
-                            if attempts[i] <= self.retries:
-                                queue.appendleft(i)
-                                continue
-                            out = cfg.failed(specs[i], f"worker failed {attempts[i]} times: "
-                                                 f"{type(e).__name__}: {e}", attempts[i])
-                        out.attempts = attempts[i]
-                        on_result(i, out)
-            except BaseException:  # Ctrl-C, or a worker that could not be built
-                pool.shutdown(wait=False, cancel_futures=True)
-                raise
-            pool.shutdown(wait=True, cancel_futures=True)
+        inflight: dict = {}  # future -> (episode index, slot)
+        try:
+            while queue or inflight:
+                while queue and idle:
+                    slot, i = idle.popleft(), queue.popleft()
+                    attempts[i] += 1
+                    inflight[slots[slot].submit(_run, specs[i], cfg)] = (i, slot)
+                done, _ = wait(inflight, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    i, slot = inflight.pop(fut)
+                    try:
+                        out = fut.result()
+                    except BrokenProcessPool as e:  # this slot's worker died (killed, or a crash inside pybullet)
+                        slots[slot].shutdown(wait=False, cancel_futures=True)
+                        slots[slot] = pool()
+                        self.restarts += 1
+                        idle.append(slot)
+                        if attempts[i] <= self.retries:
+                            queue.appendleft(i)
+                            continue
+                        out = cfg.failed(specs[i], f"worker failed {attempts[i]} times: {type(e).__name__}: {e}",
+                                         attempts[i])
+                    else:
+                        idle.append(slot)
+                    out.attempts = attempts[i]
+                    on_result(i, out)
+        except BaseException:  # Ctrl-C, or a worker that could not be built
+            for p in slots:
+                p.shutdown(wait=False, cancel_futures=True)
+            raise
+        for p in slots:
+            p.shutdown(wait=True)
 
 
 def make_local(jobs: int, retries: int = DEFAULT_RETRIES) -> Backend:

@@ -4,10 +4,11 @@ One actor per worker slot (`num_cpus=cpus_per_worker`, the fusion on as many thr
 `SimContext` across episodes; each has one episode in flight. Every node needs the same
 gondola-rt install (the `cluster` extra); an actor reporting another version is refused.
 
-Model bundles travel once per node: the driver packs each bundle directory (a tar, uncompressed:
-ONNX weights do not compress) and `ray.put`s it once; an actor first looks for the bundle at the
-driver's path (a shared file system) and uses it when its content hash (`bundle_sha256`) agrees;
-otherwise it unpacks the object into the node's cache (`$GONDOLA_RT_CACHE` or
+Model bundles travel once per node, and only where needed: a zero-CPU probe on every node asks
+whether the driver's path holds the bundle with the same content hash (`bundle_sha256`: a shared
+file system, or a copy put there); when one does not, the driver packs the bundle directory (a
+tar, uncompressed: ONNX weights do not compress) and `ray.put`s it once. An actor uses the
+driver's path when its hash agrees; otherwise it unpacks the object into the node's cache (`$GONDOLA_RT_CACHE` or
 ~/.cache/gondola-rt/bundles/<sha256>, under a file lock, so the first actor on a node fetches it
 and the others find it there) and checks the hash again. The object is fetched only where it is
 needed, and the ONNX sessions check every file against the manifest when they load.
@@ -57,9 +58,10 @@ def pack_dir(path: str | Path) -> bytes:
     return buf.getvalue()
 
 
-def resolve_bundle(role: str, path: str, sha256: str, blob: Sequence[Any]) -> tuple[str, str]:
-    """(the bundle directory on this node, how it got there: "shared path" or "shipped").
-    `blob`: [the ObjectRef of the packed bundle] (in a list, so Ray does not fetch it eagerly)."""
+def resolve_bundle(role: str, path: str, sha256: str, blob: Sequence[Any], *, shared_path: bool = True) -> tuple[str, str]:
+    """(the bundle directory on this node, how it got there: "shared path", "node cache" or
+    "shipped"). `blob`: [the ObjectRef of the packed bundle] (in a list, so Ray does not fetch it
+    eagerly); `shared_path`: look at the driver's path first."""
     import fcntl
 
     from gondola_rt.util.provenance import bundle_sha256
@@ -70,14 +72,19 @@ def resolve_bundle(role: str, path: str, sha256: str, blob: Sequence[Any]) -> tu
         except OSError:
             return None
 
-    if digest(Path(path)) == sha256:
+    if shared_path and digest(Path(path)) == sha256:
         return path, "shared path"
+    if not blob:
+        raise RayBackendError(f"{role} bundle {path}: {socket.gethostname()} has no copy with content hash {sha256} "
+                              "there (a node that joined after the check); run again")
     root = cache_root()
     root.mkdir(parents=True, exist_ok=True)
     target = root / sha256
+    how = "node cache"
     with open(root / f"{sha256}.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         if digest(target) != sha256:
+            how = "shipped"
             import ray
 
             tmp = root / f"{sha256}.part{os.getpid()}"
@@ -92,7 +99,17 @@ def resolve_bundle(role: str, path: str, sha256: str, blob: Sequence[Any]) -> tu
 
                 shutil.rmtree(target)
             os.replace(tmp, target)
-    return str(target), "shipped"
+    return str(target), how
+
+
+def has_bundle(path: str, sha256: str) -> bool:
+    """Whether this node holds the bundle with that content hash at `path`."""
+    from gondola_rt.util.provenance import bundle_sha256
+
+    try:
+        return bundle_sha256(path) == sha256
+    except OSError:
+        return False
 
 
 class EvalWorker:
@@ -102,7 +119,7 @@ class EvalWorker:
         self.bundles: dict[str, dict[str, str]] = {}
         paths: dict[str, str] = {}
         for role, b in bundles.items():
-            paths[role], how = resolve_bundle(role, b["path"], b["sha256"], b["blob"])
+            paths[role], how = resolve_bundle(role, b["path"], b["sha256"], b["blob"], shared_path=b["shared_path"])
             self.bundles[role] = {"path": paths[role], "how": how, "sha256": b["sha256"]}
         self.cfg = replace(cfg, planner=paths.get("planner", cfg.planner), policy=paths.get("policy", cfg.policy))
         self.ctx = self.cfg.context()
@@ -110,7 +127,10 @@ class EvalWorker:
     def info(self) -> dict[str, Any]:
         from gondola_rt.util.provenance import version
 
-        return {"pid": os.getpid(), "host": socket.gethostname(), "version": version(),
+        import ray
+
+        return {"pid": os.getpid(), "host": socket.gethostname(), "node_id": ray.get_runtime_context().get_node_id(),
+                "version": version(),
                 "torch_imported": "torch" in sys.modules, "bundles": self.bundles}
 
     def modules(self) -> list[str]:
@@ -123,13 +143,14 @@ class EvalWorker:
 class RayBackend:
     """`address`: "auto" (the cluster this machine belongs to) or HOST:PORT / ray://HOST:PORT.
     `workers`: actors (default: the cluster's CPUs // cpus_per_worker). `on_dispatch(index,
-    worker_info)`: called as an episode is sent to a worker."""
+    worker_info)`: called as an episode is sent to a worker. `shared_path=False`: ship the bundles
+    even where the driver's path holds them (as on a cluster without a shared file system)."""
 
     name = "ray"
 
     def __init__(self, address: str, *, workers: int | None = None, cpus_per_worker: int = 1,
                  retries: int = DEFAULT_RETRIES, on_dispatch: Callable[[int, Mapping[str, Any]], None] | None = None,
-                 ) -> None:
+                 shared_path: bool = True) -> None:
         self.address = address
         self.requested_workers = workers
         self.workers = workers or 0
@@ -138,6 +159,8 @@ class RayBackend:
         self.on_dispatch = on_dispatch
         self.worker_infos: list[Mapping[str, Any]] = []
         self.replaced = 0  # actors started again after one died
+        self.shared_path = shared_path
+        self.shipped: dict[str, bool] = {}  # role -> whether the bundle went through the object store
 
     def connect(self) -> Any:
         ray = import_ray()
@@ -153,14 +176,27 @@ class RayBackend:
         return ray
 
     def _bundles(self, ray: Any, cfg: Any) -> dict[str, dict[str, Any]]:
+        """Per bundle: its path and hash, and (only when some node lacks it at that path) the packed copy."""
         from gondola_rt.util.provenance import bundle_sha256
 
         out = {}
         for role, path, builtin in (("planner", cfg.planner, "oracle"), ("policy", cfg.policy, "geometric")):
             if path != builtin:
-                out[role] = {"path": str(Path(path).resolve()), "sha256": bundle_sha256(path),
-                             "blob": [ray.put(pack_dir(path))]}
+                full, sha = str(Path(path).resolve()), bundle_sha256(path)
+                ship = not self.shared_path or not self._every_node_has(ray, full, sha)
+                out[role] = {"path": full, "sha256": sha, "blob": [ray.put(pack_dir(path))] if ship else [],
+                             "shared_path": self.shared_path}
+                self.shipped[role] = ship
         return out
+
+    @staticmethod
+    def _every_node_has(ray: Any, path: str, sha256: str) -> bool:
+        from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+        probe = ray.remote(num_cpus=0)(has_bundle)
+        refs = [probe.options(scheduling_strategy=NodeAffinitySchedulingStrategy(n["NodeID"], soft=False))
+                .remote(path, sha256) for n in ray.nodes() if n.get("Alive")]
+        return all(ray.get(refs))
 
     def run(self, specs: Sequence[Any], cfg: Any, on_result: OnResult) -> None:
         from gondola_rt.util.provenance import version
