@@ -11,7 +11,6 @@ with the manifest. Any failure is a `BundleError` naming the file, field, graph 
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path, PurePosixPath
 from typing import Any, Callable, Sequence
 
@@ -19,33 +18,21 @@ from gondola_rt.bundle.schema import (
     DTYPES, FORMAT, MANIFEST, PLANNER_GRAPHS, PRECISIONS, REQUIRED_SPECIAL_TOKENS, RESAMPLE, SUPPORTED_VERSIONS,
     BundleError, ChatTemplate, Dim, FileRef, GraphSpec, LLMSpec, Manifest, Sam2Spec, TensorSpec, VisionSpec,
 )
+from gondola_rt.util.json_fields import field_path, is_int, is_number, type_name
 
 
 def _err(path: str, msg: str) -> BundleError:
     return BundleError(f"{MANIFEST}: {path}: {msg}")
 
 
-def _tname(v: Any) -> str:
-    return "null" if v is None else {dict: "object", list: "array", str: "string", bool: "boolean"}.get(
-        type(v), "number" if isinstance(v, (int, float)) else type(v).__name__)
-
-
-def _is_int(v: Any) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-def _is_num(v: Any) -> bool:
-    return (isinstance(v, (int, float)) and not isinstance(v, bool)) and math.isfinite(v)
-
-
 def _obj(v: Any, path: str) -> dict:
     if not isinstance(v, dict):
-        raise _err(path, f"expected an object, got {_tname(v)}")
+        raise _err(path, f"expected an object, got {type_name(v)}")
     return v
 
 
 def _get(d: dict, key: str, path: str, check: Callable[[Any, str], Any], *, default: Any = ...) -> Any:
-    p = f"{path}.{key}" if path else key
+    p = field_path(path, key)
     if key not in d:
         if default is ...:
             raise _err(p, "missing")
@@ -55,25 +42,25 @@ def _get(d: dict, key: str, path: str, check: Callable[[Any, str], Any], *, defa
 
 def _str(v: Any, path: str) -> str:
     if not isinstance(v, str) or not v:
-        raise _err(path, f"expected a non-empty string, got {_tname(v)} {v!r}")
+        raise _err(path, f"expected a non-empty string, got {type_name(v)} {v!r}")
     return v
 
 
 def _text(v: Any, path: str) -> str:  # a string that may be empty
     if not isinstance(v, str):
-        raise _err(path, f"expected a string, got {_tname(v)}")
+        raise _err(path, f"expected a string, got {type_name(v)}")
     return v
 
 
 def _pos_int(v: Any, path: str) -> int:
-    if not _is_int(v) or v < 1:
-        raise _err(path, f"expected a positive integer, got {_tname(v)} {v!r}")
+    if not is_int(v) or v < 1:
+        raise _err(path, f"expected a positive integer, got {type_name(v)} {v!r}")
     return v
 
 
 def _nonneg_int(v: Any, path: str) -> int:
-    if not _is_int(v) or v < 0:
-        raise _err(path, f"expected a non-negative integer, got {_tname(v)} {v!r}")
+    if not is_int(v) or v < 0:
+        raise _err(path, f"expected a non-negative integer, got {type_name(v)} {v!r}")
     return v
 
 
@@ -88,7 +75,7 @@ def _one_of(choices: Sequence[str]) -> Callable[[Any, str], str]:
 def _list(item: Callable[[Any, str], Any], *, nonempty: bool = True, length: int | None = None):
     def check(v: Any, path: str) -> tuple:
         if not isinstance(v, list):
-            raise _err(path, f"expected an array, got {_tname(v)}")
+            raise _err(path, f"expected an array, got {type_name(v)}")
         if length is not None and len(v) != length:
             raise _err(path, f"expected {length} entries, got {len(v)}")
         if nonempty and not v:
@@ -98,14 +85,14 @@ def _list(item: Callable[[Any, str], Any], *, nonempty: bool = True, length: int
 
 
 def _positive_num(v: Any, path: str) -> float:
-    if not _is_num(v) or v <= 0:
-        raise _err(path, f"expected a positive number, got {_tname(v)} {v!r}")
+    if not is_number(v) or v <= 0:
+        raise _err(path, f"expected a positive number, got {type_name(v)} {v!r}")
     return float(v)
 
 
 def _num(v: Any, path: str) -> float:
-    if not _is_num(v):
-        raise _err(path, f"expected a number, got {_tname(v)} {v!r}")
+    if not is_number(v):
+        raise _err(path, f"expected a number, got {type_name(v)} {v!r}")
     return float(v)
 
 
@@ -124,11 +111,11 @@ def _rel_file(v: Any, path: str) -> str:
 
 
 def _dim(v: Any, path: str) -> Dim:
-    if _is_int(v) and v >= 0:
+    if is_int(v) and v >= 0:
         return v
     if isinstance(v, str) and v:
         return v
-    raise _err(path, f"expected a non-negative integer or a dynamic axis name, got {_tname(v)} {v!r}")
+    raise _err(path, f"expected a non-negative integer or a dynamic axis name, got {type_name(v)} {v!r}")
 
 
 def _tensor(v: Any, path: str) -> TensorSpec:
@@ -188,9 +175,9 @@ def parse_manifest(data: Any) -> Manifest:
     version = d.get("format_version")
     if "format_version" not in d:
         raise _err("format_version", "missing")
-    if version not in SUPPORTED_VERSIONS or not _is_int(version):
+    if version not in SUPPORTED_VERSIONS or not is_int(version):
         why = (" (format 1's llm concatenates its KV cache; format 2's updates it in place, docs/bundle.md)"
-               if version == 1 and _is_int(version) else "")
+               if version == 1 and is_int(version) else "")
         raise _err("format_version", f"this gondola-rt reads format_version {', '.join(map(str, SUPPORTED_VERSIONS))}, "
                    f"the bundle has {version!r}{why} (re-export it with a matching export/to_onnx.py)")
 

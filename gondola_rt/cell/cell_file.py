@@ -25,6 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gondola_rt.cell.kinematics import is_rigid
+from gondola_rt.util.json_fields import field_path, is_int, is_number
 
 FORMAT = "gondola-rt-cell/1"
 BUILTIN_CELLS = {"d435x3": "cell_d435x3.json", "gembench4": "cell_gembench4.json"}
@@ -276,13 +277,13 @@ class _V:
 
     def num(self, d: dict, key: str, path: str, lo: float | None = None, hi: float | None = None,
             positive: bool = False, default: float | None = None) -> float:
-        full = f"{path}.{key}" if path else key
+        full = field_path(path, key)
         if key not in d:
             if default is None:
                 raise self.fail(full, "is missing")
             return default
         v = d[key]
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        if not is_number(v):
             raise self.fail(full, f"must be a finite number (got {v!r})")
         if positive and not v > 0:
             raise self.fail(full, f"must be > 0 (got {v})")
@@ -291,16 +292,16 @@ class _V:
         return float(v)
 
     def int_(self, d: dict, key: str, path: str, lo: int, hi: int) -> int:
-        full = f"{path}.{key}" if path else key
+        full = field_path(path, key)
         v = d.get(key)
-        if isinstance(v, bool) or not isinstance(v, int):
+        if not is_int(v):
             raise self.fail(full, f"must be an integer (got {v!r})")
         if not lo <= v <= hi:
             raise self.fail(full, f"must be in [{lo}, {hi}] (got {v})")
         return v
 
     def str_(self, d: dict, key: str, path: str, default: str | None = None) -> str:
-        full = f"{path}.{key}" if path else key
+        full = field_path(path, key)
         if key not in d and default is not None:
             return default
         v = d.get(key)
@@ -309,13 +310,12 @@ class _V:
         return v
 
     def vec(self, d: dict, key: str, path: str, n: int) -> NDArray[np.float64]:
-        full = f"{path}.{key}" if path else key
+        full = field_path(path, key)
         v = d.get(key)
         if (
             not isinstance(v, list)
             or len(v) != n
-            or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
-            or not all(math.isfinite(x) for x in v)
+            or not all(is_number(x) for x in v)
         ):
             raise self.fail(full, f"must be a list of {n} finite numbers (got {v!r})")
         return np.array(v, dtype=np.float64)

@@ -245,12 +245,7 @@ def parse_plan(text: str, *, seg_token: str = SEG_TOKEN) -> ParsedPlan:
         raise PlanParseError("empty plan text", text)
     items = _lex(text, seg_token)
 
-    # The longest matching action head wins ("move grasped object up" over "move grasped object").
-    best: tuple[int, str] | None = None
-    for action, head in _HEADS.items():
-        n = _match_head(head, items)
-        if n is not None and (best is None or n > best[0]):
-            best = (n, action)
+    best = _longest_head(items)
     if best is None:
         lead = []
         for it in items:
@@ -312,14 +307,21 @@ def parse_history(text: str) -> list[ParsedPlan]:
     return out
 
 
-def _parse_history_item(part: str, whole: str) -> ParsedPlan:
-    words = part.split(" ")
-    items = [_Item("word", w.lower(), 0) for w in words]
+def _longest_head(items: Sequence[_Item]) -> tuple[int, str] | None:
+    """(items matched, action) of the longest action head that `items` start with, or None; the
+    longest wins ("move grasped object up" over "move grasped object")."""
     best: tuple[int, str] | None = None
     for action, head in _HEADS.items():
         n = _match_head(head, items)
         if n is not None and (best is None or n > best[0]):
             best = (n, action)
+    return best
+
+
+def _parse_history_item(part: str, whole: str) -> ParsedPlan:
+    words = part.split(" ")
+    items = [_Item("word", w.lower(), 0) for w in words]
+    best = _longest_head(items)
     if best is None:
         raise PlanParseError(f"unknown action in history item {part!r}", whole)
     n, action = best
