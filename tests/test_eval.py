@@ -195,3 +195,13 @@ def test_cli_eval_option_errors(capsys, tmp_path):
             main(argv)
         assert e.value.code == 2
         assert message in capsys.readouterr().err
+
+
+def test_the_toml_example_in_docs_eval_md_is_a_valid_suite(tmp_path):
+    import re
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "eval.md").read_text()
+    block = re.search(r"```toml\n(.*?)```", text, re.S).group(1)
+    (tmp_path / "gembench.toml").write_text(block)
+    s = build_suite(suite_input(str(tmp_path / "gembench.toml"), {}))
+    assert len(s.tasks) == 16 and s.episodes == 20 and s.seeds == (0, 1, 2, 3, 4) and len(s.units()) == 1600
