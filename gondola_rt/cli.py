@@ -411,24 +411,24 @@ def _add_eval(sub: "argparse._SubParsersAction") -> None:
 
 
 def _calibrate(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
-    from gondola_rt.commands import calibrate as calibrate_run
+    from gondola_rt.commands import calibrate as calibrate_command
 
     try:
-        return calibrate_run.run(args)
-    except calibrate_run.CalibrateOptionError as e:
+        return calibrate_command.run(args)
+    except calibrate_command.CalibrateOptionError as e:
         parser.error(str(e))
 
 
 def _sim(parser: argparse.ArgumentParser, args: argparse.Namespace, argv: Sequence[str] | None) -> int:
-    from gondola_rt.commands import sim as sim_run
+    from gondola_rt.commands import sim as sim_command
 
     if args.list_tasks:
-        return sim_run.list_tasks()
+        return sim_command.list_tasks()
     try:
-        run = sim_run.resolve(args)
-    except sim_run.SimOptionError as e:
+        run = sim_command.resolve(args)
+    except sim_command.SimOptionError as e:
         parser.error(str(e))
-    return sim_run.run(run, argv)
+    return sim_command.run(run, argv)
 
 
 def _given_with_subcommand(parser: argparse.ArgumentParser, args: argparse.Namespace) -> list[str]:
@@ -461,11 +461,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.robot:
         if args.sim:
             parser.error("--robot and --sim are exclusive")
-        from gondola_rt.commands import robot as robot_run
+        from gondola_rt.commands import robot as robot_command
 
         try:
-            return robot_run.run(args)
-        except robot_run.RobotOptionError as e:
+            return robot_command.run(args)
+        except robot_command.RobotOptionError as e:
             parser.error(str(e))
     for opt in ("check", "host", "gripper_host", "gripper_port", "instruction", "dry_run", "sim_cell"):
         if getattr(args, opt):

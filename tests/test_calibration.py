@@ -242,7 +242,7 @@ def test_gondola_rt_calibrate_dry_run_then_run_through_ur_rtde_writes_the_cell(t
         import rtde_control  # noqa: F401
     except ImportError as e:
         pytest.fail(f"the calibrate run needs ur_rtde ({e})", pytrace=False)
-    from gondola_rt.commands import calibrate as calibrate_run
+    from gondola_rt.commands import calibrate as calibrate_command
     from gondola_rt.cli import main
 
     # the cell file's extrinsics are a prior 1-3 cm / 1-2 deg off the truth
@@ -263,7 +263,7 @@ def test_gondola_rt_calibrate_dry_run_then_run_through_ur_rtde_writes_the_cell(t
                                               tool_from_board=TOOL_FROM_BOARD, rng=np.random.default_rng(8))
         return seen["cams"]
 
-    monkeypatch.setattr(calibrate_run, "open_cameras", cameras)
+    monkeypatch.setattr(calibrate_command, "open_cameras", cameras)
     limit = 80.0
     with emu_mod.fixed_ports_lock(timeout=120.0):
         emu_mod.wait_ports_free(list(emu_mod.DEFAULT_PORTS.values()), timeout=15.0)
@@ -361,15 +361,15 @@ def test_offline_dry_run_recovers_a_mount_and_refuses_over_max_rms(capsys):
     """`offline_dry_run` on the calibrate run's own objects; --max-rms applies as on the robot."""
     import argparse
 
-    from gondola_rt.commands import calibrate as calibrate_run
+    from gondola_rt.commands import calibrate as calibrate_command
 
     args = argparse.Namespace(cal_cell="d435x3", cal_cameras="front_left,overhead", cal_board="7x5",
                               cal_square_mm=40.0, cal_marker_mm=30.0, cal_dict="DICT_5X5_100", cal_poses=10,
                               cal_out=None, cal_host="127.0.0.1", cal_dry_run=True, cal_seed=2, cal_settle=0.5,
                               cal_max_rms=0.01)
-    r = calibrate_run.resolve(args)
+    r = calibrate_command.resolve(args)
     lines = []
-    rc, res = calibrate_run.offline_dry_run(r, lines.append)
+    rc, res = calibrate_command.offline_dry_run(r, lines.append)
     assert rc == 0 and set(res.cameras) == {"front_left", "overhead"}
     mm, deg = _errors(res.tool_from_board, default_tool_from_board(BOARD))
     assert mm < 2.0 and deg < 0.2

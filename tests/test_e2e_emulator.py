@@ -217,7 +217,7 @@ def test_live_dry_run_on_realsense_frames_logs_the_poses_and_sends_nothing(emu, 
 
     from test_realsense_driver import make_rig, world
 
-    from gondola_rt.commands import robot as robot_run
+    from gondola_rt.commands import robot as robot_command
     from gondola_rt.cell import save_cell
     from gondola_rt.interfaces import Plan
     from gondola_rt.fusion.scenes import make_scene
@@ -239,12 +239,12 @@ def test_live_dry_run_on_realsense_frames_logs_the_poses_and_sends_nothing(emu, 
 
     bundle = tmp_path / "bundle"
     bundle.mkdir()
-    monkeypatch.setattr(robot_run, "check_bundle", lambda b: None)  # an empty stand-in directory
-    monkeypatch.setattr(robot_run, "load_planner", lambda b, device=None: LabelPlanner() if b == bundle else None)
+    monkeypatch.setattr(robot_command, "check_bundle", lambda b: None)  # an empty stand-in directory
+    monkeypatch.setattr(robot_command, "load_planner", lambda b, device=None: LabelPlanner() if b == bundle else None)
     rig = make_rig()
     from gondola_rt.drivers.realsense import RealSenseCameras
 
-    monkeypatch.setattr(robot_run, "open_cameras", lambda r, arm, grip: RealSenseCameras(
+    monkeypatch.setattr(robot_command, "open_cameras", lambda r, arm, grip: RealSenseCameras(
         r.cell, names=r.cameras, arm=arm, gripper=grip, source=rig, warmup_frames=1))
     q0 = emu.state()["joints"]
     try:

@@ -182,7 +182,7 @@ def _report(r: CalibrateRun, res: CalibrationResult, say: Callable[[str], None])
 
 def offline_dry_run(r: CalibrateRun, say: Callable[[str], None] = print) -> tuple[int, CalibrationResult]:
     """The dry run without a robot: the planned poses reached exactly, the captures rendered
-    (`calibration_synthetic`) from the cell file's cameras, detected, solved and reported; nothing written."""
+    (`gondola_rt.cell.synthetic_board`) from the cell file's cameras, detected, solved and reported; nothing written."""
     from gondola_rt.cell.synthetic_board import BoardCameras, OfflineArm
 
     arm = OfflineArm(r.cell)
