@@ -1,0 +1,41 @@
+#!/usr/bin/env bash
+# Rebuild models/gondola-nano from scratch: datasets, training, int8 export, offline and online metrics.
+#
+#   bash train/rebuild_nano.sh [WORK_DIR]        (default WORK_DIR: results/gondola-nano)
+#
+# Steps resume where they stopped: the dataset builds skip finished episodes, the training run
+# continues from WORK_DIR/run/train_state.pt. The new bundle goes to WORK_DIR/bundle; copy it over
+# models/gondola-nano (and update its PROVENANCE.md) once its metrics are checked.
+# Env: PYTHON (default .venv/bin/python), GONDOLA_RT (default .venv/bin/gondola-rt), EPISODES (online
+# episodes per task, default 10). About an hour on 2 CPU cores.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+WORK=${1:-results/gondola-nano}
+PY=${PYTHON:-.venv/bin/python}
+RT=${GONDOLA_RT:-.venv/bin/gondola-rt}
+EPISODES=${EPISODES:-10}
+L1=pick_cube+0,push_button+0,put_cube_in_bowl+0,stack_blocks+0,open_drawer+0,slide_block+0
+mkdir -p "$WORK"
+
+# 1. data: every training variation, 8 episodes each (seeds 0..); validation: level 1, seeds 5000..
+"$RT" data build "$WORK/data_train" --all --episodes 8 --seed 0 --cams gembench4 --jobs 1 --quiet
+"$RT" data build "$WORK/data_val" --variations "$L1" --episodes 3 --seed 5000 --cams gembench4 --jobs 1 --quiet
+
+# 2. training (one CPU thread: on a shared 2-core machine two threads were several times slower).
+# The shipped run had a 44-minute budget (--max-minutes 44), which ended it at step 1616 of the
+# 5-epoch schedule; --max-steps 1616 stops there on any machine.
+RESUME=()
+[[ -f "$WORK/run/train_state.pt" ]] && RESUME=(--resume)
+"$PY" -m train.train_planner --data "$WORK/data_train" --val-data "$WORK/data_val" --out "$WORK/run" \
+    --epochs 5 --max-steps 1616 --batch-size 8 --lr 1e-3 --seed 0 --threads 1 --val-max 48 "${RESUME[@]}"
+
+# 3. export (int8) and the runtime's offline metrics on the held-out seeds
+"$PY" export/to_onnx.py --checkpoint "$WORK/run/checkpoint" --out "$WORK/bundle" --quant int8 --threads 1 --overwrite
+"$PY" -m train.eval_onnx "$WORK/bundle" "$WORK/data_val" --threads 1 --quiet --out "$WORK/offline.json"
+
+# 4. online: level 1 in the stand-in, the bundle and the oracle on the same seeds
+"$RT" --sim --cell gembench4 --level 1 --episodes "$EPISODES" --ac 1 --planner "$WORK/bundle" \
+    --out "$WORK/online_nano.json" --overwrite
+"$RT" --sim --cell gembench4 --level 1 --episodes "$EPISODES" --ac 1 --planner oracle \
+    --out "$WORK/online_oracle.json" --overwrite
+echo "rebuilt: $WORK/bundle (offline: $WORK/offline.json; online: $WORK/online_nano.json vs $WORK/online_oracle.json)"
