@@ -7,13 +7,13 @@
 # continues from WORK_DIR/run/train_state.pt. The new bundle goes to WORK_DIR/bundle; copy it over
 # models/gondola-nano (and update its PROVENANCE.md) once its metrics are checked.
 # Env: PYTHON (default .venv/bin/python), GONDOLA_RT (default .venv/bin/gondola-rt), EPISODES (online
-# episodes per task, default 10). About an hour on 2 CPU cores.
+# episodes per task, default 5, as docs/results.md). About 75 minutes on 2 CPU cores.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 WORK=${1:-results/gondola-nano}
 PY=${PYTHON:-.venv/bin/python}
 RT=${GONDOLA_RT:-.venv/bin/gondola-rt}
-EPISODES=${EPISODES:-10}
+EPISODES=${EPISODES:-5}
 L1=pick_cube+0,push_button+0,put_cube_in_bowl+0,stack_blocks+0,open_drawer+0,slide_block+0
 mkdir -p "$WORK"
 
@@ -34,7 +34,7 @@ RESUME=()
 "$PY" -m train.eval_onnx "$WORK/bundle" "$WORK/data_val" --threads 1 --quiet --out "$WORK/offline.json"
 
 # 4. online: level 1 in the stand-in, the bundle and the oracle on the same seeds
-"$RT" --sim --cell gembench4 --level 1 --episodes "$EPISODES" --ac 1 --planner "$WORK/bundle" \
+"$RT" --sim --cell gembench4 --level 1 --episodes "$EPISODES" --ac 1 --jobs 2 --planner "$WORK/bundle" \
     --out "$WORK/online_nano.json" --overwrite
 "$RT" --sim --cell gembench4 --level 1 --episodes "$EPISODES" --ac 1 --planner oracle \
     --out "$WORK/online_oracle.json" --overwrite
