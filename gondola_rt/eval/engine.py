@@ -14,8 +14,9 @@ from __future__ import annotations
 
 import os
 from collections import deque
+from contextlib import contextmanager
 from dataclasses import replace
-from typing import Any, Callable, Protocol, Sequence
+from typing import Any, Callable, Iterator, Protocol, Sequence
 
 OnResult = Callable[[int, Any], None]
 DEFAULT_RETRIES = 2
@@ -96,12 +97,16 @@ class LocalBackend:
 
     def run(self, specs: Sequence[Any], cfg: Config, on_result: OnResult) -> None:
         import multiprocessing as mp
-        from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-        from concurrent.futures.process import BrokenProcessPool
 
         if cfg.fusion_threads == 0:
             cfg = replace(cfg, fusion_threads=threads_per_worker(self.workers))
         ctx = mp.get_context("spawn")
+        with worker_env(cfg.fusion_threads):  # the workers inherit it as they start
+            self._run(specs, cfg, on_result, ctx)
+
+    def _run(self, specs: Sequence[Any], cfg: Config, on_result: OnResult, ctx: Any) -> None:
+        from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+        from concurrent.futures.process import BrokenProcessPool
 
         def pool() -> ProcessPoolExecutor:
             return ProcessPoolExecutor(1, mp_context=ctx, initializer=_init, initargs=(cfg,))
@@ -142,6 +147,21 @@ class LocalBackend:
             raise
         for p in slots:
             p.shutdown(wait=True)
+
+
+@contextmanager
+def worker_env(threads: int) -> Iterator[None]:
+    """OMP_NUM_THREADS for the worker processes started inside (as Ray sets it for its workers):
+    without it every worker's OpenBLAS starts a thread per core and N workers oversubscribe the
+    machine. A value the user set is kept."""
+    if "OMP_NUM_THREADS" in os.environ:
+        yield
+        return
+    os.environ["OMP_NUM_THREADS"] = str(threads)
+    try:
+        yield
+    finally:
+        os.environ.pop("OMP_NUM_THREADS", None)
 
 
 def make_local(jobs: int, retries: int = DEFAULT_RETRIES) -> Backend:

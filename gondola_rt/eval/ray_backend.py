@@ -240,6 +240,9 @@ class RayBackend:
                     if e.actor_init_failed:
                         raise RayBackendError(f"--ray {self.address}: a worker could not be built: {e}") from None
                     self.replaced += 1
+                    if self.replaced > n + len(specs) * (self.retries + 1):
+                        raise RayBackendError(f"--ray {self.address}: workers keep dying ({self.replaced} started "
+                                              f"again); the last: {e}") from None
                     start(slot)  # the actor is gone (killed, or its node lost)
                     if kind == "run":
                         if attempts[i] <= self.retries:

@@ -7,7 +7,6 @@ results.episodes.jsonl (the log), results.md and success.png.
 
 from __future__ import annotations
 
-import dataclasses
 import sys
 import time
 from dataclasses import dataclass
@@ -145,7 +144,6 @@ def run_suite(suite: Suite, backend: Any, out: Outputs, *, resume: bool = False,
 
 def build_doc(suite: Suite, backend: Any, episodes: Sequence[dict[str, Any]], total: int,
               argv: Sequence[str] | None, *, wall_s: float, interrupted: bool, resumed: int, log: Path) -> dict[str, Any]:
-    from gondola_rt.eval.aggregate import aggregate
     from gondola_rt.util.provenance import provenance
 
     used: dict[str, list[str]] = {}
@@ -200,9 +198,3 @@ def summary_text(doc: dict[str, Any]) -> str:
         cells = [f"L{lv} {100 * r['mean']:.1f} ± {100 * r['std']:.1f}" for lv, r in s["levels"].items()]
         lines.append(f"AC={ac}: " + ", ".join(cells) + f" (% success, mean ± std over {len(doc['suite']['seeds'])} seeds)")
     return "\n".join(lines)
-
-
-def outcome_fields() -> set[str]:
-    from gondola_rt.sim.runner import EpisodeOutcome
-
-    return {f.name for f in dataclasses.fields(EpisodeOutcome)}
