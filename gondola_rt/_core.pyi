@@ -156,6 +156,15 @@ def ptv3_indices(
     TypeError names the bad argument.
     """
 
+def set_portable_fusion(on: bool) -> None:
+    """Run only the portable (baseline x86-64 / scalar) fusion pixel pass (True) or the widest
+    this CPU has (False, the default), from the next call on. Every path gives the same bits; the
+    switch lets a test compare them on any CPU."""
+
+def fusion_isa() -> str:
+    """The instruction set the fusion pixel pass runs on here: "avx512f", "avx2" or "portable"
+    (always "portable" while set_portable_fusion(True))."""
+
 def q4_fast_path() -> bool:
     """Whether the int4 decode kernels (this library's onnxruntime custom ops gondola.cpu::MatMulQ4,
     DecodeLayerQ4 and DecodeHeadQ4, see gondola_rt/planner/q4_kernel.py) run their AVX-512 VNNI

@@ -152,3 +152,24 @@ def test_float32_depth_matches_uint16_times_scale(rust_fuse):
     assert abs(a["num_voxels"] - b["num_voxels"]) <= 5
     d = np.linalg.norm(a["xyz"][:, None, :] - b["xyz"][None, :, :], axis=2).min(axis=1)
     assert np.quantile(d, 0.99) < 1e-6 and d.max() < 0.01
+
+
+@pytest.mark.parametrize("layout", LAYOUTS)
+def test_portable_pass_gives_the_same_bits_as_the_widest(core, rust_fuse, assert_clouds_equal, layout):
+    """The pixel pass runs compiled for AVX-512F / AVX2 where the CPU has them; the baseline build
+    must give the same bits (and so must every thread count), and both must match the reference."""
+    s = cached_scene(layout, 3, holes=0.1, noise_m=0.002)
+    params = default_params(s)
+    widest = core.fusion_isa()
+    fast = rust_fuse(s, params, seed=5, threads=2)
+    core.set_portable_fusion(True)
+    try:
+        assert core.fusion_isa() == "portable"
+        portable = rust_fuse(s, params, seed=5)
+    finally:
+        core.set_portable_fusion(False)
+    assert core.fusion_isa() == widest
+    for key in ("xyz", "rgb", "label", "features", "centroid"):
+        np.testing.assert_array_equal(fast[key], portable[key], err_msg=f"{key} ({widest} vs portable)")
+    assert (fast["num_points"], fast["num_voxels"]) == (portable["num_points"], portable["num_voxels"])
+    assert_clouds_equal(portable, reference_fuse(s, params, seed=5))

@@ -10,11 +10,11 @@
 use crate::fusion::dbscan::{dbscan_clean, DbscanParams};
 use crate::fusion::error::{FusionError, Result};
 use crate::fusion::geometry::Workspace;
-use crate::fusion::labels::LABEL_ROBOT;
+use crate::fusion::labels::{LABEL_NO_MASK, LABEL_ROBOT};
 use crate::fusion::robot::{PosedRobot, RobotModel, IN_ARM, IN_GRIPPER, OUTSIDE};
 use crate::fusion::sample::{policy_features, sample_indices};
 use crate::fusion::views::Views;
-use crate::fusion::voxel::{GridSpec, VoxelAccumulator};
+use crate::fusion::voxel::{GridSpec, Run, VoxelAccumulator};
 use rayon::prelude::*;
 use std::time::Instant;
 
@@ -158,30 +158,47 @@ impl Fuser {
                     acc.reset(spec);
                     let (r0, r1) = (t * per_thread, ((t + 1) * per_thread).min(rows_total));
                     let mut n = 0usize;
+                    // Rows of the absent label (obstacle) and colour (black) images.
+                    let (no_labels, no_colours) =
+                        (vec![LABEL_NO_MASK; views.w], vec![0u8; 3 * views.w]);
                     let mut r = r0;
                     while r < r1 {
                         let (view, row) = (r / views.h, r % views.h);
                         let end = (row + (r1 - r)).min(views.h);
-                        views.for_each_pixel_in(view, row..end, Some(&ws), |i, world| {
-                            let Some(cell) = spec.cell(world) else { return };
-                            let mut label = views.label(i);
-                            if let Some(robot) = posed {
-                                let class = match link_cells {
-                                    Some(lc) => match lc.links_at(cell) {
-                                        0 => OUTSIDE,
-                                        mask => robot.classify_links(world, mask),
-                                    },
-                                    None => robot.classify(world),
-                                };
-                                match class {
-                                    IN_ARM => return,
-                                    IN_GRIPPER => label = LABEL_ROBOT,
-                                    _ => {}
+                        views.for_each_row_in(view, row..end, Some(&ws), |pts| {
+                            let labels = views.label_row(pts.start).unwrap_or(&no_labels);
+                            let colours = views.rgb_row(pts.start).unwrap_or(&no_colours);
+                            let mut run = Run::start(u64::MAX, 0);
+                            for j in 0..pts.len() {
+                                let (col, world) = (pts.col[j] as usize, pts.point(j));
+                                // Every point of the pass is in the box.
+                                let cell = spec.cell_in_box(world);
+                                let mut label = labels[col];
+                                if let Some(robot) = posed {
+                                    let class = match link_cells {
+                                        Some(lc) => match lc.links_at(cell) {
+                                            0 => OUTSIDE,
+                                            mask => robot.classify_links(world, mask),
+                                        },
+                                        None => robot.classify(world),
+                                    };
+                                    match class {
+                                        IN_ARM => continue,
+                                        IN_GRIPPER => label = LABEL_ROBOT,
+                                        _ => {}
+                                    }
                                 }
+                                let key = spec.linear(cell);
+                                if key != run.key {
+                                    acc.add_run(&run);
+                                    run = Run::start(key, (pts.start + col) as u64);
+                                }
+                                let c = &colours[3 * col..3 * col + 3];
+                                let xyz = [world[0] as f32, world[1] as f32, world[2] as f32];
+                                run.push(xyz, [c[0], c[1], c[2]], label);
+                                n += 1;
                             }
-                            let xyz = [world[0] as f32, world[1] as f32, world[2] as f32];
-                            acc.add(spec.linear(cell), i as u64, xyz, views.rgb(i), label);
-                            n += 1;
+                            acc.add_run(&run);
                         });
                         r += end - row;
                     }

@@ -118,6 +118,20 @@ impl GridSpec {
         Some(k)
     }
 
+    /// `cell` for a point known to lie in the box the grid was made for (`for_box`), which every
+    /// point of the fused pass does: there `p - origin >= 0`, so truncation is the floor, and
+    /// rounding is monotonic, so the key is below `dims`. The clamp only keeps a point from
+    /// elsewhere (or NaN) on the grid. Saturating casts cost a few instructions; `floor_i64` more.
+    #[inline(always)]
+    pub fn cell_in_box(&self, p: [f64; 3]) -> [u64; 3] {
+        let d = self.dims.unwrap_or([1; 3]);
+        let axis = |a: usize| {
+            let k = ((p[a] - self.origin[a]) * self.inv_voxel) as u32;
+            u64::from(k).min(d[a] - 1)
+        };
+        [axis(0), axis(1), axis(2)]
+    }
+
     /// The linear key of bounded-grid coordinates from `cell`.
     #[inline(always)]
     pub fn linear(&self, k: [u64; 3]) -> u64 {
@@ -187,6 +201,44 @@ struct Acc {
     rank: u8,
     /// Stream position of the voxel's first point: the output order.
     first: u64,
+}
+
+/// Consecutive points of one voxel, summed before they touch the grid: neighbouring pixels mostly
+/// fall in the same voxel, and the sums are exact (see `Acc`), so adding a run equals adding its
+/// points one by one.
+#[derive(Debug, Clone, Copy)]
+pub struct Run {
+    pub key: u64,
+    /// Stream position of the run's first point.
+    pub first: u64,
+    sum: [f64; 3],
+    rgb: [u32; 3],
+    count: u32,
+    rank: u8,
+}
+
+impl Run {
+    #[inline(always)]
+    pub fn start(key: u64, first: u64) -> Run {
+        Run {
+            key,
+            first,
+            sum: [0.0; 3],
+            rgb: [0; 3],
+            count: 0,
+            rank: 0,
+        }
+    }
+
+    #[inline(always)]
+    pub fn push(&mut self, xyz: [f32; 3], rgb: [u8; 3], label: u8) {
+        for k in 0..3 {
+            self.sum[k] += f64::from(xyz[k]);
+            self.rgb[k] += u32::from(rgb[k]);
+        }
+        self.count += 1;
+        self.rank = self.rank.max(label_rank(label));
+    }
 }
 
 /// Accumulates points into voxels; reusable across frames without reallocating the grid.
@@ -272,16 +324,25 @@ impl VoxelAccumulator {
     /// position `pos`; positions must grow within one accumulator.
     #[inline(always)]
     pub fn add(&mut self, key: u64, pos: u64, xyz: [f32; 3], rgb: [u8; 3], label: u8) {
-        let s = self.slot(key, pos);
+        let mut run = Run::start(key, pos);
+        run.push(xyz, rgb, label);
+        self.add_run(&run);
+    }
+
+    /// Adds a run of points of one voxel (see `Run`).
+    #[inline(always)]
+    pub fn add_run(&mut self, run: &Run) {
+        if run.count == 0 {
+            return;
+        }
+        let s = self.slot(run.key, run.first);
         let a = &mut self.accs[s];
-        a.sum[0] += xyz[0] as f64;
-        a.sum[1] += xyz[1] as f64;
-        a.sum[2] += xyz[2] as f64;
-        a.rgb[0] += rgb[0] as u32;
-        a.rgb[1] += rgb[1] as u32;
-        a.rgb[2] += rgb[2] as u32;
-        a.count += 1;
-        a.rank = a.rank.max(label_rank(label));
+        for k in 0..3 {
+            a.sum[k] += run.sum[k];
+            a.rgb[k] += run.rgb[k];
+        }
+        a.count += run.count;
+        a.rank = a.rank.max(run.rank);
     }
 
     /// Folds another accumulator of the same grid into this one.

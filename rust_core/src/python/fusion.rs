@@ -546,6 +546,18 @@ fn policy_features<'py>(
     Ok((ARGS.rows(py, f, 4)?, flat(py, c.to_vec())))
 }
 
+/// Run only the portable fusion pixel pass (true) or the widest this CPU has (false, the default).
+#[pyfunction]
+fn set_portable_fusion(on: bool) {
+    crate::fusion::simd::set_portable_only(on);
+}
+
+/// The instruction set the fusion pixel pass runs on here: "avx512f", "avx2" or "portable".
+#[pyfunction]
+fn fusion_isa() -> &'static str {
+    crate::fusion::simd::isa().name()
+}
+
 /// Adds the fusion classes, functions and constants to the module.
 pub(super) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("SHAPE_CAPSULE", robot::SHAPE_CAPSULE)?;
@@ -564,5 +576,7 @@ pub(super) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(dbscan_clean, m)?)?;
     m.add_function(wrap_pyfunction!(sample_indices, m)?)?;
     m.add_function(wrap_pyfunction!(policy_features, m)?)?;
+    m.add_function(wrap_pyfunction!(set_portable_fusion, m)?)?;
+    m.add_function(wrap_pyfunction!(fusion_isa, m)?)?;
     Ok(())
 }
