@@ -4,38 +4,44 @@ episodes checked against the serial run's (task outcome, steps, history, final s
 
     python bench/eval_throughput.py [--jobs 2] [--ray HOST:PORT] [--level 1] [--episodes 2] [--seeds 0,1]
 
-Per backend: wall time, episodes per minute, and the overhead per episode = (wall x workers -
-the episodes' own wall time) / episodes: worker-slot time spent outside an episode (start-up,
-scheduling, result transfer). A benchmark, not a test; run it on a quiet machine (the load
+Per backend: wall time and episodes per minute; start-up (until the first result, less that
+episode's own time: starting the workers, their imports and sim context, for Ray the actors);
+episodes per minute from the first result to the last; and the overhead per episode = (wall x
+workers - the episodes' own wall time) / episodes: worker-slot time spent outside an episode
+(start-up, scheduling, result transfer, the tail where a worker waits for the last one). A benchmark, not a test; run it on a quiet machine (the load
 average is printed).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
-import tempfile
 import time
-from pathlib import Path
 
 from gondola_rt.eval.engine import LocalBackend, SerialBackend
-from gondola_rt.eval.run import Outputs, identity, run_suite
+from gondola_rt.eval.run import identity
 from gondola_rt.eval.suite import build_suite, parse_int_list, suite_input
+from gondola_rt.sim.runner import WorkerConfig
 
 
-def _run(name: str, suite, backend, root: Path) -> dict:
-    out = Outputs(root / name)
+def _run(name: str, suite, backend) -> dict:
+    cfg = WorkerConfig(suite.cell_path, suite.cameras, max_steps=suite.max_steps)
+    specs = [u.spec for u in suite.units()]
+    got: dict[int, tuple[float, object]] = {}
     t0 = time.perf_counter()
-    rc = run_suite(suite, backend, out, quiet=True)
+    backend.run(specs, cfg, lambda i, o: got.setdefault(i, (time.perf_counter() - t0, o)))
     wall = time.perf_counter() - t0
-    doc = json.loads(out.results.read_text())
-    eps = doc["episodes"]
-    inside = sum(e["wall_s"] for e in eps)
-    return {"name": name, "rc": rc, "workers": backend.workers, "episodes": len(eps), "wall_s": wall,
-            "per_min": len(eps) / wall * 60, "overhead_s": (wall * backend.workers - inside) / len(eps),
-            "episode_s": inside / len(eps), "ids": [identity(e) for e in eps]}
+    outs = [got[i][1] for i in range(len(specs))]
+    ends = sorted(t for t, _ in got.values())
+    inside = sum(o.wall_s for o in outs)
+    first = min(got.values(), key=lambda x: x[0])
+    n = len(outs)
+    return {"name": name, "workers": backend.workers, "episodes": n, "wall_s": wall, "per_min": n / wall * 60,
+            "startup_s": first[0] - first[1].wall_s,
+            "steady_per_min": (n - 1) / (ends[-1] - ends[0]) * 60 if n > 1 else 0.0,
+            "overhead_s": (wall * backend.workers - inside) / n, "episode_s": inside / n,
+            "errors": sum(o.status == "error" for o in outs), "ids": [identity(o.to_dict()) for o in outs]}
 
 
 def main() -> int:
@@ -53,25 +59,25 @@ def main() -> int:
                                            "max_steps": a.max_steps}))
     print(f"suite: {len(suite.units())} episodes ({len(suite.tasks)} tasks x {suite.episodes} x {len(suite.seeds)} "
           f"seeds), cell {suite.cell}; {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f}", flush=True)
-    root = Path(tempfile.mkdtemp(prefix="eval-bench-"))
-    runs = [_run("serial", suite, SerialBackend(), root)]
+    runs = [_run("serial", suite, SerialBackend())]
     if a.jobs > 1:
-        runs.append(_run(f"local x{a.jobs}", suite, LocalBackend(a.jobs), root))
+        runs.append(_run(f"local x{a.jobs}", suite, LocalBackend(a.jobs)))
     if a.ray:
         from gondola_rt.eval.ray_backend import RayBackend
 
         b = RayBackend(a.ray)
-        runs.append(_run(f"ray x{b.connect() and b.workers}", suite, b, root))
+        runs.append(_run(f"ray x{b.connect() and b.workers}", suite, b))
     print(f"load at the end {os.getloadavg()[0]:.2f}\n")
-    print("| backend | workers | episodes | wall s | episodes/min | s per episode inside | overhead s per episode | "
-          "equal to serial |")
-    print("|---|---:|---:|---:|---:|---:|---:|---|")
+    print("| backend | workers | episodes | wall s | episodes/min | start-up s | episodes/min after the first | "
+          "s per episode inside | overhead s per episode | equal to serial |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---|")
     ok = True
     for r in runs:
         same = r["ids"] == runs[0]["ids"]
-        ok &= same and r["rc"] == 0
+        ok &= same and r["errors"] == 0
         print(f"| {r['name']} | {r['workers']} | {r['episodes']} | {r['wall_s']:.1f} | {r['per_min']:.1f} | "
-              f"{r['episode_s']:.2f} | {r['overhead_s']:.2f} | {'yes' if same else 'NO'} |")
+              f"{r['startup_s']:.1f} | {r['steady_per_min']:.1f} | {r['episode_s']:.2f} | {r['overhead_s']:.2f} | "
+              f"{'yes' if same else 'NO'} |")
     return 0 if ok else 1
 
 
