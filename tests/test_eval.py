@@ -184,12 +184,23 @@ def test_cli_eval_streams_the_log_resumes_and_reports(capsys, tmp_path):
     assert doc["provenance"]["cpu"]["cores"] >= 1 and doc["suite"]["seeds"] == [0, 1]
 
 
+def _closed_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]  # nothing listens there once it is closed
+
+
 def test_cli_eval_option_errors(capsys, tmp_path):
     for argv, message in [
         (["eval"], "the suite has no tasks"),
         (["eval", "--level", "1", "--seeds", "3-1"], "--seeds '3-1': the range 3-1 is empty"),
         (["eval", "--level", "1", "--workers", "2"], "--workers and --cpus-per-worker are for --ray"),
         (["eval", "--level", "1", "--resume", "--overwrite", "--out", str(tmp_path)], "contradict each other"),
+        (["eval", "--level", "1", "--out", str(tmp_path / "r"), "--ray", f"127.0.0.1:{_closed_port()}"],
+         "no Ray head answers there"),
+        (["eval", "--level", "1", "--ray", "auto", "--jobs", "2"], "--jobs is for local worker processes"),
     ]:
         with pytest.raises(SystemExit) as e:
             main(argv)

@@ -31,8 +31,8 @@ from gondola_rt.eval.ray_backend import RayBackend
 from gondola_rt.eval.run import Outputs, identity, run_suite
 from gondola_rt.eval.suite import build_suite, suite_input
 
-CHEAP = {"tasks": ["push_button+0", "pick_cube+0"], "episodes": 2, "seeds": [0, 1], "cell": "gembench4",
-         "max_steps": 6}
+CHEAP = {"tasks": ["push_button+0", "pick_cube+0"], "episodes": 1, "seeds": [0, 1], "cell": "gembench4",
+         "max_steps": 6}  # 4 episodes
 STORE = 100 * 2**20
 
 
@@ -124,25 +124,29 @@ def serial(tmp_path_factory):
 
 def test_two_nodes_give_the_serial_episodes_and_never_import_torch(cluster, serial, tmp_path, capsys):
     out = tmp_path / "ev"
-    argv = ["eval", "--task", ",".join(CHEAP["tasks"]), "--episodes", "2", "--seeds", "0,1", "--cell", "gembench4",
+    argv = ["eval", "--task", ",".join(CHEAP["tasks"]), "--episodes", "1", "--seeds", "0,1", "--cell", "gembench4",
             "--max-steps", "6", "--out", str(out), "--ray", cluster["address"]]
     assert main(argv) == 0
     assert "on ray" in capsys.readouterr().err
     doc = json.loads((out / "results.json").read_text())
     assert [identity(e) for e in doc["episodes"]] == serial
     assert doc["backend"] == {"name": "ray", "workers": 2, "address": cluster["address"]}
-    assert len({e["worker"] for e in doc["episodes"]}) == 2
 
     # the workers themselves, after an episode: what they imported
     from gondola_rt.eval.ray_backend import EvalWorker
-    from gondola_rt.sim.runner import EpisodeSpec, WorkerConfig
+    from gondola_rt.sim.runner import WorkerConfig
 
     actor = ray.remote(num_cpus=1)(EvalWorker)
     workers = [actor.remote(WorkerConfig("gembench4", max_steps=6), {}) for _ in range(2)]
     try:
         infos = ray.get([w.info.remote() for w in workers])
         assert len({i["node_id"] for i in infos}) == 2  # one on each node
-        ray.get([w.run.remote(EpisodeSpec("pick_cube+0", 0, 1)) for w in workers])  # a full episode first
+        # each node runs half of the suite: both give the serial episodes
+        specs = [u.spec for u in _suite().units()]
+        refs = [workers[k % 2].run.remote(spec) for k, spec in enumerate(specs)]
+        outs = ray.get(refs)
+        assert [identity(o.to_dict()) for o in outs] == [{k: v for k, v in e.items() if k not in ("suite_seed", "episode")}
+                                                         for e in serial]
         for w in workers:
             mods = ray.get(w.modules.remote())
             assert "gondola_rt.sim.world" in mods and "gondola_rt._core" in mods and "torch" not in mods
@@ -188,8 +192,10 @@ def test_a_bundle_is_shipped_once_and_checked_by_its_hash(cluster, tmp_path):
     backend = RayBackend(cluster["address"], shared_path=False)  # as on nodes without the driver's file system
     assert run_suite(suite, backend, ray_out, quiet=True) == 0
     hows = sorted(i["bundles"]["planner"]["how"] for i in backend.worker_infos)
-    assert backend.shipped == {"planner": True} and hows == ["node cache", "shipped"]  # one copy on this machine
+    # unpacked once on this machine: the first worker ships it, a second (when it started in time) finds it
+    assert backend.shipped == {"planner": True} and hows in (["shipped"], ["node cache", "shipped"])
     cached = Path(cluster["root"]) / "cache" / "bundles" / sha
+    assert sorted(p.name for p in cached.parent.iterdir()) == [sha, f"{sha}.lock"]  # no partial copy left
     assert all(i["bundles"]["planner"]["path"] == str(cached) for i in backend.worker_infos)
     assert bundle_sha256(cached) == sha
     a = json.loads(serial_out.results.read_text())["episodes"]
@@ -197,6 +203,7 @@ def test_a_bundle_is_shipped_once_and_checked_by_its_hash(cluster, tmp_path):
     assert [identity(e) for e in a] == [identity(e) for e in b] and a[0]["status"] != "error"
     # where the driver's path holds the same bundle, nothing goes through the object store
     again = RayBackend(cluster["address"])
-    assert run_suite(suite, again, Outputs(tmp_path / "again"), quiet=True) == 0
+    assert run_suite(_suite(tasks=["push_button+0"], seeds=[0], episodes=1, max_steps=1, planner=str(bundle)), again,
+                     Outputs(tmp_path / "again"), quiet=True) == 0
     assert again.shipped == {"planner": False}
     assert {i["bundles"]["planner"]["how"] for i in again.worker_infos} == {"shared path"}

@@ -74,6 +74,8 @@ def run(parser: argparse.ArgumentParser, args: argparse.Namespace, argv: Sequenc
         backend = backend_from_args(args)
         out = Outputs(Path(args.eval_out or DEFAULT_OUT))
         check_outputs(out, suite, resume=args.eval_resume, overwrite=args.eval_overwrite)
+        if args.eval_ray:
+            backend.connect()  # an address with no cluster is an option error, before any episode
     except (EvalOptionError, EvalOutputError, RayBackendError) as e:
         parser.error(str(e))
     try:

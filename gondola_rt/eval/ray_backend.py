@@ -162,9 +162,21 @@ class RayBackend:
         self.shared_path = shared_path
         self.shipped: dict[str, bool] = {}  # role -> whether the bundle went through the object store
 
+    def _check_reachable(self) -> None:
+        """HOST:PORT: a TCP connect first, since ray.init waits minutes for a GCS that is not there."""
+        host, sep, port = self.address.rpartition(":")
+        if self.address == "auto" or "://" in self.address or not sep or not port.isdigit():
+            return
+        try:
+            socket.create_connection((host, int(port)), timeout=10).close()
+        except OSError as e:
+            raise RayBackendError(f"--ray {self.address}: no Ray head answers there ({e.strerror or e}); start one "
+                                  "with `ray start --head --port PORT` (docs/eval.md) or give its address") from None
+
     def connect(self) -> Any:
         ray = import_ray()
         if not ray.is_initialized():
+            self._check_reachable()
             try:
                 ray.init(address=self.address, log_to_driver=False, configure_logging=False)
             except (ConnectionError, RuntimeError, ValueError) as e:
