@@ -326,8 +326,10 @@ def _add_data(sub: "argparse._SubParsersAction") -> None:
                    help="successful episodes per variation (the paper: 100; default: %(default)s)")
     b.add_argument("--seed", dest="data_seed", type=int, default=0, metavar="S",
                    help="first scene seed; also seeds the long-horizon pairs (default: %(default)s)")
-    b.add_argument("--cams", dest="data_cams", default="gembench4", metavar="NAME|PATH",
-                   help="camera layout: gembench4, d435x3 or a cell .json (default: %(default)s)")
+    b.add_argument("--cell", dest="data_cams", default="gembench4", metavar="NAME|PATH",
+                   help="the cell whose cameras render the views: gembench4, d435x3 or a cell .json "
+                   "(default: %(default)s)")
+    b.add_argument("--cams", dest="data_cams_count", metavar="NAME|PATH", help=argparse.SUPPRESS)
     b.add_argument("--views", dest="data_views", metavar="A,B", help="render only these cameras of the layout")
     b.add_argument("--max-steps", dest="data_max_steps", type=_positive, default=25, metavar="N",
                    help="loop steps before a demonstration counts as failed (default: %(default)s)")
@@ -335,6 +337,13 @@ def _add_data(sub: "argparse._SubParsersAction") -> None:
                    help="episodes in N worker processes (default: %(default)s)")
     b.add_argument("--long-pairs", dest="data_long_pairs", type=int, metavar="N",
                    help="pseudo long-horizon pairs (default: one per episode)")
+    b.add_argument("--instruction-llm", dest="data_instruction_llm", metavar="URL",
+                   help="an OpenAI-compatible chat-completions endpoint of your own (e.g. http://127.0.0.1:8080/v1) "
+                   "that writes the long-horizon pairs' joint instructions; answers are kept in the dataset folder "
+                   "(a bearer token from the GONDOLA_LLM_API_KEY environment variable when set; default: the "
+                   "template grammar)")
+    b.add_argument("--instruction-llm-model", dest="data_instruction_llm_model", default="default", metavar="NAME",
+                   help="the model name sent to --instruction-llm (default: %(default)s)")
     b.add_argument("--quiet", dest="data_quiet", action="store_true", help="no progress bar")
     v = dsub.add_parser("validate", help="check a dataset folder; one line per problem naming the file and field")
     v.add_argument("data_dir", metavar="DIR")

@@ -244,3 +244,100 @@ def test_an_interrupted_build_resumes_to_the_same_dataset(dataset, tmp_path):
     assert [e.status for e in resumed.episodes] == ["done", "done"]
     assert validate(target) == []
     assert json.loads((target / "manifest.json").read_text()) == json.loads((out / "manifest.json").read_text())
+
+
+class _ChatServer:
+    """A loopback OpenAI-compatible chat-completions endpoint: answers `reply(prompt)` (or fails
+    with `status`), and records each request body."""
+
+    def __init__(self, reply, status: int = 200):
+        import http.server
+        import threading
+
+        self.requests: list[dict] = []
+        outer = self
+
+        class Handler(http.server.BaseHTTPRequestHandler):
+            def do_POST(self):  # noqa: N802
+                body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
+                outer.requests.append({"path": self.path, "body": body, "auth": self.headers.get("Authorization")})
+                data = json.dumps({"choices": [{"message": {"role": "assistant",
+                                                            "content": reply(body["messages"][0]["content"])}}]})
+                self.send_response(status)
+                self.send_header("Content-Type", "application/json")
+                self.end_headers()
+                self.wfile.write(data.encode())
+
+            def log_message(self, *args):
+                pass
+
+        self.httpd = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.url = f"http://127.0.0.1:{self.httpd.server_address[1]}/v1"
+        threading.Thread(target=self.httpd.serve_forever, daemon=True).start()
+
+    def close(self):
+        self.httpd.shutdown()
+        self.httpd.server_close()
+
+
+def _joined(prompt: str) -> str:
+    first = prompt.split("First: ")[1].split("\n")[0].rstrip(".")
+    second = prompt.split("Second: ")[1].split("\n")[0]
+    return f'"Please {first}, and after that {second}"'
+
+
+def test_long_horizon_instructions_from_a_users_llm_are_kept_in_the_folder(dataset, tmp_path, monkeypatch):
+    out, _ = dataset
+    copy = tmp_path / "ds"
+    shutil.copytree(out, copy)
+    templated = {x["id"]: x for x in jsonl(copy / "long_horizon.jsonl")}
+    server = _ChatServer(_joined)
+    monkeypatch.setenv("GONDOLA_LLM_API_KEY", "sk-local")
+    try:
+        build(BuildConfig(str(copy), VARIATIONS, episodes=1, seed=3, instruction_llm=server.url,
+                          instruction_llm_model="tiny-llm"), progress=False)
+    finally:
+        server.close()
+    long = jsonl(copy / "long_horizon.jsonl")
+    pairs = {tuple(x["pair"]) for x in long}
+    assert len(server.requests) == len(pairs) >= 1  # one question per pair, not per line
+    r = server.requests[0]
+    assert r["path"] == "/v1/chat/completions" and r["body"]["model"] == "tiny-llm" and r["auth"] == "Bearer sk-local"
+    for x in long:
+        meta = json.loads((copy / x["pair"][0] / "meta.json").read_text())
+        assert x["instruction"].startswith("Please " + meta["instruction"].rstrip("."))  # the LLM's, quotes stripped
+        assert x["instruction"] != templated[x["id"]]["instruction"]
+        assert x["conversations"][0]["value"] != templated[x["id"]]["conversations"][0]["value"]
+    assert not validate(copy)
+    # the answers stay in the folder: a rebuild with the endpoint gone asks nothing and writes the same lines
+    cache = json.loads((copy / "long_horizon_instructions.json").read_text())
+    assert len(cache) == len(pairs)
+    build(BuildConfig(str(copy), VARIATIONS, episodes=1, seed=3, instruction_llm=server.url), progress=False)
+    assert jsonl(copy / "long_horizon.jsonl") == long
+
+
+def test_a_failing_or_rambling_llm_stops_the_build_naming_the_endpoint(dataset, tmp_path):
+    from gondola_rt.data.build import BuildError
+
+    out, _ = dataset
+    for reply, status, match in ((lambda p: "x", 500, "HTTP 500"), (lambda p: "first\nsecond", 200, "one line"),
+                                 (lambda p: "", 200, "1..300 characters")):
+        copy = tmp_path / f"ds{status}{len(reply(''))}"
+        shutil.copytree(out, copy)
+        server = _ChatServer(reply, status)
+        try:
+            with pytest.raises(BuildError) as e:
+                build(BuildConfig(str(copy), VARIATIONS, episodes=1, seed=3, instruction_llm=server.url),
+                      progress=False)
+        finally:
+            server.close()
+        assert f"{server.url}/chat/completions" in str(e.value) and match in str(e.value), str(e.value)
+
+
+def test_data_build_takes_the_cell_with_cell_and_refuses_a_cell_given_as_cams(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["data", "build", str(tmp_path / "ds"), "--all", "--cams", "gembench4"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "--cams gembench4: the cell is --cell gembench4" in err
+    assert not (tmp_path / "ds").exists()

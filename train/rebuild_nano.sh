@@ -18,8 +18,8 @@ L1=pick_cube+0,push_button+0,put_cube_in_bowl+0,stack_blocks+0,open_drawer+0,sli
 mkdir -p "$WORK"
 
 # 1. data: every training variation, 8 episodes each (seeds 0..); validation: level 1, seeds 5000..
-"$RT" data build "$WORK/data_train" --all --episodes 8 --seed 0 --cams gembench4 --jobs 1 --quiet
-"$RT" data build "$WORK/data_val" --variations "$L1" --episodes 3 --seed 5000 --cams gembench4 --jobs 1 --quiet
+"$RT" data build "$WORK/data_train" --all --episodes 8 --seed 0 --cell gembench4 --jobs 1 --quiet
+"$RT" data build "$WORK/data_val" --variations "$L1" --episodes 3 --seed 5000 --cell gembench4 --jobs 1 --quiet
 
 # 2. training (one CPU thread: on a shared 2-core machine two threads were several times slower).
 # The shipped run had a 44-minute budget (--max-minutes 44), which ended it at step 1616 of the

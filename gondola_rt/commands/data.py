@@ -38,9 +38,13 @@ def build(args: argparse.Namespace) -> int:
 
     variations = _variations(args.data_variations, args.data_all)
     views = tuple(v.strip() for v in args.data_views.split(",") if v.strip()) if args.data_views else None
+    if args.data_cams_count is not None:
+        raise DataOptionError(f"--cams {args.data_cams_count}: the cell is --cell {args.data_cams_count} (--cams is a "
+                              "camera count in gondola-rt; choose the rendered cameras with --views A,B)")
     cfg = BuildConfig(out=args.data_out, variations=variations, episodes=args.data_episodes, seed=args.data_seed,
                       cams=args.data_cams, views=views, max_steps=args.data_max_steps, jobs=args.data_jobs,
-                      long_pairs=args.data_long_pairs)
+                      long_pairs=args.data_long_pairs, instruction_llm=args.data_instruction_llm,
+                      instruction_llm_model=args.data_instruction_llm_model)
     try:
         report = run_build(cfg, progress=not args.data_quiet)
     except BuildError as e:

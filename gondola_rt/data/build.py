@@ -48,6 +48,8 @@ class BuildConfig:
     max_steps: int = 25
     jobs: int = 1
     long_pairs: int | None = None  # None: as many pairs as planning episodes
+    instruction_llm: str | None = None  # an OpenAI-compatible endpoint for the joint instructions
+    instruction_llm_model: str = "default"
 
     def max_attempts(self) -> int:
         return self.episodes + max(2, self.episodes // 4)
@@ -340,8 +342,20 @@ def assemble(cfg: BuildConfig, done: list[EpisodeSummary]) -> dict[str, int]:
     count = len(episodes) if cfg.long_pairs is None else cfg.long_pairs
     pairs = make_pairs(episodes, count, cfg.seed, level4_skeletons()) if count else []
     long_lines = []
+    joiner = cache = None
+    if cfg.instruction_llm and pairs:
+        from gondola_rt.data.llm_join import JoinCache, LlmJoiner, LlmJoinError
+
+        joiner, cache = LlmJoiner(cfg.instruction_llm, cfg.instruction_llm_model), JoinCache(root)
     for i, (a, b, t) in enumerate(pairs):
-        long_lines += pair_lines(i, episodes[a], episodes[b], t)
+        joint = None
+        if joiner is not None:
+            ea, eb = episodes[a]["meta"], episodes[b]["meta"]
+            try:
+                joint = cache.get_or_ask(joiner, ea["rel"], eb["rel"], t, ea["instruction"], eb["instruction"])
+            except LlmJoinError as e:
+                raise BuildError(str(e)) from None
+        long_lines += pair_lines(i, episodes[a], episodes[b], t, joint)
     data = {"planning": planning, "referring": referring, "long_horizon": long_lines}
     for name, lines in data.items():
         _write_lines_atomic(root / f"{name}.jsonl", lines)

@@ -1,8 +1,9 @@
 """Pseudo long-horizon tasks: two demonstrations of different tasks, one after the other.
 
 As the paper builds them: random pairs of different training sequences, concatenated, with one
-joint instruction. The paper asks an LLM for the joint instruction; here it comes from a small
-template grammar (`JOIN_TEMPLATES`, seeded choice), so the data side needs no model:
+joint instruction. The paper asks an LLM for the joint instruction; by default it comes from a small
+template grammar (`JOIN_TEMPLATES`, seeded choice), so the data side needs no model (a user's own
+LLM endpoint can write them instead: `llm_join`):
 
     joint := A ", then " B | A " and then " B | "first " A ", then " B | A "; after that, " B
            | A ", and once that is done, " B | A ", followed by: " B
@@ -109,9 +110,12 @@ def _distinct_pairs(tasks: Sequence[str]) -> int:
     return n * (n - 1) - same
 
 
-def pair_lines(index: int, a: dict[str, Any], b: dict[str, Any], template: int) -> list[dict[str, Any]]:
-    """The lines of one pair; `a`/`b` are episodes with "meta" and their "planning" lines."""
-    joint = joint_instruction(a["meta"]["instruction"], b["meta"]["instruction"], JOIN_TEMPLATES[template])
+def pair_lines(index: int, a: dict[str, Any], b: dict[str, Any], template: int,
+               joint: str | None = None) -> list[dict[str, Any]]:
+    """The lines of one pair; `a`/`b` are episodes with "meta" and their "planning" lines; `joint`:
+    the joint instruction (a user's LLM, `llm_join`), else the pair's template."""
+    if joint is None:
+        joint = joint_instruction(a["meta"]["instruction"], b["meta"]["instruction"], JOIN_TEMPLATES[template])
     done_a = history_of(a["meta"]["plan"])
     lines = []
     for part, src, prefix in (("a", a, []), ("b", b, done_a)):
