@@ -34,6 +34,11 @@ from gondola_rt.eval.suite import build_suite, suite_input
 CHEAP = {"tasks": ["push_button+0", "pick_cube+0"], "episodes": 1, "seeds": [0, 1], "cell": "gembench4",
          "max_steps": 6}  # 4 episodes
 STORE = 100 * 2**20
+LOOPBACK_PATCH = """
+import ray._private.services as _services
+_services.resolve_ip_for_localhost = lambda host: "127.0.0.1" if _services.is_localhost(host) else host
+_services.get_node_ip_address = lambda address=None: "127.0.0.1"
+"""
 
 
 def _free_port() -> int:
@@ -60,6 +65,11 @@ def cluster():
     stub = root / "stub" / "torch"
     stub.mkdir(parents=True)
     (stub / "__init__.py").write_text("STUB = True\n")
+    # Every process of the test cluster stays on loopback: Ray replaces a loopback --node-ip-address
+    # with the host's routable address, so its two resolvers are pinned for the cluster's Python
+    # processes (sitecustomize on their PYTHONPATH) and for this driver.
+    (stub.parent / "sitecustomize.py").write_text(LOOPBACK_PATCH)
+    exec(LOOPBACK_PATCH, {})
     port = _free_port()
     env = {**os.environ, "RAY_AUTH_TOKEN": secrets.token_hex(32), "PYTHONPATH": str(stub.parent),
            "GONDOLA_RT_CACHE": str(root / "cache"), "RAY_USAGE_STATS_ENABLED": "0"}

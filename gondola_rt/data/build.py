@@ -81,13 +81,42 @@ class BuildReport:
 # --- one episode (runs in a worker) ---------------------------------------------------------------
 
 _CTX = None
+_CTX_CAMS: str | None = None
 
 
 def _init_worker(cams: str, threads: int) -> None:
-    global _CTX
+    global _CTX, _CTX_CAMS
     from gondola_rt.sim.runner import SimContext
 
-    _CTX = SimContext(cams, fusion_threads=threads)
+    _CTX, _CTX_CAMS = SimContext(cams, fusion_threads=threads), cams
+
+
+@dataclass(frozen=True)
+class EpisodeWriter:
+    """The build's worker config for the episode engine (`gondola_rt.eval.engine`, the one that
+    schedules `gondola-rt eval` and `--sim --jobs`): each worker process holds one simulator and
+    writes the episodes (variation, seed) it is given; a worker that dies has its episode run again
+    a bounded number of times, then it is an error that a rerun retries."""
+
+    out: str
+    cams: str
+    views: tuple[str, ...] | None
+    max_steps: int
+    fusion_threads: int = 0
+    record_root: str | None = None  # the engine's field; episodes are written under `out`
+
+    def context(self) -> "EpisodeWriter":
+        if _CTX is None or _CTX_CAMS != self.cams:
+            _init_worker(self.cams, self.fusion_threads)
+        return self
+
+    def run(self, spec: tuple[str, int], *, record_root: str | None = None, max_steps: int = 25) -> EpisodeSummary:
+        variation, seed = spec
+        return run_one(self.out, variation, seed, self.views, max_steps)
+
+    def failed(self, spec: tuple[str, int], reason: str, attempts: int) -> EpisodeSummary:
+        variation, seed = spec
+        return EpisodeSummary(variation, seed, "error", episode_dir_name(variation, seed), reason=reason)
 
 
 def _failed_marker(root: Path, rel: str) -> Path:
@@ -210,37 +239,16 @@ def _remove_stale(root: Path) -> None:
 
 
 def _run_jobs(cfg: BuildConfig, todo: list[tuple[str, int]], on_done: Callable[[EpisodeSummary], None]) -> list[EpisodeSummary]:
-    out: list[EpisodeSummary] = []
-    if not todo:
-        return out
-    if cfg.jobs <= 1:
-        global _CTX
-        if _CTX is None:
-            _init_worker(cfg.cams, 0)
-        for v, s in todo:
-            r = run_one(cfg.out, v, s, cfg.views, cfg.max_steps)
-            out.append(r)
-            on_done(r)
-        return out
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from gondola_rt.eval.engine import make_local
 
-    threads = max(1, (os.cpu_count() or 1) // cfg.jobs)
-    with ProcessPoolExecutor(cfg.jobs, mp_context=mp.get_context("spawn"), initializer=_init_worker,
-                             initargs=(cfg.cams, threads)) as pool:
-        futs = {pool.submit(run_one, cfg.out, v, s, cfg.views, cfg.max_steps): (v, s) for v, s in todo}
-        try:
-            for fut in as_completed(futs):
-                v, s = futs[fut]
-                try:
-                    r = fut.result()
-                except Exception as e:  # the worker died (e.g. inside pybullet): not marked, a rerun retries
-                    r = EpisodeSummary(v, s, "error", episode_dir_name(v, s), reason=f"worker failed: {e}")
-                out.append(r)
-                on_done(r)
-        except KeyboardInterrupt:
-            pool.shutdown(wait=False, cancel_futures=True)
-            raise
+    out: list[EpisodeSummary] = []
+
+    def on_result(_: int, r: EpisodeSummary) -> None:
+        out.append(r)
+        on_done(r)
+
+    if todo:
+        make_local(cfg.jobs).run(todo, EpisodeWriter(cfg.out, cfg.cams, cfg.views, cfg.max_steps), on_result)
     return out
 
 
