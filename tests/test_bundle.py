@@ -166,7 +166,7 @@ def test_manifest_missing_a_kv_input(bundle):
 def test_missing_file(bundle):
     (bundle.root / "seg_proj.onnx").unlink()
     msg = _load_err(bundle.root)
-    assert "seg_proj.onnx: missing (listed in manifest.json)" in msg
+    assert "seg_proj.onnx: missing (listed in manifest.json as graphs.seg_proj.file)" in msg
 
 
 @pytest.mark.parametrize("name", ["llm.onnx", "tokenizer.json"])

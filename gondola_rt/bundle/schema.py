@@ -7,6 +7,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
+from gondola_rt.errors import BundleError  # stdlib only; one class, so `except GondolaError` catches it
+
 MANIFEST = "manifest.json"
 FORMAT = "gondola-bundle"
 SUPPORTED_VERSIONS = (2,)
@@ -15,10 +17,6 @@ PLANNER_GRAPHS = ("vision", "embed_tokens", "llm", "seg_proj", "sam2_encoder", "
 REQUIRED_SPECIAL_TOKENS = ("[SEG]", "<p>", "</p>", "<img>", "</img>", "<IMG_CONTEXT>")
 RESAMPLE = ("bicubic",)
 DTYPES = ("float32", "float16", "int64", "int32", "bool")
-
-
-class BundleError(ValueError):
-    """A bundle that cannot be used; the message names the file/field/graph/tensor and why."""
 
 
 @dataclass(frozen=True)

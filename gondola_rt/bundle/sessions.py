@@ -11,6 +11,7 @@ from gondola_rt.bundle.hashing import verify_files
 from gondola_rt.bundle.providers import CPU as CPU_PROVIDER
 from gondola_rt.bundle.providers import ProviderChoice, ProviderReport, check_session_providers, choose_providers
 from gondola_rt.bundle.schema import MANIFEST, BundleError, GraphSpec, Manifest
+from gondola_rt.bundle.tokens import check_special_tokens
 from gondola_rt.bundle.validate import read_manifest
 
 # onnxruntime NodeArg.type -> manifest dtype
@@ -119,6 +120,7 @@ def load_bundle(
     root = Path(path)
     m = read_manifest(root)
     verify_files(root, m)
+    check_special_tokens(root, m)
     wanted = list(m.graphs) if graphs is None else list(graphs)
     for g in wanted:
         if g not in m.graphs:

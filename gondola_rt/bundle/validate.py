@@ -18,6 +18,7 @@ from gondola_rt.bundle.schema import (
     DTYPES, FORMAT, MANIFEST, PLANNER_GRAPHS, PRECISIONS, REQUIRED_SPECIAL_TOKENS, RESAMPLE, SUPPORTED_VERSIONS,
     BundleError, ChatTemplate, Dim, FileRef, GraphSpec, LLMSpec, Manifest, Sam2Spec, TensorSpec, VisionSpec,
 )
+from gondola_rt.bundle.hashing import inside
 from gondola_rt.util.json_fields import field_path, is_int, is_number, type_name
 
 
@@ -105,7 +106,7 @@ def _sha(v: Any, path: str) -> str:
 def _rel_file(v: Any, path: str) -> str:
     s = _str(v, path)
     p = PurePosixPath(s)
-    if p.is_absolute() or ".." in p.parts or "\\" in s:
+    if p.is_absolute() or ".." in p.parts or "\\" in s or any(ord(c) < 32 for c in s):
         raise _err(path, f"expected a file name inside the bundle directory, got {s!r}")
     return s
 
@@ -255,7 +256,7 @@ def read_manifest(bundle: str | Path) -> Manifest:
     root = Path(bundle)
     if not root.is_dir():
         raise BundleError(f"{root}: not a bundle directory ({'a file' if root.exists() else 'does not exist'})")
-    path = root / MANIFEST
+    path = inside(root, MANIFEST, "the manifest")
     if not path.is_file():
         raise BundleError(f"{path}: missing (a bundle directory holds {MANIFEST} and the .onnx files it lists)")
     try:
@@ -301,6 +302,11 @@ def contract_io(m: Manifest) -> dict[str, tuple[list[tuple[str, str, tuple]], li
 
 def check_contract(m: Manifest) -> None:
     """The manifest's declared graph I/O against the contract table."""
+    # the table lists 2 cache inputs per layer: an absurd layer count must not be expanded into it
+    n_in = len(m.graphs["llm"].inputs)
+    if 2 * m.llm.num_layers + 3 != n_in and m.llm.num_layers > n_in:
+        raise _err("llm.num_layers", f"{m.llm.num_layers} layers need {2 * m.llm.num_layers + 3} llm inputs "
+                   f"(3 + a key and a value per layer), graphs.llm.inputs lists {n_in}")
     for gname, (ins, outs) in contract_io(m).items():
         g = m.graphs[gname]
         for role, want, got in (("inputs", ins, g.inputs), ("outputs", outs, g.outputs)):
