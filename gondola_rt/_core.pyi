@@ -167,7 +167,7 @@ def fusion_isa() -> str:
 
 def q4_fast_path() -> bool:
     """Whether the int4 decode kernels (this library's onnxruntime custom ops gondola.cpu::MatMulQ4,
-    DecodeLayerQ4 and DecodeHeadQ4, see gondola_rt/planner/q4_kernel.py) run their AVX-512 VNNI
+    DecodeLayerQ4 and DecodeHeadQ4, see gondola_rt/planner/cpu_kernels/) run their AVX-512 VNNI
     path on this CPU."""
 
 def set_portable_kernels(on: bool) -> None:

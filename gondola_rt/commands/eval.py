@@ -30,7 +30,7 @@ def _ints(text: str | None, what: str) -> list[int] | None:
 
 
 def suite_from_args(args: argparse.Namespace) -> Any:
-    from gondola_rt.commands.options import split_values
+    from gondola_rt.util.options import split_values
     from gondola_rt.eval.suite import SuiteError, build_suite, suite_input
 
     tasks = split_values(args.eval_task) or None

@@ -116,7 +116,7 @@ def _bundle(value: str | None) -> Path | None:
 
 
 def _action_chunk(values: list[str] | None) -> int:
-    from gondola_rt.commands.options import action_chunks, split_values
+    from gondola_rt.util.options import action_chunks, split_values
 
     parts = split_values(values)
     if len(parts) > 1:

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
-from gondola_rt.commands.options import action_chunks, split_values
+from gondola_rt.util.options import action_chunks, split_values
 from gondola_rt.util.suggest import did_you_mean
 
 RESULTS_FORMAT = "gondola-rt-sim-results/2"

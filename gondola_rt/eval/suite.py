@@ -14,12 +14,12 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from gondola_rt.sim.runner import EpisodeSpec
+from gondola_rt.util.options import AC_CHOICES
 from gondola_rt.util.suggest import did_you_mean
 
 SEED_STRIDE = 100_000  # scene seeds of one suite seed: s*STRIDE .. s*STRIDE + episodes - 1
 DEFAULT_EPISODES = 20  # GemBench: 20 episodes per variation and seed
 DEFAULT_SEEDS = (0, 1, 2, 3, 4)  # GemBench: 5 seeds
-AC_CHOICES = (1, 5)
 
 # TOML key -> what it holds (also the keys the options override)
 SUITE_KEYS = {

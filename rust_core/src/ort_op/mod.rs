@@ -1,7 +1,7 @@
 //! The Rust kernels as onnxruntime custom ops in the `gondola.cpu` domain, registered by loading
 //! this library with `SessionOptions.register_custom_ops_library` (onnxruntime calls
 //! `RegisterCustomOps` below). The runtime rewrites an int4 `llm` graph to them on the CPU
-//! execution provider (gondola_rt/planner/q4_kernel.py):
+//! execution provider (gondola_rt/planner/cpu_kernels/):
 //! - `MatMulQ4` (matmul_q4.rs): one `com.microsoft::MatMulNBits` of the supported form;
 //! - `DecodeLayerQ4` and `DecodeHeadQ4` (decode.rs): a whole decoder layer, and the final norm
 //!   + lm_head, for the decode branch's one token.
@@ -50,7 +50,7 @@ pub unsafe extern "C" fn RegisterCustomOps(
     // SAFETY: a non-null table returned by GetApi lives as long as the process.
     let Some(api) = (unsafe { api_ptr.as_ref() }) else {
         // No status can be made without the API. The session then fails on the unknown op; the
-        // Python side checks the onnxruntime version before registering (gondola_rt/planner/q4_kernel.py).
+        // Python side checks the onnxruntime version before registering (gondola_rt/planner/cpu_kernels/).
         eprintln!("gondola.cpu: this onnxruntime does not offer C API version {API_VERSION} (needs onnxruntime >= 1.16)");
         return OrtStatusPtr::default();
     };

@@ -1,4 +1,4 @@
-"""Option values that more than one subcommand reads the same way."""
+"""Option values that several commands and the evaluation suite read the same way."""
 
 from __future__ import annotations
 
