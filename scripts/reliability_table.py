@@ -1,0 +1,98 @@
+"""Write docs/reliability.md's table from the counts the reliability tests leave in
+results/reliability/ (the normal suite's short run) and results/reliability-long/ (a long fuzz run).
+
+    python scripts/reliability_table.py --run             # run the tests (short), then write the table
+    python scripts/reliability_table.py --run --long 20000  # also the fuzz tests at 20000 examples each
+    python scripts/reliability_table.py                   # only rewrite the table from the JSON files
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import subprocess
+import sys
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+SHORT, LONG = ROOT / "results" / "reliability", ROOT / "results" / "reliability-long"
+DOC = ROOT / "docs" / "reliability.md"
+TESTS = ["tests/test_bundle_hostile.py", "tests/test_fuzz_core.py"]
+PANIC_TEST = "tests/test_ort_op_panic.py"
+ROWS = ["bundle_files", "bundle_manifest", "bundle_escape", "bundle_tokenizer", "bundle_hash", "fuzz_backproject",
+        "fuzz_cloud_steps", "fuzz_fuser", "fuzz_ptv3", "fuzz_matmul_q4", "ort_op_panic"]
+BEGIN, END = "<!-- table: scripts/reliability_table.py -->", "<!-- end table -->"
+
+
+def _pytest(files: list[str], env: dict, junit: Path | None = None) -> int:
+    cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *files]
+    if junit is not None:
+        cmd.append(f"--junitxml={junit}")
+    return subprocess.call(cmd, cwd=ROOT, env=env)
+
+
+def run(long_examples: int | None) -> int:
+    env = dict(os.environ, GONDOLA_RELIABILITY_DIR=str(SHORT))
+    SHORT.mkdir(parents=True, exist_ok=True)
+    for d in (SHORT, LONG) if long_examples else (SHORT,):  # a failing test writes no counts: no stale row
+        for p in d.glob("*.json"):
+            p.unlink()
+    rc = _pytest(TESTS, env)
+    junit = SHORT / "ort_op_panic.xml"
+    rc_panic = _pytest([PANIC_TEST], env, junit)
+    suite = ET.parse(junit).getroot()
+    suite = suite if suite.tag == "testsuite" else suite.find("testsuite")
+    n, bad = int(suite.get("tests")), int(suite.get("failures")) + int(suite.get("errors"))
+    (SHORT / "ort_op_panic.json").write_text(json.dumps({
+        "row": "ort_op_panic", "cases": n, "failures": bad, "tried": f"{PANIC_TEST}: a deliberate panic in "
+        "MatMulQ4's kernel creation and in its compute (GONDOLA_TEST_PANIC), and the op without it",
+        "outcome": f"{n - bad} of {n} tests pass: the panic is an onnxruntime error naming the op, and the same "
+        "process runs a normal inference afterwards"}, indent=1) + "\n")
+    if long_examples:
+        envl = dict(os.environ, GONDOLA_RELIABILITY_DIR=str(LONG), GONDOLA_FUZZ_EXAMPLES=str(long_examples))
+        rc = rc or _pytest(["tests/test_fuzz_core.py"], envl)
+    return rc or rc_panic
+
+
+def _load(d: Path) -> dict[str, dict]:
+    return {p.stem: json.loads(p.read_text()) for p in sorted(d.glob("*.json"))} if d.is_dir() else {}
+
+
+def table() -> str:
+    short, long = _load(SHORT), _load(LONG)
+    lines = ["| Row | What was tried | Cases (normal suite) | Cases (long run) | What happened | Failures |",
+             "|---|---|---|---|---|---|"]
+    for row in ROWS:
+        s = short.get(row)
+        if s is None:
+            lines.append(f"| {row} | (no counts: the test failed or was not run) | | | | |")
+            continue
+        lg = long.get(row)
+        long_cases = f"{lg['cases']:,} ({lg['outcome']})" if lg else "—"
+        cell = lambda t: re.sub(r"\s+", " ", str(t)).replace("|", "\\|")  # noqa: E731
+        lines.append(f"| {row} | {cell(s['tried'])} | {s['cases']:,} | {cell(long_cases)} | {cell(s['outcome'])} | "
+                     f"{s['failures'] + (lg['failures'] if lg else 0)} |")
+    return "\n".join(lines)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--run", action="store_true", help="run the reliability tests first")
+    ap.add_argument("--long", type=int, metavar="N", help="with --run: also fuzz N examples per entry point")
+    a = ap.parse_args()
+    rc = run(a.long) if a.run else 0
+    text = DOC.read_text()
+    if BEGIN not in text or END not in text:
+        print(f"{DOC}: no {BEGIN} ... {END} block to fill", file=sys.stderr)
+        return 2
+    head, rest = text.split(BEGIN, 1)
+    DOC.write_text(head + BEGIN + "\n" + table() + "\n" + END + rest.split(END, 1)[1])
+    print(f"wrote {DOC.relative_to(ROOT)}")
+    return rc
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
