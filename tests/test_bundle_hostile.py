@@ -177,7 +177,7 @@ def test_damaged_files_are_bundle_errors(pristine, tmp_path, monkeypatch):
             bad.append((kind, name, outcome, msg[:300]))
     total = sum(counts.values())
     record("bundle_files", tried="each file of the synthetic bundle truncated (4 lengths), bit-flipped (bits 0 "
-           "and 7 at 8 positions), swapped with every other, removed, replaced by a directory", cases=total,
+           "and 7 at up to 8 positions), swapped with every other, removed, replaced by a directory", cases=total,
            outcome=f"BundleError naming the file before any session in "
            f"{total - len(accepted_flips) - len(unread) - len(bad)}; {len(accepted_flips)} manifest bit flips inside "
            f"free-text values load (the manifest has no checksum of itself); {len(unread)} changes to parity.json "
@@ -279,7 +279,7 @@ def test_manifest_fields_deleted_retyped_absurd(pristine, tmp_path, monkeypatch)
            "outside, nested junk)", cases=n,
            outcome=f"BundleError naming manifest.json and a field path before any session in {n - accepted - len(bad)}"
            f" (the mutated section named in {named}); {accepted} load as they should (optional fields deleted, "
-           "free text, dynamic axes renamed)", failures=len(bad))
+           "a value it already had, free text, dynamic axes renamed, positive numbers without an upper bound)", failures=len(bad))
     assert not bad, f"{len(bad)} of {n} cases: {bad[:60]}"
 
 
