@@ -3,6 +3,7 @@ results/reliability/ (the normal suite's short run) and results/reliability-long
 
     python scripts/reliability_table.py --run             # run the tests (short), then write the table
     python scripts/reliability_table.py --run --long 20000  # also the fuzz tests at 20000 examples each
+                                                          # (and the Rust proptest at 20000 cases)
     python scripts/reliability_table.py                   # only rewrite the table from the JSON files
 """
 
@@ -23,7 +24,7 @@ DOC = ROOT / "docs" / "reliability.md"
 TESTS = ["tests/test_bundle_hostile.py", "tests/test_fuzz_core.py"]
 PANIC_TEST = "tests/test_ort_op_panic.py"
 ROWS = ["bundle_files", "bundle_manifest", "bundle_escape", "bundle_tokenizer", "bundle_hash", "fuzz_backproject",
-        "fuzz_cloud_steps", "fuzz_fuser", "fuzz_ptv3", "fuzz_matmul_q4", "ort_op_panic"]
+        "fuzz_cloud_steps", "fuzz_fuser", "fuzz_ptv3", "fuzz_matmul_q4", "fuzz_rust_ptv3", "ort_op_panic"]
 BEGIN, END = "<!-- table: scripts/reliability_table.py -->", "<!-- end table -->"
 
 
@@ -51,10 +52,20 @@ def run(long_examples: int | None) -> int:
         "MatMulQ4's kernel creation and in its compute (GONDOLA_TEST_PANIC), and the op without it",
         "outcome": f"{n - bad} of {n} tests pass: the panic is an onnxruntime error naming the op, and the same "
         "process runs a normal inference afterwards"}, indent=1) + "\n")
+    rc_cargo = _cargo(SHORT, None)
     if long_examples:
         envl = dict(os.environ, GONDOLA_RELIABILITY_DIR=str(LONG), GONDOLA_FUZZ_EXAMPLES=str(long_examples))
         rc = rc or _pytest(["tests/test_fuzz_core.py"], envl)
-    return rc or rc_panic
+        rc_cargo = rc_cargo or _cargo(LONG, long_examples)
+    return rc or rc_panic or rc_cargo
+
+
+def _cargo(out: Path, cases: int | None) -> int:
+    """The proptest harness of the pure-Rust core (a test build; the Python extension is not rebuilt)."""
+    env = dict(os.environ, GONDOLA_RELIABILITY_DIR=str(out))
+    if cases:
+        env["PROPTEST_CASES"] = str(cases)
+    return subprocess.call(["cargo", "test", "--release", "--test", "fuzz_ptv3"], cwd=ROOT / "rust_core", env=env)
 
 
 def _load(d: Path) -> dict[str, dict]:
