@@ -57,7 +57,7 @@ def test_roles_in_seg_order():
 @pytest.mark.parametrize(
     "text,expected",
     [
-        ("grasp <p> red cube </p>[SEG].", ("grasp", "red cube", None)),  # DESIGN.md's form, no article
+        ("grasp <p> red cube </p>[SEG].", ("grasp", "red cube", None)),  # the plan-text contract's form (docs/architecture.md), no article
         ("move grasped object to <p> blue bowl </p>[SEG].", ("move grasped object", None, "blue bowl")),
         ("GRASP THE <p>Red Cube</p>[SEG]", ("grasp", "Red Cube", None)),  # keyword case, no period
         ("  Move the grasped object   to<p>lamp</p> [SEG] . ", ("move grasped object", None, "lamp")),

@@ -4,7 +4,7 @@ Pure functions on robot poses and board detections; the procedure that moves the
 the cameras is `gondola_rt.commands.calibrate` (`gondola-rt calibrate`). OpenCV (>= 4.7, the
 `cv2.aruco.CharucoDetector` API) is imported lazily.
 
-Frames (DESIGN.md): world = the robot base. At capture i the controller reports the TCP pose
+Frames (docs/architecture.md, "Frames"): world = the robot base. At capture i the controller reports the TCP pose
 `base_from_tool_i`; the board is mounted rigidly on the tool (`tool_from_board`, unknown); camera
 c is fixed (`camera_from_base = inv(world_from_camera)`, unknown). The chain
 

@@ -6,7 +6,7 @@ the expected form in the error, e.g.
 
     robot/cell_d435x3.json: cameras[1].world_from_camera must be a rigid 4x4 (got det 0.3)
 
-Conventions (DESIGN.md "Frames"): world = the UR base frame, z up, metres; cameras use OpenCV
+Conventions (docs/architecture.md, "Frames"): world = the UR base frame, z up, metres; cameras use OpenCV
 axes (x right, y down, z forward); `a_from_b` maps points in b to a. `table_height` is the z of
 the physical table top; the fusion drops `z <= table_height + table_margin` (see
 `fusion_table_height`) so depth noise on the table does not survive as obstacle points.
