@@ -42,8 +42,10 @@ fn ptv3_indices_is_ok_or_an_error() {
         (
             prop::collection::vec(0i64..4, n),
             // mostly one patch size per order, as a valid call has
-            prop::collection::vec(prop_oneof![4 => 1usize..64, 1 => Just(0usize), 1 => 64usize..100_000],
-                                  if same { n } else { m }),
+            prop::collection::vec(
+                prop_oneof![4 => 1usize..64, 1 => Just(0usize), 1 => 64usize..100_000],
+                if same { n } else { m },
+            ),
         )
     });
     let strategy = (
@@ -65,16 +67,29 @@ fn ptv3_indices_is_ok_or_an_error() {
         prop_oneof![6 => Just(5usize), 1 => 0usize..12],
         prop_oneof![6 => Just(3usize), 1 => 0usize..12],
     );
-    let config = Config { failure_persistence: None, rng_algorithm: proptest::test_runner::RngAlgorithm::ChaCha,
-                          ..Config::default() };
-    let mut runner = TestRunner::new_with_rng(config.clone(),
-        proptest::test_runner::TestRng::deterministic_rng(config.rng_algorithm));
+    let config = Config {
+        failure_persistence: None,
+        rng_algorithm: proptest::test_runner::RngAlgorithm::ChaCha,
+        ..Config::default()
+    };
+    let mut runner = TestRunner::new_with_rng(
+        config.clone(),
+        proptest::test_runner::TestRng::deterministic_rng(config.rng_algorithm),
+    );
     let (ok, err) = (Cell::new(0usize), Cell::new(0usize));
     runner
         .run(&strategy, |(coord, (orders, patch), grid, stem, kernel)| {
-            let orders: Vec<Order> =
-                orders.iter().enumerate().map(|(s, &o)| Order::from_index(s, o).unwrap()).collect();
-            let params = Ptv3Params { grid_size: grid, patch_size: patch, stem_kernel: stem, kernel };
+            let orders: Vec<Order> = orders
+                .iter()
+                .enumerate()
+                .map(|(s, &o)| Order::from_index(s, o).unwrap())
+                .collect();
+            let params = Ptv3Params {
+                grid_size: grid,
+                patch_size: patch,
+                stem_kernel: stem,
+                kernel,
+            };
             match ptv3_indices(&coord, &orders, &params) {
                 Ok(_) => ok.set(ok.get() + 1),
                 Err(_) => err.set(err.get() + 1),
