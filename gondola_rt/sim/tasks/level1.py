@@ -16,12 +16,11 @@ from gondola_rt.sim.tasks.colors import SEEN_COLORS, object_phrase, rgba
 from gondola_rt.sim.tasks.objects import (
     GRASP_CLEARANCE,
     ButtonLatch,
+    LiftOne,
     Placer,
     add_bowl,
     add_pull_drawer,
     add_target,
-    bottom_z,
-    held_by_gripper,
     inside_xy,
     resting_in,
     resting_on,
@@ -35,7 +34,6 @@ if TYPE_CHECKING:
 CUBE = 0.04  # edge of a pick / put cube
 BLOCK = 0.045  # edge of a stacking block
 SLIDE_BLOCK = 0.05
-LIFT = 0.05  # "lifted": held with its bottom this far above the table (the plan lifts 10 cm)
 
 
 class _L1(Task):
@@ -60,8 +58,9 @@ class _L1(Task):
 
 
 @register
-class PickCube(_L1):
+class PickCube(LiftOne, _L1):
     name = "pick_cube+0"
+    target = "cube"
     instructions = (
         "pick up the {color} cube",
         "pick up the {color} cube and lift it",
@@ -80,14 +79,6 @@ class PickCube(_L1):
         self.table = cell.cell.table_height
         self.obj = self.phrase(cell, "cube", "cube")
 
-    def instruction_fields(self) -> dict[str, str]:
-        return {"color": self.color}
-
-    def plan(self) -> list[PlanStep]:
-        return [PlanStep("grasp", self.obj, object_names=("cube",)), PlanStep("move grasped object up")]
-
-    def success(self, cell: "SimCell") -> bool:
-        return bottom_z(cell, "cube") >= self.table + LIFT and held_by_gripper(cell, "cube")
 
 
 @register

@@ -16,10 +16,9 @@ from gondola_rt.sim.tasks.colors import SEEN_COLORS, UNSEEN_COLORS, object_phras
 from gondola_rt.sim.tasks.novel_objects import add_star, add_toy_car, layout
 from gondola_rt.sim.tasks.objects import (
     GRASP_CLEARANCE,
+    LiftOne,
     Placer,
     add_bowl,
-    bottom_z,
-    held_by_gripper,
     resting_in,
     resting_on,
     touches_robot,
@@ -29,7 +28,6 @@ from gondola_rt.sim.tasks.objects import (
 if TYPE_CHECKING:
     from gondola_rt.sim.world import SimCell
 
-LIFT = 0.05  # "lifted": held with its bottom this far above the table (as level 1; the plan lifts 10 cm)
 CYLINDER_R, CYLINDER_H = 0.022, 0.07
 BLOCK = 0.06  # the block a toy is stacked on
 CUBE = 0.04  # distractor cubes
@@ -67,8 +65,9 @@ class _L2(Task):
 
 
 @register
-class PickCylinder(_L2):
+class PickCylinder(LiftOne, _L2):
     name = "pick_cylinder+0"
+    target = "cylinder"
     instructions = (
         "pick up the {color} cylinder",
         "pick up the {color} cylinder and lift it",
@@ -88,14 +87,6 @@ class PickCylinder(_L2):
         self.add_distractors(cell, place, colors[1:], 1 + int(self.rng.integers(0, 2)))
         self.obj = self.phrase(cell, "cylinder", "cylinder")
 
-    def instruction_fields(self) -> dict[str, str]:
-        return {"color": self.color}
-
-    def plan(self) -> list[PlanStep]:
-        return [PlanStep("grasp", self.obj, object_names=("cylinder",)), PlanStep("move grasped object up")]
-
-    def success(self, cell: "SimCell") -> bool:
-        return bottom_z(cell, "cylinder") >= self.table + LIFT and held_by_gripper(cell, "cylinder")
 
 
 @register

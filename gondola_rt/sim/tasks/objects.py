@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
+from gondola_rt.sim.tasks.base import PlanStep
 from gondola_rt.sim.world import ArticulatedLink, Part
 
 if TYPE_CHECKING:
@@ -271,3 +272,28 @@ class ButtonLatch:
         self._n += 1
         if not self.pressed and self._n % self.every == 0 and self.cell.button_pressed(self.name):
             self.pressed = True
+
+
+# --- the pick-and-lift goal ----------------------------------------------------------------------------
+
+LIFT = 0.05  # "lifted": held with its bottom this far above the table (the plans lift 10 cm)
+
+
+class LiftOne:
+    """The goal that the pick-and-lift tasks share: the body named `target` (its phrase `self.obj`,
+    its colour `self.color` in the instruction) grasped, then held with its bottom LIFT above the
+    table (`self.table`). Listed before the task's base class, so these methods are the task's."""
+
+    target: str
+    obj: str
+    color: str
+    table: float
+
+    def instruction_fields(self) -> dict[str, str]:
+        return {"color": self.color}
+
+    def plan(self) -> list[PlanStep]:
+        return [PlanStep("grasp", self.obj, object_names=(self.target,)), PlanStep("move grasped object up")]
+
+    def success(self, cell: "SimCell") -> bool:
+        return bottom_z(cell, self.target) >= self.table + LIFT and held_by_gripper(cell, self.target)

@@ -27,7 +27,6 @@ from gondola_rt.sim.tasks.base import PlanStep, Task
 from gondola_rt.sim.tasks.colors import object_phrase, rgba
 from gondola_rt.sim.tasks.level1 import (
     CUBE,
-    LIFT,
     OpenDrawer,
     PickCube,
     PushButton,
@@ -39,12 +38,11 @@ from gondola_rt.sim.tasks.level1 import (
 from gondola_rt.sim.tasks.objects import (
     GRASP_CLEARANCE,
     ButtonLatch,
+    LiftOne,
     Placer,
     add_bowl,
     add_pull_drawer,
     add_target,
-    bottom_z,
-    held_by_gripper,
     inside_xy,
     touches_robot,
     yaw_quat,
@@ -413,7 +411,8 @@ class PutCubeOnTargetCubes(_PutCubeOnTarget):
 # --- pick_brick (a training-only task: a cuboid, grasped across its short side) ------------------
 
 
-class _PickBrick(_L1):
+class _PickBrick(LiftOne, _L1):
+    target = "brick"
     instructions = (
         "pick up the {color} brick",
         "lift the {color} brick",
@@ -438,14 +437,6 @@ class _PickBrick(_L1):
                 self.add_cube(cell, f"cube_distractor{i}", c, xy)
         self.obj = self.phrase(cell, "brick", "brick")
 
-    def instruction_fields(self) -> dict[str, str]:
-        return {"color": self.color}
-
-    def plan(self) -> list[PlanStep]:
-        return [PlanStep("grasp", self.obj, object_names=("brick",)), PlanStep("move grasped object up")]
-
-    def success(self, cell: "SimCell") -> bool:
-        return bottom_z(cell, "brick") >= self.table + LIFT and held_by_gripper(cell, "brick")
 
 
 @register_train
