@@ -39,36 +39,14 @@ OBJECT_MM = 40.0
 def emulator():
     import rtde_control  # noqa: F401  (a hard requirement: fail, never skip)
 
-    with emu_mod.fixed_ports_lock(timeout=120.0):
-        emu_mod.wait_ports_free(list(emu_mod.DEFAULT_PORTS.values()), timeout=15.0)
-        proc = emu_mod.URControllerEmulatorProcess(backend="kinematic", cell="d435x3").start()
-        try:
-            yield proc
-        finally:
-            proc.stop()
-
-
-class _TestHung(Exception):
-    pass
+    with emu_mod.started_emulator(cell="d435x3") as proc:
+        yield proc
 
 
 @pytest.fixture
 def emu(emulator):
-    emulator.reset()
-    killer = threading.Timer(TEST_LIMIT_S, lambda: emulator.proc.kill())
-
-    def on_alarm(signum, frame):
-        raise _TestHung(f"the test ran over {TEST_LIMIT_S + 3:.0f} s (the emulator was killed): {emulator.stderr_tail()}")
-
-    old = signal.signal(signal.SIGALRM, on_alarm)
-    signal.setitimer(signal.ITIMER_REAL, TEST_LIMIT_S + 3)
-    killer.start()
-    try:
-        yield emulator
-    finally:
-        signal.setitimer(signal.ITIMER_REAL, 0)
-        signal.signal(signal.SIGALRM, old)
-        killer.cancel()
+    with emu_mod.bounded(emulator, TEST_LIMIT_S) as e:
+        yield e
 
 
 def _scene(i: int) -> tuple[np.ndarray, np.ndarray]:

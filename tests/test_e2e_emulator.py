@@ -12,7 +12,6 @@ SIGALRM fails the test).
 
 from __future__ import annotations
 
-import signal
 import sys
 import threading
 import time
@@ -50,36 +49,14 @@ def _need_clients() -> None:
 @pytest.fixture(scope="module")
 def emulator():
     _need_clients()
-    with emu_mod.fixed_ports_lock(timeout=120.0):
-        emu_mod.wait_ports_free(list(emu_mod.DEFAULT_PORTS.values()), timeout=15.0)
-        proc = emu_mod.URControllerEmulatorProcess(backend="kinematic", cell=CELL).start()
-        try:
-            yield proc
-        finally:
-            proc.stop()
-
-
-class _TestHung(Exception):
-    pass
+    with emu_mod.started_emulator(cell=CELL) as proc:
+        yield proc
 
 
 @pytest.fixture
 def emu(emulator):
-    emulator.reset()
-    killer = threading.Timer(TEST_LIMIT_S, lambda: emulator.proc.kill())
-
-    def on_alarm(signum, frame):
-        raise _TestHung(f"the test ran over {TEST_LIMIT_S + 3:.0f} s (the emulator was killed): {emulator.stderr_tail()}")
-
-    old = signal.signal(signal.SIGALRM, on_alarm)
-    signal.setitimer(signal.ITIMER_REAL, TEST_LIMIT_S + 3)
-    killer.start()
-    try:
-        yield emulator
-    finally:
-        signal.setitimer(signal.ITIMER_REAL, 0)
-        signal.signal(signal.SIGALRM, old)
-        killer.cancel()
+    with emu_mod.bounded(emulator, TEST_LIMIT_S) as e:
+        yield e
 
 
 @pytest.fixture

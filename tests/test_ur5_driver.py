@@ -75,30 +75,11 @@ def emulator_owner():
                 owner.proc.stop()
 
 
-class _TestHung(Exception):
-    pass
-
-
 @pytest.fixture
 def emu(emulator_owner):
     """A reset emulator for each test, and the test's time limit."""
-    proc = emulator_owner.ensure()
-    proc.reset()
-    killer = threading.Timer(TEST_LIMIT_S, emulator_owner.kill)  # unblocks any client call
-
-    def on_alarm(signum, frame):
-        raise _TestHung(f"the test ran over {TEST_LIMIT_S + 3:.0f} s (the emulator was killed): "
-                       f"{emulator_owner.proc.stderr_tail() if emulator_owner.proc else ''}")
-
-    old = signal.signal(signal.SIGALRM, on_alarm)
-    signal.setitimer(signal.ITIMER_REAL, TEST_LIMIT_S + 3)
-    killer.start()
-    try:
+    with emu_mod.bounded(emulator_owner.ensure(), TEST_LIMIT_S) as proc:
         yield proc
-    finally:
-        signal.setitimer(signal.ITIMER_REAL, 0)
-        signal.signal(signal.SIGALRM, old)
-        killer.cancel()
 
 
 @pytest.fixture(scope="module")

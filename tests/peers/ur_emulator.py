@@ -1591,6 +1591,45 @@ def wait_ports_free(ports: Sequence[int], timeout: float = 10.0) -> None:
                 s.close()
 
 
+@contextlib.contextmanager
+def started_emulator(cell: str = "d435x3", backend: str = "kinematic") -> Iterator["URControllerEmulatorProcess"]:
+    """An emulator on the fixed UR ports (taken in turn with other test processes), stopped after."""
+    with fixed_ports_lock(timeout=120.0):
+        wait_ports_free(list(DEFAULT_PORTS.values()), timeout=15.0)
+        proc = URControllerEmulatorProcess(backend=backend, cell=cell).start()
+        try:
+            yield proc
+        finally:
+            proc.stop()
+
+
+class HungTestError(Exception):
+    """A test that ran over its bound (see `bounded`)."""
+
+
+@contextlib.contextmanager
+def bounded(emulator: "URControllerEmulatorProcess", limit_s: float) -> Iterator["URControllerEmulatorProcess"]:
+    """`emulator` reset, with the test bounded: after `limit_s` the emulator is killed (a blocked
+    ur_rtde call then returns), and 3 s later SIGALRM raises HungTestError in the main thread."""
+    import signal
+
+    emulator.reset()
+    killer = threading.Timer(limit_s, lambda: emulator.proc.kill())
+
+    def on_alarm(signum, frame):
+        raise HungTestError(f"the test ran over {limit_s + 3:.0f} s (the emulator was killed): {emulator.stderr_tail()}")
+
+    old = signal.signal(signal.SIGALRM, on_alarm)
+    signal.setitimer(signal.ITIMER_REAL, limit_s + 3)
+    killer.start()
+    try:
+        yield emulator
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)
+        killer.cancel()
+
+
 class URControllerEmulatorProcess:
     """Runs `ur_emulator.py` as a subprocess on loopback and talks to its control channel."""
 
