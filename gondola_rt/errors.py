@@ -1,11 +1,13 @@
 """The exceptions gondola-rt raises, rooted in one `GondolaError`.
 
 `except GondolaError` catches every failure of the runtime's own making; each subclass names the
-part that failed. A class whose part rejects bad input (an array of the wrong shape, a bundle
+part that failed, and the rooms' own classes (`CellOptionError`, `URError`, `SuiteError`, ...)
+derive from these. A class whose part rejects bad input (an array of the wrong shape, a bundle
 with a missing file, a bad option) also subclasses ValueError, and one whose part fails at run
 time (a driver losing its peer) RuntimeError, so code written against the builtin classes keeps
-working. The Rust extension raises these classes too: `gondola_rt._core.FusionError` is
-`FusionError` here.
+working. `DataError` and `EvalError` have failures of both kinds, so they add no builtin class
+themselves and each of their subclasses adds one. The Rust extension raises these classes too:
+`gondola_rt._core.FusionError` is `FusionError` here.
 
 This module imports nothing from the package, so the extension can import it at load time.
 """
@@ -21,6 +23,13 @@ __all__ = [
     "SafetyError",
     "DriverError",
     "KernelError",
+    "CellError",
+    "SimError",
+    "SceneError",
+    "RecordError",
+    "OptionError",
+    "DataError",
+    "EvalError",
 ]
 
 
@@ -56,3 +65,37 @@ class DriverError(GondolaError, RuntimeError):
 
 class KernelError(GondolaError, ValueError):
     """The int4 decode kernels cannot run as asked (a bad kernel option, an unsupported graph)."""
+
+
+class CellError(GondolaError, ValueError):
+    """A cell file that is missing, unreadable or fails validation (the message names the field),
+    or a part of the cell that cannot be used as asked: its URDF, kinematics or calibration."""
+
+
+class SimError(GondolaError, RuntimeError):
+    """The pybullet stand-in failed while running (no free spot for an object, a blocked twin,
+    a read before the first frame)."""
+
+
+class SceneError(GondolaError, ValueError):
+    """A simulated scene, camera rig or task defined wrongly (a part's shape, a camera on no link,
+    a task registered twice); the message names the field."""
+
+
+class RecordError(GondolaError, ValueError):
+    """A recording or results log that cannot be written or read back; the message names the path."""
+
+
+class OptionError(GondolaError, ValueError):
+    """A value given to a command-line option, a setting or an environment variable that cannot be
+    used; the message names it and what is allowed (the CLI turns it into a usage error)."""
+
+
+class DataError(GondolaError):
+    """A training dataset, demonstration or annotation that cannot be built, read or converted;
+    each subclass adds ValueError (bad input) or RuntimeError (a step that failed)."""
+
+
+class EvalError(GondolaError):
+    """An evaluation suite that cannot be run as asked; each subclass adds ValueError (a bad suite,
+    option or output folder) or RuntimeError (a cluster that cannot run it)."""

@@ -1,21 +1,123 @@
-"""gondola_rt.errors: one root, the ValueError/RuntimeError compatibility of each class, and the
-Rust extension raising these classes (not exceptions of its own)."""
+"""gondola_rt.errors: one root, the ValueError/RuntimeError compatibility of each class, every
+exception class of the package under that root, and the Rust extension raising these classes (not
+exceptions of its own)."""
 
 from __future__ import annotations
+
+import ast
+import importlib
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+import gondola_rt
 from gondola_rt import errors
 
-CLASSES = [errors.FusionError, errors.BundleError, errors.PlannerError, errors.PolicyError,
-           errors.SafetyError, errors.DriverError, errors.KernelError]
+# each class of errors.py and the builtin class it also is (None: its subclasses add one)
+BUILTIN = {
+    errors.FusionError: ValueError, errors.BundleError: ValueError, errors.PlannerError: ValueError,
+    errors.PolicyError: ValueError, errors.SafetyError: ValueError, errors.DriverError: RuntimeError,
+    errors.KernelError: ValueError, errors.CellError: ValueError, errors.SimError: RuntimeError,
+    errors.SceneError: ValueError, errors.RecordError: ValueError, errors.OptionError: ValueError,
+    errors.DataError: None, errors.EvalError: None,
+}
+
+# the rooms' own classes and the builtin class callers catch them by
+ROOM_CLASSES = {
+    "gondola_rt.bundle.providers.ProviderError": ValueError,
+    "gondola_rt.policy.lotus.PolicyBundleError": ValueError,
+    "gondola_rt.policy.protocol.GroundingError": RuntimeError,
+    "gondola_rt.planner.cpu_kernels.fuse_decode_layers.NotFusable": ValueError,
+    "gondola_rt.loop.plan_text.PlanParseError": ValueError,
+    "gondola_rt.loop.episode._NoFrame": RuntimeError,
+    "gondola_rt.cell.option.CellOptionError": ValueError,
+    "gondola_rt.cell.calibration.CalibrationError": ValueError,
+    "gondola_rt.cell.kinematics.LineIKError": ValueError,
+    "gondola_rt.cell.robot_shapes.UrdfError": ValueError,
+    "gondola_rt.sim.tasks.objects.PlacementError": RuntimeError,
+    "gondola_rt.sim.twin.TwinBlocked": RuntimeError,
+    "gondola_rt.drivers.realsense.CameraError": RuntimeError,
+    "gondola_rt.drivers.ur5.status.URError": RuntimeError,
+    "gondola_rt.drivers.dashboard.DashboardError": RuntimeError,
+    "gondola_rt.drivers.rg6.RG6Error": RuntimeError,
+    "gondola_rt.data.llm_join.LlmJoinError": RuntimeError,
+    "gondola_rt.data.demo_record.DemoRecordError": RuntimeError,
+    "gondola_rt.data.rle.RLEError": ValueError,
+    "gondola_rt.data.build.BuildError": RuntimeError,
+    "gondola_rt.data.from_demo.DemoConvertError": RuntimeError,
+    "gondola_rt.eval.suite.SuiteError": ValueError,
+    "gondola_rt.eval.ray_backend.RayBackendError": RuntimeError,
+    "gondola_rt.eval.run.EvalOutputError": ValueError,
+    "gondola_rt.util.results_log.ResultsFileError": ValueError,
+    "gondola_rt.commands.calibrate.CalibrateOptionError": ValueError,
+    "gondola_rt.commands.calibrate.CalibrationAborted": RuntimeError,
+    "gondola_rt.commands.robot.RobotOptionError": ValueError,
+    "gondola_rt.commands.robot.RobotNotReady": RuntimeError,
+    "gondola_rt.commands.sim.SimOptionError": ValueError,
+    "gondola_rt.commands.data.DataOptionError": ValueError,
+    "gondola_rt.commands.eval.EvalOptionError": ValueError,
+    "gondola_rt.commands.view.ViewOptionError": ValueError,
+    "gondola_rt.commands.view.ViewError": RuntimeError,
+}
 
 
-@pytest.mark.parametrize("cls", CLASSES, ids=lambda c: c.__name__)
+def _resolve(dotted: str) -> type:
+    module, _, name = dotted.rpartition(".")
+    return getattr(importlib.import_module(module), name)
+
+
+@pytest.mark.parametrize("cls", list(BUILTIN), ids=lambda c: c.__name__)
 def test_every_class_is_a_gondola_error_and_a_builtin_one(cls):
     assert issubclass(cls, errors.GondolaError)
-    assert issubclass(cls, RuntimeError if cls is errors.DriverError else ValueError)
+    builtin = BUILTIN[cls]
+    if builtin is None:
+        assert not issubclass(cls, (ValueError, RuntimeError)), f"{cls.__name__}: its subclasses choose the builtin"
+    else:
+        assert issubclass(cls, builtin)
+        other = RuntimeError if builtin is ValueError else ValueError
+        assert not issubclass(cls, other), f"{cls.__name__} is both a ValueError and a RuntimeError"
+
+
+@pytest.mark.parametrize("dotted", list(ROOM_CLASSES))
+def test_room_classes_keep_the_builtin_class_their_callers_catch(dotted):
+    cls = _resolve(dotted)
+    assert issubclass(cls, errors.GondolaError)
+    assert issubclass(cls, ROOM_CLASSES[dotted])
+
+
+def test_the_cell_and_sim_rooms_raise_the_errors_classes():
+    from gondola_rt.cell import CellError
+    from gondola_rt.sim.world import SimError
+
+    assert CellError is errors.CellError and SimError is errors.SimError
+
+
+def _class_defs() -> list[tuple[str, str, bool]]:
+    """(module, class name, top level?) of every class statement in the package's sources."""
+    root = Path(gondola_rt.__file__).parent
+    out = []
+    for path in sorted(root.rglob("*.py")):
+        rel = path.relative_to(root.parent).with_suffix("")
+        module = ".".join(rel.parts[:-1] if rel.name == "__init__" else rel.parts)
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        top = {id(n) for n in tree.body}
+        out += [(module, n.name, id(n) in top) for n in ast.walk(tree) if isinstance(n, ast.ClassDef)]
+    return out
+
+
+def test_every_exception_class_in_the_package_is_a_gondola_error():
+    defs = _class_defs()
+    found = []
+    for module, name, top in defs:
+        assert top, f"{module}.{name}: a class inside a function or class; define it at module level"
+        obj = getattr(importlib.import_module(module), name)
+        if isinstance(obj, type) and issubclass(obj, BaseException):
+            found.append(f"{module}.{name}")
+            assert issubclass(obj, errors.GondolaError), f"{module}.{name} does not derive from GondolaError"
+    # the scan saw the classes this file names (it would pass vacuously if it read nothing)
+    assert set(ROOM_CLASSES) <= set(found), sorted(set(ROOM_CLASSES) - set(found))
+    assert {f"gondola_rt.errors.{c.__name__}" for c in BUILTIN} <= set(found)
 
 
 def test_core_fusion_error_is_the_errors_class():

@@ -15,6 +15,8 @@ import os
 from dataclasses import dataclass, field
 from typing import Mapping, Sequence
 
+from gondola_rt.errors import BundleError
+
 ENV_VAR = "GONDOLA_EP"
 CPU = "CPUExecutionProvider"
 PREFERRED = ("TensorrtExecutionProvider", "CUDAExecutionProvider", CPU)
@@ -31,7 +33,7 @@ ALIASES = {**{k: ep for k, (ep, _) in DEVICES.items()}, "trt": "TensorrtExecutio
 PACKAGES = {ep: pkg for ep, pkg in DEVICES.values()}
 
 
-class ProviderError(ValueError):
+class ProviderError(BundleError):
     """A requested execution provider that this onnxruntime build does not have, or did not give."""
 
 

@@ -35,10 +35,11 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from gondola_rt.errors import CellError
 from gondola_rt.cell import kinematics as kin
 
 
-class CalibrationError(ValueError):
+class CalibrationError(CellError):
     """The captures cannot give a calibration; the message says what is missing and what to do."""
 
 

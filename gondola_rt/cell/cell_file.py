@@ -25,14 +25,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gondola_rt.cell.kinematics import is_rigid
+from gondola_rt.errors import CellError  # the cell room's root, re-exported as gondola_rt.cell.CellError
 from gondola_rt.util.json_fields import field_path, is_int, is_number
 
 FORMAT = "gondola-rt-cell/1"
 BUILTIN_CELLS = {"d435x3": "cell_d435x3.json", "gembench4": "cell_gembench4.json"}
-
-
-class CellError(ValueError):
-    """A cell file that is missing, unreadable or fails validation; the message names the field."""
 
 
 def robot_dir() -> Path:

@@ -21,6 +21,8 @@ from typing import Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from gondola_rt.errors import CellError
+
 # --- UR5 CB3 Denavit-Hartenberg parameters (ur_description ur5/physical_parameters.yaml) -------
 D1, A2, A3, D4, D5, D6 = 0.089159, -0.425, -0.39225, 0.10915, 0.09465, 0.0823
 DH_D = np.array([D1, 0.0, 0.0, D4, D5, D6])
@@ -265,7 +267,7 @@ def ik(
     return sols[0] if len(sols) else None
 
 
-class LineIKError(ValueError):
+class LineIKError(CellError):
     """A straight TCP line that the arm cannot follow; the message says where and why."""
 
 

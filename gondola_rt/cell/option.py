@@ -6,13 +6,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from gondola_rt.errors import OptionError
 from gondola_rt.cell import BUILTIN_CELLS, Cell, CellError, load_cell
 from gondola_rt.util.suggest import did_you_mean
 
 DEFAULT_CELL = "d435x3"
 
 
-class CellOptionError(ValueError):
+class CellOptionError(OptionError):
     """A --cell or --cams value that cannot be used; the message names the option(s)."""
 
 

@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, Mapping, Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from gondola_rt.errors import CellError
 from gondola_rt.cell.kinematics import JOINT_NAMES
 
 if TYPE_CHECKING:
@@ -30,7 +31,7 @@ SHAPE_BOX = 1
 FINGER_JOINTS = ("left_finger_joint", "right_finger_joint")  # each = gripper width / 2
 
 
-class UrdfError(ValueError):
+class UrdfError(CellError):
     pass
 
 

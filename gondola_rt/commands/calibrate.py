@@ -36,6 +36,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from gondola_rt.errors import DriverError, OptionError
 from gondola_rt.cell import kinematics as kin
 from gondola_rt.cell.calibration import (
     BoardSpec,
@@ -55,11 +56,11 @@ from gondola_rt.interfaces import FrameTimeout
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 
 
-class CalibrateOptionError(ValueError):
+class CalibrateOptionError(OptionError):
     """A bad `calibrate` option; the CLI turns it into a usage error."""
 
 
-class CalibrationAborted(RuntimeError):
+class CalibrationAborted(DriverError):
     """The arm faulted during the capture run (stop, lost connection); nothing was written."""
 
 

@@ -10,8 +10,10 @@ from __future__ import annotations
 import argparse
 import sys
 
+from gondola_rt.errors import OptionError
 
-class DataOptionError(ValueError):
+
+class DataOptionError(OptionError):
     """A bad option value; the CLI turns it into a usage error (exit 2)."""
 
 

@@ -11,10 +11,12 @@ import sys
 from pathlib import Path
 from typing import Any, Sequence
 
+from gondola_rt.errors import OptionError
+
 DEFAULT_OUT = "results/eval"
 
 
-class EvalOptionError(ValueError):
+class EvalOptionError(OptionError):
     """An eval option that cannot be run; the message names it and what is allowed."""
 
 

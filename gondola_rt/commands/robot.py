@@ -31,6 +31,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
+from gondola_rt.errors import DriverError, OptionError
 from gondola_rt.cell import Cell
 
 log = logging.getLogger(__name__)
@@ -46,11 +47,11 @@ NEEDS_BUNDLE = (
 )
 
 
-class RobotOptionError(ValueError):
+class RobotOptionError(OptionError):
     """A bad --robot option; the CLI turns it into a usage error."""
 
 
-class RobotNotReady(RuntimeError):
+class RobotNotReady(DriverError):
     """A device connected but cannot run (e.g. the arm is protective-stopped); the message says why."""
 
 

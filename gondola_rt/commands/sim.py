@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
+from gondola_rt.errors import OptionError
 from gondola_rt.util.options import action_chunks, split_values
 from gondola_rt.util.suggest import did_you_mean
 
@@ -23,7 +24,7 @@ RESULTS_FORMAT = "gondola-rt-sim-results/2"
 DEFAULT_OUT = "results/sim_results.json"
 
 
-class SimOptionError(ValueError):
+class SimOptionError(OptionError):
     """A --sim option that cannot be run; the message names the option and what is allowed."""
 
 

@@ -30,6 +30,7 @@ from typing import Any, Callable, Iterator, Sequence, TextIO
 
 import numpy as np
 
+from gondola_rt.errors import GondolaError, OptionError
 from gondola_rt.record import LABEL_COLORS, RecordedEpisode, RecordedStep, find_episodes, load_episode
 
 EXIT_OK, EXIT_FAILED = 0, 1
@@ -37,11 +38,11 @@ MASK_ALPHA = 0.45
 TEXT_COLOR, FAIL_COLOR, BAND_COLOR = (235, 235, 235), (255, 110, 110), (24, 24, 24)
 
 
-class ViewOptionError(ValueError):
+class ViewOptionError(OptionError):
     """A bad `view` option or a DIR without a recording; the CLI turns it into a usage error."""
 
 
-class ViewError(RuntimeError):
+class ViewError(GondolaError, RuntimeError):
     """An export cannot be written; the message says what to install or change."""
 
 

@@ -24,6 +24,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
+from gondola_rt.errors import DataError
 from gondola_rt.data.records import FORMAT, episode_dir_name, fsync_dir, write_episode
 
 DATASETS = ("planning", "referring", "long_horizon")
@@ -33,7 +34,7 @@ CONFIG = "config.json"
 EPISODE_OPTIONS = ("cams", "views", "max_steps")
 
 
-class BuildError(RuntimeError):
+class BuildError(DataError, RuntimeError):
     pass
 
 

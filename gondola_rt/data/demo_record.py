@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from gondola_rt.errors import DataError
 from gondola_rt.data.keysteps import MIN_MOTION, STOP_VELOCITY, Trajectory
 from gondola_rt.interfaces import FrameTimeout
 
@@ -54,7 +55,7 @@ REST = "rest"  # the sampler's request for a frame
 GRIPPER_SEEN = "gripper_seen"  # the sampler saw an external gripper change
 
 
-class DemoRecordError(RuntimeError):
+class DemoRecordError(DataError, RuntimeError):
     """The demonstration cannot be recorded; the message says what to do."""
 
 

@@ -33,6 +33,7 @@ from typing import Any, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from gondola_rt.errors import DataError
 from gondola_rt.labels import Label
 from gondola_rt.data import rle
 from gondola_rt.data.records import (
@@ -55,7 +56,7 @@ REAL_LEVEL = 0  # not a GemBench level: a demonstration on the user's cell
 REAL_CAMS = "real"
 
 
-class DemoConvertError(RuntimeError):
+class DemoConvertError(DataError, RuntimeError):
     """The demonstration, plan file or annotation file cannot be used; the message says why and what to do."""
 
 

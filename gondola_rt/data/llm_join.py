@@ -19,6 +19,8 @@ import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
 
+from gondola_rt.errors import DataError
+
 JOIN_CACHE = "long_horizon_instructions.json"
 API_KEY_ENV = "GONDOLA_LLM_API_KEY"  # sent as a bearer token when set
 MAX_CHARS = 300
@@ -28,7 +30,7 @@ PROMPT = ("Combine these two robot manipulation instructions into one natural in
           "the combined instruction only, on one line.\nFirst: {a}\nSecond: {b}")
 
 
-class LlmJoinError(RuntimeError):
+class LlmJoinError(DataError, RuntimeError):
     """The instruction endpoint failed or gave an answer that is not one instruction."""
 
 

@@ -14,8 +14,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from gondola_rt.errors import DataError
 
-class RLEError(ValueError):
+
+class RLEError(DataError, ValueError):
     pass
 
 

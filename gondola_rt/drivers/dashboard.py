@@ -20,10 +20,12 @@ import socket
 import threading
 import time
 
+from gondola_rt.errors import DriverError
+
 DASHBOARD_PORT = 29999
 
 
-class DashboardError(RuntimeError):
+class DashboardError(DriverError):
     """The dashboard server cannot be reached, or it refused a command (the reply is in the message)."""
 
 

@@ -33,13 +33,14 @@ from typing import Any, Callable, Protocol, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from gondola_rt.errors import DriverError
 from gondola_rt.cell import CameraSpec, Cell
 from gondola_rt.interfaces import FrameTimeout, Observation
 
 log = logging.getLogger(__name__)
 
 
-class CameraError(RuntimeError):
+class CameraError(DriverError):
     """A camera cannot be found, started or used; the message names it and says what to do."""
 
 

@@ -29,6 +29,7 @@ import time
 from dataclasses import dataclass
 from typing import Any, Callable
 
+from gondola_rt.errors import DriverError
 from gondola_rt.cell import GripperSpec
 
 log = logging.getLogger(__name__)
@@ -56,7 +57,7 @@ RG6_WIDTH_MAX = 1600
 STATUS_BITS = ("busy", "grip_detected", "s1_pushed", "s1_triggered", "s2_pushed", "s2_triggered", "safety_error")
 
 
-class RG6Error(RuntimeError):
+class RG6Error(DriverError):
     """The Compute Box cannot be reached or answered a Modbus request with an error.
 
     `what` says what happened, `fix` (may be empty) what to do; str() is both."""

@@ -31,10 +31,11 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
+from gondola_rt.errors import EvalError
 from gondola_rt.eval.engine import DEFAULT_RETRIES, OnResult
 
 
-class RayBackendError(RuntimeError):
+class RayBackendError(EvalError, RuntimeError):
     """The cluster cannot run the suite (no Ray, no cluster at the address, a worker that cannot be built)."""
 
 

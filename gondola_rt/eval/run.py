@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
+from gondola_rt.errors import EvalError
 from gondola_rt.eval.suite import Suite, Unit
 
 RESULTS_FORMAT = "gondola-rt-eval-results/1"
@@ -20,7 +21,7 @@ RESULTS_FORMAT = "gondola-rt-eval-results/1"
 RUN_FIELDS = ("wall_s", "setup_ms", "stage_ms", "worker", "attempts", "record_dir", "providers")
 
 
-class EvalOutputError(ValueError):
+class EvalOutputError(EvalError, ValueError):
     """An output folder that cannot be used as asked; the message names it and what to do."""
 
 

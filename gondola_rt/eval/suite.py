@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
+from gondola_rt.errors import EvalError
 from gondola_rt.sim.runner import EpisodeSpec
 from gondola_rt.util.options import AC_CHOICES
 from gondola_rt.util.suggest import did_you_mean
@@ -37,7 +38,7 @@ SUITE_KEYS = {
 }
 
 
-class SuiteError(ValueError):
+class SuiteError(EvalError, ValueError):
     """A suite that cannot be run; the message names the file or option, the field and what is allowed."""
 
 

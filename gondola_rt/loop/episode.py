@@ -19,6 +19,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from gondola_rt.errors import DriverError
 from gondola_rt.labels import Label
 from gondola_rt.interfaces import Arm, Cameras, FrameTimeout, Gripper, KeyPoses, Observation, Plan, Planner, Policy
 from gondola_rt.loop.plan_text import ACTIONS, PlanParseError, validate_slots
@@ -143,7 +144,7 @@ def _check_cloud(plan: Plan, cloud: Any, labels: NDArray[np.uint8]) -> None:
             )
 
 
-class _NoFrame(RuntimeError):
+class _NoFrame(DriverError):
     """A camera timed out; handled like a failed planning attempt (retry, then safe stop)."""
 
 

@@ -27,6 +27,7 @@ import re
 from dataclasses import dataclass
 from typing import Iterable, Sequence
 
+from gondola_rt.errors import PlannerError
 from gondola_rt.labels import Label
 
 SEG_TOKEN = "[SEG]"
@@ -61,7 +62,7 @@ _HEADS: dict[str, tuple[str, ...]] = {
 _SPECIAL = (P_OPEN, P_CLOSE)
 
 
-class PlanParseError(ValueError):
+class PlanParseError(PlannerError):
     """A plan text that does not follow the grammar; `pos` is the 0-based column (or None)."""
 
     def __init__(self, message: str, text: str, pos: int | None = None) -> None:

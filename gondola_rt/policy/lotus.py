@@ -24,6 +24,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from gondola_rt.errors import BundleError, PolicyError
 from gondola_rt.labels import Label
 from gondola_rt.bundle import FORMAT, MANIFEST, session_options, sha256_file
 from gondola_rt.interfaces import KeyPoses
@@ -42,7 +43,7 @@ NEEDS: dict[str, tuple[int, ...]] = {
 LABEL_NAMES = {Label.OBJECT: "object (label 2)", Label.LOCATION: "target location (label 3)"}
 
 
-class PolicyBundleError(ValueError):
+class PolicyBundleError(PolicyError, BundleError):
     """The bundle has no usable policy; the message names the file or manifest field."""
 
 

@@ -5,8 +5,10 @@ from __future__ import annotations
 
 from typing import Protocol, runtime_checkable
 
+from gondola_rt.errors import GondolaError
 
-class GroundingError(RuntimeError):
+
+class GroundingError(GondolaError, RuntimeError):
     """The cloud has no (or too few) points with the label an action needs."""
 
 

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from gondola_rt.errors import SimError
 from gondola_rt.sim.arm import SimArm
 from gondola_rt.sim.gripper import SimGripper
 from gondola_rt.sim.world import SimCell
@@ -37,7 +38,7 @@ from gondola_rt.sim.world import SimCell
 log = logging.getLogger(__name__)
 
 
-class TwinBlocked(RuntimeError):
+class TwinBlocked(SimError):
     """The simulated arm fell too far behind the controller's joints: something blocks it in the sim."""
 
 

@@ -19,6 +19,7 @@ from typing import Any, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from gondola_rt.errors import SimError
 from gondola_rt.cell import Cell
 from gondola_rt.cell.kinematics import JOINT_NAMES
 from gondola_rt.cell.robot_shapes import FINGER_JOINTS, RobotPoser, parse_urdf, robot_shapes
@@ -38,10 +39,6 @@ def _pybullet():
     except ImportError as e:  # pragma: no cover - depends on the install
         raise ImportError("the pybullet stand-in needs pybullet: pip install 'gondola-rt[sim]'") from e
     return pybullet
-
-
-class SimError(RuntimeError):
-    pass
 
 
 @dataclass(frozen=True)

@@ -15,10 +15,12 @@ import tempfile
 from pathlib import Path
 from typing import Any, Iterator, Mapping
 
+from gondola_rt.errors import RecordError
+
 LOG_FORMAT = "gondola-rt-episodes/1"
 
 
-class ResultsFileError(ValueError):
+class ResultsFileError(RecordError):
     """A results file or log that cannot be written or resumed; the message names the path."""
 
 

@@ -6,6 +6,8 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+from gondola_rt.errors import DriverError
+
 DASHBOARD_PORT, RTDE_PORT, SCRIPT_PORT = 29999, 30004, 30003  # fixed by ur_rtde
 ROBOT_MODES = {-1: "NO_CONTROLLER", 0: "DISCONNECTED", 1: "CONFIRM_SAFETY", 2: "BOOTING", 3: "POWER_OFF",
                4: "POWER_ON", 5: "IDLE", 6: "BACKDRIVE", 7: "RUNNING", 8: "UPDATING_FIRMWARE"}
@@ -21,7 +23,7 @@ ESTOP_MODES = {6, 7}
 STOP_MODES = {3, 5, 6, 7, 8, 9, 12, 13}
 
 
-class URError(RuntimeError):
+class URError(DriverError):
     """Base class of the UR5 driver's errors."""
 
 

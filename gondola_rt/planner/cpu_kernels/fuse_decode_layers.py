@@ -18,6 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+from gondola_rt.errors import KernelError
 from gondola_rt.planner.cpu_kernels.matmul_q4 import DOMAIN, float_initializers, node_attrs, supported
 
 LAYER_OP, HEAD_OP = "DecodeLayerQ4", "DecodeHeadQ4"
@@ -25,7 +26,7 @@ DECODE_BRANCH = "decode"  # export/quantize.py's name for the one-position branc
 ROLES = ("q", "k", "v", "o", "gate", "up", "down")
 
 
-class NotFusable(ValueError):
+class NotFusable(KernelError):
     """The decode branch is not of the form the fused ops compute; says where it differs."""
 
 

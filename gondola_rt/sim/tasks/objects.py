@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
+from gondola_rt.errors import SimError
 from gondola_rt.sim.tasks.base import PlanStep
 from gondola_rt.sim.world import ArticulatedLink, Part
 
@@ -33,7 +34,7 @@ def yaw_quat(yaw: float) -> tuple[float, float, float, float]:
     return (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
 
 
-class PlacementError(RuntimeError):
+class PlacementError(SimError):
     """No free spot was found for an object (the scene is too crowded for the region)."""
 
 
