@@ -29,6 +29,7 @@ __all__ = [
     "RecordError",
     "OptionError",
     "DataError",
+    "DatasetError",
     "EvalError",
 ]
 
@@ -94,6 +95,11 @@ class OptionError(GondolaError, ValueError):
 class DataError(GondolaError):
     """A training dataset, demonstration or annotation that cannot be built, read or converted;
     each subclass adds ValueError (bad input) or RuntimeError (a step that failed)."""
+
+
+class DatasetError(DataError, ValueError):
+    """A demonstration, trajectory, annotation or dataset file that does not hold what it should;
+    the message names the file or field."""
 
 
 class EvalError(GondolaError):

@@ -12,6 +12,8 @@ from typing import Protocol, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from gondola_rt.errors import PolicyError
+
 
 @dataclass(frozen=True)
 class Observation:
@@ -117,7 +119,7 @@ class KeyPoses:
     def __post_init__(self) -> None:
         p = np.asarray(self.poses)
         if p.ndim != 2 or p.shape[1] != 9 or not 1 <= p.shape[0] <= 5:
-            raise ValueError(f"KeyPoses.poses must be (T,9) with 1<=T<=5, got {p.shape}")
+            raise PolicyError(f"KeyPoses.poses must be (T,9) with 1<=T<=5, got {p.shape}")
 
 
 class Policy(Protocol):

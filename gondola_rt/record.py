@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from gondola_rt.errors import RecordError
 from gondola_rt.labels import Label
 from gondola_rt.util.fields import field_of
 
@@ -86,7 +87,7 @@ class EpisodeRecorder:
 
     def _line(self, obj: dict[str, Any]) -> None:
         if self._file.closed:
-            raise ValueError(f"recorder for {self.directory} is closed")
+            raise RecordError(f"recorder for {self.directory} is closed")
         self._file.write(json.dumps(obj, default=_jsonable) + "\n")
         self._file.flush()
         os.fsync(self._file.fileno())
@@ -247,7 +248,7 @@ def load_episode(directory: str | os.PathLike) -> RecordedEpisode:
             if n >= len(lines) - 2:  # only the last line may be torn
                 ep.truncated = True
                 break
-            raise ValueError(f"{path}:{n + 1}: not JSON ({e})") from None
+            raise RecordError(f"{path}:{n + 1}: not JSON ({e})") from None
         kind = obj.get("type")
         if kind == "begin":
             ep.begin = obj
@@ -258,7 +259,7 @@ def load_episode(directory: str | os.PathLike) -> RecordedEpisode:
         elif kind == "end":
             ep.end = obj
         else:
-            raise ValueError(f"{path}:{n + 1}: unknown record type {kind!r}")
+            raise RecordError(f"{path}:{n + 1}: unknown record type {kind!r}")
     return ep
 
 

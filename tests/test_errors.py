@@ -149,3 +149,42 @@ def test_wrong_python_type_stays_a_type_error():
 
     with pytest.raises(TypeError, match="orders"):
         _core.ptv3_indices(np.zeros((4, 3), np.float32), "z", [16])
+
+
+# raise sites that still raise a builtin class: the drivers' constructor argument checks
+BUILTIN_RAISES_ALLOWED = {"gondola_rt/drivers/realsense.py": 3, "gondola_rt/drivers/rg6.py": 2}
+
+
+def test_library_code_raises_the_rooms_classes_not_bare_builtins():
+    root = Path(gondola_rt.__file__).parent
+    found: dict[str, list[int]] = {}
+    for path in sorted(root.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            exc = node.exc if isinstance(node, ast.Raise) else None
+            call = exc.func if isinstance(exc, ast.Call) else exc
+            if isinstance(call, ast.Name) and call.id in ("ValueError", "RuntimeError", "Exception"):
+                found.setdefault(path.relative_to(root.parent).as_posix(), []).append(node.lineno)
+    over = {f: lines for f, lines in found.items() if len(lines) > BUILTIN_RAISES_ALLOWED.get(f, 0)}
+    assert not over, f"raise a class of gondola_rt.errors (or a room's subclass) instead, at {over}"
+
+
+def test_each_layer_raises_its_class():
+    from gondola_rt.cell import kinematics
+    from gondola_rt.fusion.fuse import FusionParams
+    from gondola_rt.interfaces import KeyPoses
+    from gondola_rt.loop.plan_text import parse_plan
+    from gondola_rt.util.counts import check_count
+    from gondola_rt.util.options import action_chunks
+
+    cases = [
+        (lambda: KeyPoses(np.zeros((0, 9))), errors.PolicyError, "KeyPoses.poses"),
+        (lambda: kinematics.flange_from_joints(np.zeros(5)), errors.CellError, r"shape \(6,\)"),
+        (lambda: check_count("--jobs", -1), errors.OptionError, "--jobs"),
+        (lambda: FusionParams((0, 0, 0), (1, 1, 1), 0.0, num_threads=-1), errors.FusionError, "num_threads"),
+        (lambda: parse_plan("fly away."), errors.PlannerError, "fly away"),
+        (lambda: action_chunks(["3"]), errors.OptionError, "--ac '3'"),
+    ]
+    for call, cls, match in cases:
+        with pytest.raises(cls, match=match) as info:
+            call()
+        assert isinstance(info.value, ValueError)  # as before, for callers that catch the builtin

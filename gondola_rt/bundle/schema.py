@@ -31,9 +31,9 @@ class ChatTemplate:
 
     def __post_init__(self) -> None:
         if "{input}" not in self.instruction:
-            raise ValueError(f"chat template {self.name!r}: 'instruction' must contain '{{input}}', got {self.instruction!r}")
+            raise BundleError(f"chat template {self.name!r}: 'instruction' must contain '{{input}}', got {self.instruction!r}")
         if not self.stop_words:
-            raise ValueError(f"chat template {self.name!r}: 'stop_words' is empty")
+            raise BundleError(f"chat template {self.name!r}: 'stop_words' is empty")
 
     def wrap(self, user_text: str) -> str:
         # str.replace, not format: the template text may hold other braces ({round}, {bot_name}).

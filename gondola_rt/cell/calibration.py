@@ -35,7 +35,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from gondola_rt.errors import CellError
+from gondola_rt.errors import CellError, OptionError
 from gondola_rt.cell import kinematics as kin
 
 
@@ -69,11 +69,11 @@ class BoardSpec:
 
     def __post_init__(self) -> None:
         if self.squares_x < 3 or self.squares_y < 3:
-            raise ValueError(f"a ChArUco board needs >= 3x3 squares (got {self.squares_x}x{self.squares_y})")
+            raise CellError(f"a ChArUco board needs >= 3x3 squares (got {self.squares_x}x{self.squares_y})")
         if not 0 < self.marker < self.square:
-            raise ValueError(f"the marker ({self.marker} m) must be smaller than the square ({self.square} m) and > 0")
+            raise CellError(f"the marker ({self.marker} m) must be smaller than the square ({self.square} m) and > 0")
         if not self.dictionary.startswith("DICT_"):
-            raise ValueError(f"dictionary must be a cv2.aruco name such as DICT_5X5_100 (got {self.dictionary!r})")
+            raise CellError(f"dictionary must be a cv2.aruco name such as DICT_5X5_100 (got {self.dictionary!r})")
 
     @classmethod
     def parse(cls, squares: str, square_mm: float, marker_mm: float, dictionary: str) -> "BoardSpec":
@@ -81,7 +81,7 @@ class BoardSpec:
         try:
             sx, sy = (int(v) for v in squares.lower().split("x"))
         except ValueError:
-            raise ValueError(f"--board {squares!r}: expected squares as COLSxROWS, e.g. 7x5") from None
+            raise OptionError(f"--board {squares!r}: expected squares as COLSxROWS, e.g. 7x5") from None
         return cls(sx, sy, square_mm / 1000.0, marker_mm / 1000.0, dictionary)
 
     @property
@@ -107,7 +107,7 @@ class BoardSpec:
         cv2 = _cv2()
         d = getattr(cv2.aruco, self.dictionary, None)
         if d is None:
-            raise ValueError(f"cv2.aruco has no dictionary {self.dictionary!r}")
+            raise CellError(f"cv2.aruco has no dictionary {self.dictionary!r}")
         return cv2.aruco.CharucoBoard((self.squares_x, self.squares_y), self.square, self.marker,
                                       cv2.aruco.getPredefinedDictionary(d))
 
@@ -143,7 +143,7 @@ class Detection:
     def __post_init__(self) -> None:
         ids, pts = np.asarray(self.ids).ravel(), np.asarray(self.points, dtype=np.float64).reshape(-1, 2)
         if len(ids) != len(pts):
-            raise ValueError(f"Detection: {len(ids)} ids but {len(pts)} points")
+            raise CellError(f"Detection: {len(ids)} ids but {len(pts)} points")
         object.__setattr__(self, "ids", ids.astype(np.int64))
         object.__setattr__(self, "points", pts)
 

@@ -235,11 +235,11 @@ def world_from_camera_look_at(
     eye_a, tgt = np.asarray(eye, dtype=np.float64), np.asarray(target, dtype=np.float64)
     z = tgt - eye_a
     if np.linalg.norm(z) < 1e-9:
-        raise ValueError("look-at needs eye != target")
+        raise CellError("look-at needs eye != target")
     z /= np.linalg.norm(z)
     x = np.cross(z, np.asarray(up, dtype=np.float64))
     if np.linalg.norm(x) < 1e-6:
-        raise ValueError(f"look-at up {list(up)} is parallel to the viewing direction; pick another up")
+        raise CellError(f"look-at up {list(up)} is parallel to the viewing direction; pick another up")
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
     t = np.eye(4)

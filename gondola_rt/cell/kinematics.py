@@ -92,7 +92,7 @@ def _dh(i: int, q: float) -> NDArray[np.float64]:
 def _check_joints(q: ArrayLike) -> NDArray[np.float64]:
     q = np.asarray(q, dtype=np.float64)
     if q.shape != (6,):
-        raise ValueError(f"UR5 joints must have shape (6,), got {q.shape}")
+        raise CellError(f"UR5 joints must have shape (6,), got {q.shape}")
     return q
 
 
@@ -317,7 +317,7 @@ def quat_normalize(q: ArrayLike) -> NDArray[np.float64]:
     q = np.asarray(q, dtype=np.float64)
     n = np.linalg.norm(q)
     if q.shape != (4,) or not n > 0:
-        raise ValueError(f"quaternion must be a non-zero (4,) xyzw, got {q!r}")
+        raise CellError(f"quaternion must be a non-zero (4,) xyzw, got {q!r}")
     return q / n
 
 
@@ -421,7 +421,7 @@ def matrix_from_pose(pose: ArrayLike) -> NDArray[np.float64]:
     """4x4 from [x y z qx qy qz qw]."""
     p = np.asarray(pose, dtype=np.float64)
     if p.shape != (7,):
-        raise ValueError(f"pose must be [x y z qx qy qz qw] (7,), got shape {p.shape}")
+        raise CellError(f"pose must be [x y z qx qy qz qw] (7,), got shape {p.shape}")
     t = np.eye(4)
     t[:3, :3] = matrix_from_quat(p[3:])
     t[:3, 3] = p[:3]
@@ -443,7 +443,7 @@ def ur_pose_from_matrix(t: ArrayLike) -> NDArray[np.float64]:
 def matrix_from_ur_pose(pose: Sequence[float] | NDArray[np.float64]) -> NDArray[np.float64]:
     p = np.asarray(pose, dtype=np.float64)
     if p.shape != (6,):
-        raise ValueError(f"UR pose must be [x y z rx ry rz] (6,), got shape {p.shape}")
+        raise CellError(f"UR pose must be [x y z rx ry rz] (6,), got shape {p.shape}")
     t = np.eye(4)
     t[:3, :3] = matrix_from_rotvec(p[3:])
     t[:3, 3] = p[:3]

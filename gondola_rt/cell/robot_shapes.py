@@ -331,7 +331,7 @@ class RobotPoser:
     def joint_values(self, joints: ArrayLike, gripper_width: float) -> dict[str, float]:
         q = np.asarray(joints, dtype=np.float64)
         if q.shape != (6,):
-            raise ValueError(f"joints must have shape (6,), got {q.shape}")
+            raise CellError(f"joints must have shape (6,), got {q.shape}")
         vals = {n: float(v) for n, v in zip(JOINT_NAMES, q)}
         for n in FINGER_JOINTS:
             vals[n] = float(gripper_width) / 2.0

@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from gondola_rt.errors import DataError
+from gondola_rt.errors import DataError, DatasetError
 from gondola_rt.data.keysteps import MIN_MOTION, STOP_VELOCITY, Trajectory
 from gondola_rt.interfaces import FrameTimeout
 
@@ -141,9 +141,9 @@ def load_trajectory(directory: str | os.PathLike) -> DenseTrajectory:
         except json.JSONDecodeError as e:
             if n >= len(lines) - 2:
                 break
-            raise ValueError(f"{path}:{n + 1}: not JSON ({e})") from None
+            raise DatasetError(f"{path}:{n + 1}: not JSON ({e})") from None
     if not rows:
-        raise ValueError(f"{path}: no samples")
+        raise DatasetError(f"{path}: no samples")
     try:
         t = np.array([r["t"] for r in rows], np.float64)
         q = np.array([r["q"] for r in rows], np.float64).reshape(len(rows), 6)
@@ -152,7 +152,7 @@ def load_trajectory(directory: str | os.PathLike) -> DenseTrajectory:
         g = np.array([r["open"] for r in rows], bool)
         w = np.array([np.nan if r.get("width") is None else r["width"] for r in rows], np.float64)
     except (KeyError, ValueError, TypeError) as e:
-        raise ValueError(f"{path}: a sample lacks t, q (6), qd (6), tcp (7) or open ({e})") from None
+        raise DatasetError(f"{path}: a sample lacks t, q (6), qd (6), tcp (7) or open ({e})") from None
     return DenseTrajectory(Trajectory(t, q, qd, g), tcp, w)
 
 

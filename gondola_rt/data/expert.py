@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from gondola_rt.errors import DatasetError
 from gondola_rt.data.keysteps import Trajectory, TrajectoryLogger, detect_keysteps
 from gondola_rt.sim.tasks.colors import COLORS, clean_name, nearest_color
 
@@ -89,7 +90,7 @@ def object_name(raw: str) -> str:
     'drawer/handle' -> 'drawer handle', 'cube_distractor2' -> 'cube'."""
     words = [w for w in clean_name(raw).split() if w not in ROLE_WORDS]
     if not words:
-        raise ValueError(f"object name {raw!r} has nothing left after cleaning")
+        raise DatasetError(f"object name {raw!r} has nothing left after cleaning")
     return " ".join(words)
 
 

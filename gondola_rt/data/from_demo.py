@@ -33,7 +33,7 @@ from typing import Any, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from gondola_rt.errors import DataError
+from gondola_rt.errors import DataError, DatasetError
 from gondola_rt.labels import Label
 from gondola_rt.data import rle
 from gondola_rt.data.records import (
@@ -232,7 +232,7 @@ def _box_mask(box: Any, h: int, w: int) -> NDArray[np.bool_]:
 def _uncompressed_rle(seg: dict[str, Any], h: int, w: int) -> NDArray[np.bool_]:
     counts = np.asarray(seg["counts"], np.int64)
     if counts.sum() != h * w:
-        raise ValueError(f"uncompressed RLE runs cover {int(counts.sum())} pixels, the image has {h * w}")
+        raise rle.RLEError(f"uncompressed RLE runs cover {int(counts.sum())} pixels, the image has {h * w}")
     vals = np.zeros(len(counts), bool)
     vals[1::2] = True
     return np.repeat(vals, counts).reshape(w, h).T  # column-major, as COCO
@@ -285,7 +285,7 @@ def load_annotations(path: str, views: Sequence[str], num_frames: int, size: tup
             elif a.get("bbox") is not None:
                 m = _box_mask(a["bbox"], h, w)
             else:
-                raise ValueError("no 'segmentation' (RLE or polygons) and no 'bbox'")
+                raise DatasetError("no 'segmentation' (RLE or polygons) and no 'bbox'")
         except (ValueError, TypeError, KeyError, rle.RLEError) as e:
             raise DemoConvertError(f"{where}.segmentation: {e}") from None
         if m.shape != (h, w):

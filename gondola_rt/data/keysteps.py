@@ -21,6 +21,8 @@ from typing import TYPE_CHECKING, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from gondola_rt.errors import DatasetError
+
 if TYPE_CHECKING:
     from gondola_rt.sim.world import SimCell
 
@@ -44,7 +46,7 @@ class Trajectory:
         for name in ("joints", "joint_velocities", "gripper_open"):
             a = getattr(self, name)
             if len(a) != n:
-                raise ValueError(f"Trajectory.{name} has {len(a)} frames, time has {n}")
+                raise DatasetError(f"Trajectory.{name} has {len(a)} frames, time has {n}")
 
     def __len__(self) -> int:
         return len(self.time)
@@ -83,7 +85,7 @@ def keysteps_at_rest(joints: NDArray[np.floating], gripper_open: Sequence[bool],
     q = np.asarray(joints, np.float64)
     g = np.asarray(gripper_open, bool)
     if len(q) != len(g):
-        raise ValueError(f"keysteps_at_rest: {len(q)} joint frames but {len(g)} gripper states")
+        raise DatasetError(f"keysteps_at_rest: {len(q)} joint frames but {len(g)} gripper states")
     if len(q) == 0:
         return []
     keys = [0]
@@ -106,8 +108,8 @@ def keysteps_of_recording(directory: str | os.PathLike, min_motion: float = MIN_
     for st in ep.steps:
         a = st.arrays()
         if "joints" not in a:
-            raise ValueError(f"{st.path or directory}: step {st.index} has no 'joints' array (record with "
-                             "observations to find keysteps)")
+            raise DatasetError(f"{st.path or directory}: step {st.index} has no 'joints' array (record with "
+                               "observations to find keysteps)")
         joints.append(a["joints"])
         states.append(open_now)
         index.append(st.index)

@@ -22,6 +22,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
+from gondola_rt.errors import DatasetError
 from gondola_rt.data.records import history_of, prompt_text
 
 JOIN_TEMPLATES: tuple[str, ...] = (
@@ -38,7 +39,7 @@ def joint_instruction(a: str, b: str, template: str) -> str:
     a = a.strip().rstrip(".").strip()
     b = b.strip().rstrip(".").strip()
     if not a or not b:
-        raise ValueError(f"joint_instruction needs two non-empty instructions, got {a!r} and {b!r}")
+        raise DatasetError(f"joint_instruction needs two non-empty instructions, got {a!r} and {b!r}")
     b = b[0].lower() + b[1:]
     return template.format(a=a, b=b)
 

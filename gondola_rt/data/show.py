@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from gondola_rt.errors import DatasetError
 from gondola_rt.data import rle
 
 COLORS = ((230, 40, 40), (40, 90, 240), (40, 200, 60), (240, 200, 30), (200, 60, 220), (30, 210, 210))
@@ -35,7 +36,7 @@ def render_grid(root: str | Path, out: str | Path, dataset: str = "planning", sa
         raise FileNotFoundError(f"{path}: missing (datasets: planning, referring, long_horizon)")
     lines = [json.loads(x) for x in path.read_text(encoding="utf-8").splitlines() if x.strip()]
     if not lines:
-        raise ValueError(f"{path} has no lines to show")
+        raise DatasetError(f"{path} has no lines to show")
     rng = np.random.default_rng(seed)
     pick = sorted(rng.choice(len(lines), size=min(samples, len(lines)), replace=False).tolist())
     views = max(len(lines[i]["images"]) for i in pick)

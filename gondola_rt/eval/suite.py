@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-from gondola_rt.errors import EvalError
+from gondola_rt.errors import EvalError, OptionError
 from gondola_rt.sim.runner import EpisodeSpec
 from gondola_rt.util.options import AC_CHOICES
 from gondola_rt.util.suggest import did_you_mean
@@ -267,10 +267,10 @@ def parse_int_list(text: str, what: str) -> list[int]:
         try:
             rng: Sequence[int] = range(int(lo), int(hi) + 1) if sep else [int(part)]
         except ValueError:
-            raise ValueError(f"{what} {text!r}: expected integers such as 0,1,2 or a range 0-4") from None
+            raise OptionError(f"{what} {text!r}: expected integers such as 0,1,2 or a range 0-4") from None
         if sep and int(hi) < int(lo):
-            raise ValueError(f"{what} {text!r}: the range {part} is empty (write LOW-HIGH)")
+            raise OptionError(f"{what} {text!r}: the range {part} is empty (write LOW-HIGH)")
         out += [x for x in rng if x not in out]
     if not out:
-        raise ValueError(f"{what} {text!r}: no values")
+        raise OptionError(f"{what} {text!r}: no values")
     return out

@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from gondola_rt.errors import FusionError
 from gondola_rt.fusion.cloud import FusedCloud
 from gondola_rt.interfaces import Observation
 
@@ -48,11 +49,11 @@ class FusionParams:
     def __post_init__(self) -> None:
         from gondola_rt.util.counts import check_count
 
-        check_count("FusionParams.num_threads", self.num_threads, zero="all cores")
+        check_count("FusionParams.num_threads", self.num_threads, zero="all cores", error=FusionError)
         for name in ("max_points", "dbscan_min_points"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-                raise ValueError(f"FusionParams.{name}: expected a positive integer, got {v!r}")
+                raise FusionError(f"FusionParams.{name}: expected a positive integer, got {v!r}")
 
     @classmethod
     def for_cell(cls, cell: "Cell", **overrides: Any) -> "FusionParams":

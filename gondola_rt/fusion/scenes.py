@@ -19,6 +19,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from gondola_rt.errors import SceneError
 from gondola_rt.labels import Label
 
 SHAPE_CAPSULE = 0  # same codes as gondola_rt._core.SHAPE_CAPSULE / SHAPE_BOX
@@ -413,7 +414,7 @@ def _cameras(layout: str):
         # cx = cy = 127.5: the optical axis between pixels, so no pixel column back-projects exactly
         # onto the y = 0 plane (a voxel face), which would make voxelisation rounding-sensitive.
         return names, np.array([[f, f, 127.5, 127.5]] * 4), np.array(poses), 256, 256
-    raise ValueError(f"layout must be 'd435x3' or 'gembench4', got {layout!r}")
+    raise SceneError(f"layout must be 'd435x3' or 'gembench4', got {layout!r}")
 
 
 def _render(primitives, intrinsics, world_from_camera, height, width, seed, holes, noise_m):
@@ -520,7 +521,7 @@ def transform_scene(scene: Scene, world2_from_world: np.ndarray) -> Scene:
     r = w[:3, :3]
     rigid = w.shape == (4, 4) and np.allclose(r.T @ r, np.eye(3), atol=1e-9) and np.allclose(w[3], [0, 0, 0, 1])
     if not rigid or not np.isclose(r[2, 2], 1.0, atol=1e-9):
-        raise ValueError("world2_from_world must be a rigid yaw-about-z rotation plus a translation")
+        raise SceneError("world2_from_world must be a rigid yaw-about-z rotation plus a translation")
     lo, hi = np.array(scene.workspace_min), np.array(scene.workspace_max)
     corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
     moved = corners @ r.T + w[:3, 3]

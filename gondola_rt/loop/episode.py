@@ -19,7 +19,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from gondola_rt.errors import DriverError
+from gondola_rt.errors import DriverError, OptionError, PlannerError
 from gondola_rt.labels import Label
 from gondola_rt.interfaces import Arm, Cameras, FrameTimeout, Gripper, KeyPoses, Observation, Plan, Planner, Policy
 from gondola_rt.loop.plan_text import ACTIONS, PlanParseError, validate_slots
@@ -125,7 +125,7 @@ def label_images(plan: Plan, obs: Observation) -> NDArray[np.uint8]:
             raise GroundingError(f"the plan has no masks for its {role} phrase {phrase!r}")
         m = np.asarray(masks, dtype=bool)
         if m.shape != shape:
-            raise ValueError(f"{role} masks have shape {m.shape}, the observation's views are {shape}")
+            raise PlannerError(f"{role} masks have shape {m.shape}, the observation's views are {shape}")
         if not m.any():
             raise GroundingError(f"the {role} phrase {phrase!r} grounded to empty masks in all {shape[0]} views")
         masks_by_label[lab] = m
@@ -176,9 +176,9 @@ def run_episode(
     """Run one episode; see the module docstring. `speed`/`accel` default to the envelope's
     limits; `recorder` is an `gondola_rt.record.EpisodeRecorder` (or anything with its methods)."""
     if action_chunk not in (1, 2, 3, 4, 5):
-        raise ValueError(f"action_chunk must be 1..5 (the policy emits at most 5 poses), got {action_chunk}")
+        raise OptionError(f"action_chunk must be 1..5 (the policy emits at most 5 poses), got {action_chunk}")
     if max_steps < 1:
-        raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+        raise OptionError(f"max_steps must be >= 1, got {max_steps}")
     speed = envelope.limits.tcp_speed if speed is None else float(speed)
     accel = envelope.limits.tcp_accel if accel is None else float(accel)
     history: list[Plan] = []

@@ -14,6 +14,8 @@ from typing import Any, Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from gondola_rt.errors import SafetyError
+
 Box = tuple[tuple[float, float, float], tuple[float, float, float]]
 
 
@@ -48,18 +50,18 @@ class EnvelopeLimits:
     def __post_init__(self) -> None:
         lo, hi = np.asarray(self.workspace_min, float), np.asarray(self.workspace_max, float)
         if lo.shape != (3,) or hi.shape != (3,) or not np.all(np.isfinite(lo)) or not np.all(np.isfinite(hi)):
-            raise ValueError(f"workspace_min/max must be 3 finite values, got {self.workspace_min}, {self.workspace_max}")
+            raise SafetyError(f"workspace_min/max must be 3 finite values, got {self.workspace_min}, {self.workspace_max}")
         if np.any(hi - lo <= 2 * self.margin):
-            raise ValueError(f"workspace {tuple(lo)}..{tuple(hi)} is empty after the {self.margin} m margin")
+            raise SafetyError(f"workspace {tuple(lo)}..{tuple(hi)} is empty after the {self.margin} m margin")
         for name in ("tcp_speed", "tcp_accel", "max_step"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be a positive finite number, got {v}")
+                raise SafetyError(f"{name} must be a positive finite number, got {v}")
         if not math.isfinite(self.table_height):
-            raise ValueError(f"table_height must be finite, got {self.table_height}")
+            raise SafetyError(f"table_height must be finite, got {self.table_height}")
         for i, (bmin, bmax) in enumerate(self.keep_out):
             if np.any(np.asarray(bmax, float) <= np.asarray(bmin, float)):
-                raise ValueError(f"keep_out[{i}] has max <= min: {bmin}, {bmax}")
+                raise SafetyError(f"keep_out[{i}] has max <= min: {bmin}, {bmax}")
 
 
 def _fmt(v: ArrayLike) -> str:
@@ -107,7 +109,7 @@ class SafetyEnvelope:
         name = type(cell).__name__
         lim = getattr(cell, "limits", None)
         if lim is None:
-            raise ValueError(f"cell {name} has no `limits` (tcp_speed, tcp_accel, max_step)")
+            raise SafetyError(f"cell {name} has no `limits` (tcp_speed, tcp_accel, max_step)")
         ws = getattr(cell, "workspace", None)
         kw: dict[str, Any] = {}
         for key, attr in (("workspace_min", "min"), ("workspace_max", "max")):
@@ -115,14 +117,14 @@ class SafetyEnvelope:
             if v is None and ws is not None:
                 v = getattr(ws, attr, None)
             if v is None:
-                raise ValueError(f"cell {name} has no `{key}` (nor `workspace.{attr}`)")
+                raise SafetyError(f"cell {name} has no `{key}` (nor `workspace.{attr}`)")
             kw[key] = tuple(float(x) for x in np.asarray(v, float).ravel())
         if not hasattr(cell, "table_height"):
-            raise ValueError(f"cell {name} has no `table_height`")
+            raise SafetyError(f"cell {name} has no `table_height`")
         kw["table_height"] = float(cell.table_height)
         for key in ("tcp_speed", "tcp_accel", "max_step"):
             if not hasattr(lim, key):
-                raise ValueError(f"cell.limits has no `{key}`")
+                raise SafetyError(f"cell.limits has no `{key}`")
             kw[key] = float(getattr(lim, key))
         angle = getattr(lim, "max_step_angle", getattr(lim, "max_rotation_step", None))
         if angle is not None:

@@ -22,6 +22,8 @@ from typing import Any, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from gondola_rt.errors import PlannerError
+
 
 @dataclass
 class Generation:
@@ -66,7 +68,7 @@ class GreedyDecoder:
         import onnxruntime as ort
 
         if capacity < 1:
-            raise ValueError(f"KV cache capacity must be >= 1, got {capacity}")
+            raise PlannerError(f"KV cache capacity must be >= 1, got {capacity}")
         host = [np.zeros((1, self.num_kv_heads, int(capacity), self.head_dim), np.float32) for _ in self.past_names]
         buffers = [ort.OrtValue.ortvalue_from_numpy(a, self.device, 0) for a in host]
         return KVCache(buffers, int(capacity), host if self.device == "cpu" else [])
@@ -78,7 +80,7 @@ class GreedyDecoder:
         last-position logits [1,1,V], hidden states [1,S,H]."""
         s = embeds.shape[1]
         if start + s > cache.capacity:
-            raise ValueError(f"KV cache of {cache.capacity} positions cannot take positions {start}..{start + s - 1}")
+            raise PlannerError(f"KV cache of {cache.capacity} positions cannot take positions {start}..{start + s - 1}")
         io.clear_binding_inputs()
         io.clear_binding_outputs()
         keep = [np.ascontiguousarray(embeds, np.float32), np.ones((1, start + s), np.int64),
@@ -102,7 +104,7 @@ class GreedyDecoder:
                  keep_hidden_of: Sequence[int] = ()) -> Generation:
         """Greedy tokens after `prompt_embeds` [1,S,H]; hidden states kept for `keep_hidden_of` ids."""
         if prompt_embeds.ndim != 3 or prompt_embeds.shape[0] != 1:
-            raise ValueError(f"prompt embeddings must be [1,S,H], got {prompt_embeds.shape}")
+            raise PlannerError(f"prompt embeddings must be [1,S,H], got {prompt_embeds.shape}")
         stop, keep_ids = set(int(i) for i in stop_ids), set(int(i) for i in keep_hidden_of)
         io = self.llm.io_binding()
         t0 = time.perf_counter()

@@ -15,6 +15,7 @@ from functools import lru_cache
 import numpy as np
 from numpy.typing import NDArray
 
+from gondola_rt.errors import PlannerError
 from gondola_rt.planner.preprocess import bilinear_matrix
 
 
@@ -30,7 +31,7 @@ def composed_matrix(n_in: int, n_mid: int, n_out: int) -> NDArray[np.float32]:
     sizes = {"n_in": n_in, "n_mid": n_mid, "n_out": n_out}
     bad = {k: v for k, v in sizes.items() if int(v) != v or int(v) < 1}
     if bad:
-        raise ValueError(f"composed_matrix: sizes must be positive integers, got {bad}")
+        raise PlannerError(f"composed_matrix: sizes must be positive integers, got {bad}")
     return _composed(int(n_in), int(n_mid), int(n_out))
 
 
@@ -38,10 +39,10 @@ def upsample_logits(logits: NDArray[np.floating], sam2_size: int, size: tuple[in
     """(..., m, m') logits -> (..., H, W) float32: bilinear to sam2_size × sam2_size, then to `size`."""
     x = np.asarray(logits, dtype=np.float32)
     if x.ndim < 2:
-        raise ValueError(f"upsample_logits needs (..., h, w) logits, got shape {x.shape}")
+        raise PlannerError(f"upsample_logits needs (..., h, w) logits, got shape {x.shape}")
     H, W = int(size[0]), int(size[1])
     if H < 1 or W < 1:
-        raise ValueError(f"upsample_logits: camera size must be positive, got {size}")
+        raise PlannerError(f"upsample_logits: camera size must be positive, got {size}")
     h, w = x.shape[-2:]
     a_h = composed_matrix(h, sam2_size, H)
     a_wt = composed_matrix(w, sam2_size, W).T

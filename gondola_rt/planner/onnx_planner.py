@@ -26,6 +26,7 @@ from typing import Any, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from gondola_rt.errors import PlannerError
 from gondola_rt.labels import Label
 from gondola_rt.bundle import PLANNER_GRAPHS, Bundle, BundleError, load_bundle
 from gondola_rt.interfaces import Observation, Plan
@@ -59,7 +60,7 @@ class OnnxPlanner:
     def __init__(self, bundle_path: str | Path, *, max_new_tokens: int = 64, providers: str | Sequence[str] | None = None,
                  num_threads: int | None = None, cpu_kernels: bool | str | None = None) -> None:
         if max_new_tokens < 1:
-            raise ValueError(f"max_new_tokens must be >= 1, got {max_new_tokens}")
+            raise PlannerError(f"max_new_tokens must be >= 1, got {max_new_tokens}")
         self.max_new_tokens = int(max_new_tokens)
         self.bundle: Bundle = load_bundle(bundle_path, providers=providers, num_threads=num_threads,
                                           graphs=PLANNER_GRAPHS, cpu_kernels=cpu_kernels)
@@ -167,7 +168,7 @@ class OnnxPlanner:
         rgb = check_rgb(rgb, name="segment rgb")
         seg_hidden = np.asarray(seg_hidden, np.float32)
         if seg_hidden.ndim != 2 or seg_hidden.shape[1] != self.manifest.llm.hidden_size or not len(seg_hidden):
-            raise ValueError(f"seg_hidden must be (P,{self.manifest.llm.hidden_size}) with P >= 1, got {seg_hidden.shape}")
+            raise PlannerError(f"seg_hidden must be (P,{self.manifest.llm.hidden_size}) with P >= 1, got {seg_hidden.shape}")
         return self._masks(rgb, list(seg_hidden), {} if timings is None else timings)
 
     def plan(self, instruction: str, history: Sequence[Plan], obs: Observation) -> Plan:

@@ -14,6 +14,7 @@ from typing import Callable, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from gondola_rt.errors import PlannerError
 from gondola_rt.interfaces import Observation, Plan
 from gondola_rt.loop.plan_text import ACTIONS, format_plan, validate_slots
 from gondola_rt.sim.tasks.base import PlanStep
@@ -28,14 +29,14 @@ class OraclePlanner:
 
     def __init__(self, steps: Sequence[PlanStep], masks_for: MasksFn, *, restart: bool = True) -> None:
         if not steps:
-            raise ValueError("OraclePlanner needs a non-empty ground-truth plan")
+            raise PlannerError("OraclePlanner needs a non-empty ground-truth plan")
         for i, s in enumerate(steps):
             validate_slots(s.action, s.object_phrase, s.location_phrase)
             want_obj, want_loc = ACTIONS[s.action]
             if want_obj and not s.object_names:
-                raise ValueError(f"step {i} ({s.action!r} {s.object_phrase!r}) has no object_names to ground it")
+                raise PlannerError(f"step {i} ({s.action!r} {s.object_phrase!r}) has no object_names to ground it")
             if want_loc and not s.location_names:
-                raise ValueError(f"step {i} ({s.action!r} to {s.location_phrase!r}) has no location_names to ground it")
+                raise PlannerError(f"step {i} ({s.action!r} to {s.location_phrase!r}) has no location_names to ground it")
         self.steps = tuple(steps)
         self.masks_for = masks_for
         self.restart = restart
@@ -57,7 +58,7 @@ class OraclePlanner:
         m = np.asarray(self.masks_for(tuple(names)), dtype=bool)
         want = tuple(obs.depth.shape[:3])
         if m.shape != want:
-            raise ValueError(f"{role} masks for {list(names)} have shape {m.shape}, the observation's views are {want}")
+            raise PlannerError(f"{role} masks for {list(names)} have shape {m.shape}, the observation's views are {want}")
         return m
 
     def plan(self, instruction: str, history: Sequence[Plan], obs: Observation) -> Plan:

@@ -19,21 +19,23 @@ import numpy as np
 from numpy.typing import NDArray
 from PIL import Image
 
+from gondola_rt.errors import PlannerError
+
 
 def check_rgb(rgb: object, *, num_views: int | None = None, name: str = "observation rgb") -> NDArray[np.uint8]:
     """`rgb` as a (K,H,W,3) uint8 array with K >= 1 (and K == num_views when given); ValueError otherwise.
     Non-contiguous views are fine (they are copied where needed)."""
     if not isinstance(rgb, np.ndarray):
-        raise ValueError(f"{name} must be a numpy array (K,H,W,3) uint8, got {type(rgb).__name__}")
+        raise PlannerError(f"{name} must be a numpy array (K,H,W,3) uint8, got {type(rgb).__name__}")
     want = f"(K,H,W,3) uint8 with K >= 1{f' and K = {num_views}' if num_views is not None else ''}"
     if rgb.dtype != np.uint8:
-        raise ValueError(f"{name} has dtype {rgb.dtype}, expected {want}")
+        raise PlannerError(f"{name} has dtype {rgb.dtype}, expected {want}")
     if rgb.ndim != 4 or rgb.shape[3] != 3:
-        raise ValueError(f"{name} has shape {rgb.shape}, expected {want}")
+        raise PlannerError(f"{name} has shape {rgb.shape}, expected {want}")
     if rgb.shape[0] < 1 or rgb.shape[1] < 1 or rgb.shape[2] < 1:
-        raise ValueError(f"{name} has shape {rgb.shape} (no pixels or no views), expected {want}")
+        raise PlannerError(f"{name} has shape {rgb.shape} (no pixels or no views), expected {want}")
     if num_views is not None and rgb.shape[0] != num_views:
-        raise ValueError(f"{name} has {rgb.shape[0]} views (shape {rgb.shape}), expected {want}")
+        raise PlannerError(f"{name} has {rgb.shape[0]} views (shape {rgb.shape}), expected {want}")
     return rgb
 
 
@@ -47,7 +49,7 @@ def check_observation(obs: object) -> NDArray[np.uint8]:
         k = int(depth.shape[0])
     rgb = check_rgb(rgb, num_views=k, name="observation rgb")
     if isinstance(depth, np.ndarray) and depth.ndim >= 3 and tuple(depth.shape[:3]) != tuple(rgb.shape[:3]):
-        raise ValueError(f"observation depth has shape {depth.shape}, expected (K,H,W) = {rgb.shape[:3]} like rgb")
+        raise PlannerError(f"observation depth has shape {depth.shape}, expected (K,H,W) = {rgb.shape[:3]} like rgb")
     return rgb
 
 
@@ -93,7 +95,7 @@ def bilinear_matrix(n_in: int, n_out: int) -> NDArray[np.float64]:
     """(n_out, n_in) matrix R with R @ v = `resize_bilinear` of v along one axis: row i holds output
     i's two taps. The weights are torch's float32 ones, held in float64, where their products are exact."""
     if int(n_in) < 1 or int(n_out) < 1:
-        raise ValueError(f"bilinear_matrix: sizes must be positive, got n_in={n_in}, n_out={n_out}")
+        raise PlannerError(f"bilinear_matrix: sizes must be positive, got n_in={n_in}, n_out={n_out}")
     i0, i1, lam = _bilinear_axis(int(n_in), int(n_out))
     m = np.zeros((int(n_out), int(n_in)), np.float64)
     rows = np.arange(int(n_out))
@@ -106,10 +108,10 @@ def resize_bilinear(x: NDArray[np.floating], size: tuple[int, int]) -> NDArray[n
     """(..., h, w) -> (..., H, W) float32, torch `F.interpolate(mode='bilinear', align_corners=False)`."""
     x = np.asarray(x, dtype=np.float32)
     if x.ndim < 2:
-        raise ValueError(f"resize_bilinear needs (..., h, w), got shape {x.shape}")
+        raise PlannerError(f"resize_bilinear needs (..., h, w), got shape {x.shape}")
     H, W = int(size[0]), int(size[1])
     if H < 1 or W < 1:
-        raise ValueError(f"resize_bilinear: output size must be positive, got {size}")
+        raise PlannerError(f"resize_bilinear: output size must be positive, got {size}")
     y0, y1, ly = _bilinear_axis(x.shape[-2], H)
     x0, x1, lx = _bilinear_axis(x.shape[-1], W)
     # along W first, then H: torch's kernel order, so float32 rounding agrees too

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from typing import Sequence
 
+from gondola_rt.errors import PlannerError
 from gondola_rt.bundle.schema import ChatTemplate
 
 IMG_START = "<img>"
@@ -27,7 +28,7 @@ def action_list(actions: Sequence[str]) -> str:
     """`grasp, push down, and release` (the paper's wording)."""
     names = [a for a in actions]
     if not names:
-        raise ValueError("the action vocabulary is empty")
+        raise PlannerError("the action vocabulary is empty")
     if len(names) == 1:
         return names[0]
     if len(names) == 2:
@@ -38,9 +39,9 @@ def action_list(actions: Sequence[str]) -> str:
 def image_slots(num_views: int, num_image_tokens: int) -> str:
     """One `<img>` + `<IMG_CONTEXT>`*n + `</img>` block per view, each followed by a newline."""
     if num_views < 1:
-        raise ValueError(f"need at least one view for the prompt, got {num_views}")
+        raise PlannerError(f"need at least one view for the prompt, got {num_views}")
     if num_image_tokens < 1:
-        raise ValueError(f"num_image_tokens must be >= 1, got {num_image_tokens}")
+        raise PlannerError(f"num_image_tokens must be >= 1, got {num_image_tokens}")
     block = IMG_START + IMG_CONTEXT * num_image_tokens + IMG_END + "\n"
     return block * num_views
 
@@ -49,7 +50,7 @@ def user_text(instruction: str, history: str, actions: Sequence[str]) -> str:
     """The text after the image slots: system text, task, history (when there is one), request."""
     task = instruction.strip().rstrip(".")
     if not task:
-        raise ValueError("the instruction is empty")
+        raise PlannerError("the instruction is empty")
     parts = [SYSTEM_TEXT.format(actions=action_list(actions)), TASK_TEXT.format(task=task)]
     if history.strip():
         parts.append(HISTORY_TEXT.format(history=history.strip().rstrip(".")))

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from gondola_rt.errors import PolicyError
 from gondola_rt.labels import Label
 from gondola_rt.interfaces import KeyPoses
 from gondola_rt.policy.protocol import GroundingError
@@ -177,7 +178,7 @@ class GeometricPolicy:
         self.table_height = float(table_height)
         self.params = params or PrimitiveParams()
         if self.params.closing_axis not in ("x", "y"):
-            raise ValueError(f"closing_axis must be 'x' or 'y', got {self.params.closing_axis!r}")
+            raise PolicyError(f"closing_axis must be 'x' or 'y', got {self.params.closing_axis!r}")
         self.reset()
 
     # -- PolicyFeedback ------------------------------------------------------------------------
@@ -208,7 +209,7 @@ class GeometricPolicy:
     # -- Policy --------------------------------------------------------------------------------
     def predict(self, action: str, cloud: Any) -> KeyPoses:
         if action not in self.ACTIONS:
-            raise ValueError(f"unknown action {action!r} for the geometric policy (known: {', '.join(self.ACTIONS)})")
+            raise PolicyError(f"unknown action {action!r} for the geometric policy (known: {', '.join(self.ACTIONS)})")
         a = self._active
         if a is not None and a.action == action and a.plan_text == self._plan_text and a.next < len(a.poses):
             return KeyPoses(a.poses[a.next :].copy())

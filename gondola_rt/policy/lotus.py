@@ -226,7 +226,7 @@ class LotusPolicy:
         if orders is not None:
             orders = [int(o) for o in orders]
             if len(orders) != self.spec.num_stages or not all(0 <= o < 4 for o in orders):
-                raise ValueError(f"orders: expected {self.spec.num_stages} values in 0..3, got {orders}")
+                raise PolicyError(f"orders: expected {self.spec.num_stages} values in 0..3, got {orders}")
         self.orders = orders
         so = session_options(num_threads or None, what="LotusPolicy num_threads")
         try:
@@ -284,25 +284,25 @@ class LotusPolicy:
         xyz = np.asarray(xyz)
         label = np.asarray(label).reshape(-1)
         if xyz.ndim != 2 or xyz.shape[1] != 3:
-            raise ValueError(f"cloud.xyz: expected (N,3), got shape {xyz.shape}")
+            raise PolicyError(f"cloud.xyz: expected (N,3), got shape {xyz.shape}")
         if len(label) != len(xyz):
-            raise ValueError(f"cloud.label: {len(label)} labels for {len(xyz)} points")
+            raise PolicyError(f"cloud.label: {len(label)} labels for {len(xyz)} points")
         if len(xyz) == 0:
             raise GroundingError("the fused cloud is empty: no points for the motion policy")
         xyz = np.ascontiguousarray(xyz, np.float32)
         if not np.isfinite(xyz).all():
             bad = int(np.argwhere(~np.isfinite(xyz))[0, 0])
-            raise ValueError(f"cloud.xyz: non-finite coordinates (first at point {bad}: {xyz[bad].tolist()})")
+            raise PolicyError(f"cloud.xyz: non-finite coordinates (first at point {bad}: {xyz[bad].tolist()})")
         if label.size and (label.min() < 0 or label.max() > 3):
-            raise ValueError(f"cloud.label: values must be 0..3 (obstacle, robot, object, target), got "
-                             f"{sorted(set(np.unique(label).tolist()) - {0, 1, 2, 3})}")
+            raise PolicyError(f"cloud.label: values must be 0..3 (obstacle, robot, object, target), got "
+                              f"{sorted(set(np.unique(label).tolist()) - {0, 1, 2, 3})}")
         table = self.table_height
         feats = field_of(cloud, "features")
         if feats is not None:
             f = np.asarray(feats)
             if f.shape == (len(xyz), 4):
                 if not np.isfinite(f).all():
-                    raise ValueError("cloud.features: non-finite values")
+                    raise PolicyError("cloud.features: non-finite values")
                 table = float(np.median(xyz[:, 2].astype(np.float64) - f[:, 3]))  # features[:, 3] = z - table
         sampled = len(xyz) > self.spec.max_points
         if sampled:
@@ -323,7 +323,7 @@ class LotusPolicy:
             return KeyPoses(poses.copy())
         text = self.bundle.text.get(action)
         if text is None:
-            raise ValueError(f"unknown action {action!r} for the learned policy (known: {', '.join(self.actions)})")
+            raise PolicyError(f"unknown action {action!r} for the learned policy (known: {', '.join(self.actions)})")
         self._from_fallback = False
         from gondola_rt import _core
 

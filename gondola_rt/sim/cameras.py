@@ -16,6 +16,7 @@ from typing import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from gondola_rt.errors import SceneError, SimError
 from gondola_rt.cell import CameraSpec
 from gondola_rt.interfaces import Observation
 from gondola_rt.sim.world import SimCell
@@ -89,19 +90,19 @@ class SimCameras:
         shadows: bool = False,
     ) -> None:
         if depth_format not in ("float32", "uint16"):
-            raise ValueError(f"depth_format must be 'float32' or 'uint16' (got {depth_format!r})")
+            raise SceneError(f"depth_format must be 'float32' or 'uint16' (got {depth_format!r})")
         self.sim = sim
         self.specs: tuple[CameraSpec, ...] = (
             sim.cell.cameras if names is None else tuple(sim.cell.camera(n) for n in names)
         )
         if not self.specs:
-            raise ValueError("SimCameras needs at least one camera")
+            raise SceneError("SimCameras needs at least one camera")
         sizes = {(c.width, c.height) for c in self.specs}
         if len(sizes) != 1:
-            raise ValueError(f"all cameras of one Observation must share a resolution (got {sorted(sizes)})")
+            raise SceneError(f"all cameras of one Observation must share a resolution (got {sorted(sizes)})")
         for c in self.specs:
             if c.is_attached and c.attached_to not in sim.link_index:
-                raise ValueError(f"camera {c.name!r} is attached to {c.attached_to!r}, not a link of the robot")
+                raise SceneError(f"camera {c.name!r} is attached to {c.attached_to!r}, not a link of the robot")
         self.depth_format = depth_format
         self.shadows = shadows
         self._proj = [
@@ -174,7 +175,7 @@ class SimCameras:
         A whole object ('drawer1') covers all its links; a part ('drawer1/handle') only its link.
         """
         if self.last_segmentation is None:
-            raise RuntimeError("masks_for needs a read() first")
+            raise SimError("masks_for needs a read() first")
         if isinstance(names, str):
             names = [names]
         body, link = decode_segmentation(self.last_segmentation)
@@ -192,7 +193,7 @@ class SimCameras:
     ) -> NDArray[np.uint8]:
         """(K,H,W) uint8 per-view labels: 2 = object to manipulate, 3 = target location, 0 else."""
         if self.last_segmentation is None:
-            raise RuntimeError("label_images needs a read() first")
+            raise SimError("label_images needs a read() first")
         from gondola_rt.fusion.cloud import paint_label_images
 
         return paint_label_images(self.last_segmentation.shape,

@@ -19,7 +19,7 @@ from typing import Any, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from gondola_rt.errors import SimError
+from gondola_rt.errors import SceneError, SimError
 from gondola_rt.cell import Cell
 from gondola_rt.cell.kinematics import JOINT_NAMES
 from gondola_rt.cell.robot_shapes import FINGER_JOINTS, RobotPoser, parse_urdf, robot_shapes
@@ -57,11 +57,11 @@ class Part:
     def __post_init__(self) -> None:
         n = {"box": 3, "cylinder": 2, "sphere": 1}.get(self.shape)
         if n is None:
-            raise ValueError(f"Part.shape must be 'box', 'cylinder' or 'sphere' (got {self.shape!r})")
+            raise SceneError(f"Part.shape must be 'box', 'cylinder' or 'sphere' (got {self.shape!r})")
         if len(self.size) != n or not all(s > 0 for s in self.size):
-            raise ValueError(f"Part.size for a {self.shape} must be {n} positive numbers (got {tuple(self.size)})")
+            raise SceneError(f"Part.size for a {self.shape} must be {n} positive numbers (got {tuple(self.size)})")
         if len(self.color) not in (3, 4):
-            raise ValueError(f"Part.color must be RGB or RGBA in 0..1 (got {tuple(self.color)})")
+            raise SceneError(f"Part.color must be RGB or RGBA in 0..1 (got {tuple(self.color)})")
 
 
 @dataclass(frozen=True)

@@ -10,6 +10,8 @@ from __future__ import annotations
 import os
 from typing import Mapping
 
+from gondola_rt.errors import OptionError
+
 PER_CORE = 4
 HARD_MAX = 256
 
@@ -45,12 +47,13 @@ def problem(value: object, *, zero: str | None = None) -> str | None:
     return None
 
 
-def check_count(name: str, value: object, *, zero: str | None = None) -> int:
-    """`value` as an int (see `problem`); ValueError naming `name` (an option, a field or an
-    environment variable) when it is not a count."""
+def check_count(name: str, value: object, *, zero: str | None = None,
+                error: type[ValueError] = OptionError) -> int:
+    """`value` as an int (see `problem`); `error` (a ValueError) naming `name` (an option, a field
+    or an environment variable) when it is not a count."""
     why = problem(value, zero=zero)
     if why is not None:
-        raise ValueError(f"{name}: {why}")
+        raise error(f"{name}: {why}")
     return int(value)  # type: ignore[call-overload]
 
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from typing import Sequence
 
+from gondola_rt.errors import OptionError
+
 AC_CHOICES = (1, 5)
 
 
@@ -17,7 +19,8 @@ def action_chunks(values: Sequence[str] | None) -> list[int]:
     out: list[int] = []
     for v in split_values(values):
         if not v.isdigit() or int(v) not in AC_CHOICES:
-            raise ValueError(f"--ac {v!r}: the action chunk is 1 (re-plan after every key pose) or 5")
+            raise OptionError(f"--ac {v!r}: the action chunk is 1 (re-plan after every key pose) or 5")
         if int(v) not in out:
             out.append(int(v))
     return out
+

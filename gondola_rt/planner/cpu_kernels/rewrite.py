@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
+from gondola_rt.errors import KernelError
 from gondola_rt.planner.cpu_kernels import fuse_decode_layers
 from gondola_rt.planner.cpu_kernels.matmul_q4 import DOMAIN, OP, graphs_of, swap
 
@@ -39,7 +40,7 @@ def env_level(env: Mapping[str, str] | None = None) -> str:
     """The level GONDOLA_CPU_KERNELS asks for (unset: layers); an unknown value is an error."""
     raw = (os.environ if env is None else env).get(ENV_VAR, "").strip().lower()
     if raw not in _ENV_WORDS:
-        raise ValueError(f"{ENV_VAR}={raw!r}: expected on, layers, matmul or off")
+        raise KernelError(f"{ENV_VAR}={raw!r}: expected on, layers, matmul or off")
     return _ENV_WORDS[raw]
 
 
@@ -59,7 +60,7 @@ def level_of(cpu_kernels: bool | str | None) -> str:
     if isinstance(cpu_kernels, bool):
         return "layers" if cpu_kernels else "off"
     if cpu_kernels not in LEVELS:
-        raise ValueError(f"cpu_kernels={cpu_kernels!r}: expected True, False, None or one of {', '.join(LEVELS)}")
+        raise KernelError(f"cpu_kernels={cpu_kernels!r}: expected True, False, None or one of {', '.join(LEVELS)}")
     return cpu_kernels
 
 
@@ -102,7 +103,7 @@ def swapped_graph(path: Path, level: str = "layers") -> SwappedGraph | None:
     import onnx
 
     if level not in LEVELS:
-        raise ValueError(f"level {level!r}: expected one of {', '.join(LEVELS)}")
+        raise KernelError(f"level {level!r}: expected one of {', '.join(LEVELS)}")
     if level == "off":
         return None
     model = onnx.load(str(path), load_external_data=False)

@@ -13,6 +13,8 @@ from typing import TYPE_CHECKING, Callable, ClassVar
 
 import numpy as np
 
+from gondola_rt.errors import SceneError
+
 if TYPE_CHECKING:
     from gondola_rt.sim.world import SimCell
 
@@ -68,9 +70,9 @@ _REGISTRY: dict[str, type[Task]] = {}
 
 def register(cls: type[Task]) -> type[Task]:
     if cls.name in _REGISTRY:
-        raise ValueError(f"task name {cls.name!r} is registered twice")
+        raise SceneError(f"task name {cls.name!r} is registered twice")
     if cls.level not in (1, 2, 3, 4):
-        raise ValueError(f"task {cls.name!r}: level must be 1..4, got {cls.level}")
+        raise SceneError(f"task {cls.name!r}: level must be 1..4, got {cls.level}")
     _REGISTRY[cls.name] = cls
     return cls
 

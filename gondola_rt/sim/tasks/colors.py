@@ -17,6 +17,8 @@ from typing import Sequence
 
 import numpy as np
 
+from gondola_rt.errors import SceneError
+
 # name -> RGB in 0..1, in RLBench's order
 COLORS: dict[str, tuple[float, float, float]] = {
     "red": (1.0, 0.0, 0.0),
@@ -58,7 +60,7 @@ def nearest_color(rgb: Sequence[float]) -> str:
     """The colour name whose RGB is closest (Euclidean, 0..1; RGBA's alpha is ignored)."""
     c = np.asarray(rgb, dtype=np.float64).ravel()[:3]
     if c.shape != (3,) or not np.all(np.isfinite(c)):
-        raise ValueError(f"nearest_color needs an RGB triple in 0..1, got {rgb!r}")
+        raise SceneError(f"nearest_color needs an RGB triple in 0..1, got {rgb!r}")
     table = np.array(list(COLORS.values()))
     return COLOR_NAMES[int(np.argmin(((table - c) ** 2).sum(axis=1)))]
 
@@ -80,7 +82,7 @@ def clean_name(raw: str) -> str:
     words = [w for w in re.split(r"[\s_\-/.]+|\d+", s.lower()) if w]
     kept = [w for w in words if w not in _DROP_WORDS]
     if not kept:
-        raise ValueError(f"object name {raw!r} has nothing left after cleaning")
+        raise SceneError(f"object name {raw!r} has nothing left after cleaning")
     return " ".join(kept)
 
 

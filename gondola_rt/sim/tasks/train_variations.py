@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from gondola_rt.errors import SceneError
 from gondola_rt.sim.tasks.base import PlanStep, Task
 from gondola_rt.sim.tasks.colors import object_phrase, rgba
 from gondola_rt.sim.tasks.level1 import (
@@ -59,7 +60,7 @@ _TRAIN: dict[str, type[Task]] = {}
 
 def register_train(cls: type[Task]) -> type[Task]:
     if cls.name in _TRAIN:
-        raise ValueError(f"training variation {cls.name!r} is registered twice")
+        raise SceneError(f"training variation {cls.name!r} is registered twice")
     _TRAIN[cls.name] = cls
     return cls
 
