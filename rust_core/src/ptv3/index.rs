@@ -117,7 +117,7 @@ pub fn ptv3_indices(coord: &[f32], orders: &[Order], params: &Ptv3Params) -> Res
     let depth0 = bit_length(max_cell);
     if depth0 > MAX_DEPTH {
         return Err(Ptv3Error::TooDeep {
-            cells: max_cell + 1,
+            cells: max_cell.saturating_add(1), // far-apart points saturate the cast to i64::MAX
             grid_size: params.grid_size,
             depth: depth0,
         });
