@@ -2,10 +2,10 @@
 //! The side-by-side comparison with numpy and Open3D is `python bench/fusion.py`.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tools, not library code: a failed setup may panic
 
+mod fusion_rig;
+
 use criterion::{criterion_group, criterion_main, Criterion};
-use gondola_core::fusion::dbscan::DbscanParams;
-use gondola_core::fusion::geometry::Workspace;
-use gondola_core::fusion::pipeline::{Fuser, FusionParams};
+use gondola_core::fusion::pipeline::Fuser;
 use gondola_core::fusion::views::{Depth, Views};
 use std::hint::black_box;
 
@@ -25,34 +25,12 @@ fn scene(k: usize, h: usize, w: usize) -> (Vec<u16>, Vec<u8>, Vec<f64>, Vec<f64>
             labels[i] = 2;
         }
     }
-    let f = 612.0 * w as f64 / 640.0;
-    let intr: Vec<f64> = (0..k)
-        .flat_map(|_| [f, f, w as f64 / 2.0, h as f64 / 2.0])
-        .collect();
-    // Cameras 1 m up looking down, spread along x.
-    let poses: Vec<f64> = (0..k)
-        .flat_map(|c| {
-            [
-                1.,
-                0.,
-                0.,
-                -0.2 + 0.1 * c as f64,
-                0.,
-                -1.,
-                0.,
-                0.,
-                0.,
-                0.,
-                -1.,
-                1.0,
-                0.,
-                0.,
-                0.,
-                1.,
-            ]
-        })
-        .collect();
-    (depth, labels, intr, poses)
+    (
+        depth,
+        labels,
+        fusion_rig::intrinsics(k, h, w),
+        fusion_rig::poses(k),
+    )
 }
 
 fn bench(c: &mut Criterion) {
@@ -70,13 +48,7 @@ fn bench(c: &mut Criterion) {
             None,
         )
         .expect("views");
-        let params = FusionParams::new(
-            Workspace::new([-0.6, -0.55, -0.05], [0.6, 0.55, 0.75], 0.0).expect("ws"),
-            0.01,
-            DbscanParams::new(0.02, 5, 0.3).expect("db"),
-            4096,
-        )
-        .expect("params");
+        let params = fusion_rig::params();
         for threads in [1, 0] {
             let mut fuser = Fuser::new(params, None, threads).expect("fuser");
             let label = format!("fuse/{name}/threads={}", fuser.threads());

@@ -324,7 +324,33 @@ mod tests {
     ];
 
     /// A camera 1 m above a table at z = 0 looking straight down, with a 10x10 cm block of label 2.
-    fn top_view(w: usize) -> (Vec<u16>, Vec<u8>, [f64; 4], Vec<f64>) {
+    struct TopView {
+        w: usize,
+        depth: Vec<u16>,
+        labels: Vec<u8>,
+        intrinsics: [f64; 4],
+        pose: Vec<f64>,
+    }
+
+    impl TopView {
+        /// The one view of this camera, with its labels, as the fuser takes it.
+        fn views(&self) -> Views<'_> {
+            Views::new(
+                1,
+                self.w,
+                self.w,
+                Depth::U16(&self.depth),
+                None,
+                &self.intrinsics,
+                &self.pose,
+                Some(&self.labels),
+                None,
+            )
+            .expect("views")
+        }
+    }
+
+    fn top_view(w: usize) -> TopView {
         let f = w as f64; // 90° field of view
         let c = (w as f64 - 1.0) / 2.0;
         let mut depth = vec![1000u16; w * w];
@@ -344,7 +370,13 @@ mod tests {
         let pose = vec![
             1., 0., 0., 0., 0., -1., 0., 0., 0., 0., -1., 1., 0., 0., 0., 1.,
         ];
-        (depth, labels, [f, f, c, c], pose)
+        TopView {
+            w,
+            depth,
+            labels,
+            intrinsics: [f, f, c, c],
+            pose,
+        }
     }
 
     fn params() -> FusionParams {
@@ -359,19 +391,8 @@ mod tests {
 
     #[test]
     fn table_is_removed_and_block_labelled() {
-        let (depth, labels, intr, pose) = top_view(200);
-        let views = Views::new(
-            1,
-            200,
-            200,
-            Depth::U16(&depth),
-            None,
-            &intr,
-            &pose,
-            Some(&labels),
-            None,
-        )
-        .expect("views");
+        let top = top_view(200);
+        let views = top.views();
         let mut fuser = Fuser::new(params(), None, 1).expect("fuser");
         let cloud = fuser.fuse(&views, None, 0).expect("fuse");
         assert!(
@@ -385,19 +406,8 @@ mod tests {
 
     #[test]
     fn thread_count_does_not_change_result() {
-        let (depth, labels, intr, pose) = top_view(160);
-        let views = Views::new(
-            1,
-            160,
-            160,
-            Depth::U16(&depth),
-            None,
-            &intr,
-            &pose,
-            Some(&labels),
-            None,
-        )
-        .expect("views");
+        let top = top_view(160);
+        let views = top.views();
         let a = Fuser::new(params(), None, 1)
             .expect("f")
             .fuse(&views, None, 3)
@@ -414,19 +424,8 @@ mod tests {
 
     #[test]
     fn arm_points_removed_gripper_points_labelled() {
-        let (depth, labels, intr, pose) = top_view(200);
-        let views = Views::new(
-            1,
-            200,
-            200,
-            Depth::U16(&depth),
-            None,
-            &intr,
-            &pose,
-            Some(&labels),
-            None,
-        )
-        .expect("views");
+        let top = top_view(200);
+        let views = top.views();
         // A box gripper over the block's +x half, an arm box over its -x half.
         let robot = RobotModel::new(
             &[1, 1],
@@ -461,19 +460,8 @@ mod tests {
 
     #[test]
     fn empty_box_gives_empty_cloud() {
-        let (depth, labels, intr, pose) = top_view(50);
-        let views = Views::new(
-            1,
-            50,
-            50,
-            Depth::U16(&depth),
-            None,
-            &intr,
-            &pose,
-            Some(&labels),
-            None,
-        )
-        .expect("views");
+        let top = top_view(50);
+        let views = top.views();
         let far = FusionParams::new(
             Workspace::new([5.0, 5.0, 5.0], [6.0, 6.0, 6.0], 0.0).expect("ws"),
             0.01,

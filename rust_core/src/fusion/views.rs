@@ -524,43 +524,35 @@ mod tests {
         1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1.,
     ];
 
+    /// One 2x2 view at the world origin, without colour.
+    fn view_2x2<'a>(
+        depth: Depth<'a>,
+        depth_scale: Option<&'a [f64]>,
+        intrinsics: &'a [f64],
+        labels: Option<&'a [u8]>,
+    ) -> Result<Views<'a>> {
+        Views::new(1, 2, 2, depth, depth_scale, intrinsics, &ID, labels, None)
+    }
+
+    /// The (stream index, world point) of every valid pixel of a 2x2 view.
+    fn pixels_2x2(depth: Depth<'_>, intrinsics: &[f64]) -> Vec<(usize, [f64; 3])> {
+        let views = view_2x2(depth, None, intrinsics, None).expect("views");
+        let mut got = vec![];
+        views.for_each_pixel(0, 0..2, |i, p| got.push((i, p)));
+        got
+    }
+
     #[test]
     fn principal_point_backprojects_on_axis() {
         let depth = [0u16, 1000, 0, 0];
-        let views = Views::new(
-            1,
-            2,
-            2,
-            Depth::U16(&depth),
-            None,
-            &[100.0, 100.0, 1.0, 0.0],
-            &ID,
-            None,
-            None,
-        )
-        .expect("views");
-        let mut got = vec![];
-        views.for_each_pixel(0, 0..2, |i, p| got.push((i, p)));
+        let got = pixels_2x2(Depth::U16(&depth), &[100.0, 100.0, 1.0, 0.0]);
         assert_eq!(got, vec![(1, [0.0, 0.0, 1.0])]);
     }
 
     #[test]
     fn float_depth_skips_nan_zero_negative() {
         let depth = [f32::NAN, 0.0, -1.0, 0.5];
-        let views = Views::new(
-            1,
-            2,
-            2,
-            Depth::F32(&depth),
-            None,
-            &[1.0, 1.0, 0.0, 0.0],
-            &ID,
-            None,
-            None,
-        )
-        .expect("views");
-        let mut got = vec![];
-        views.for_each_pixel(0, 0..2, |i, p| got.push((i, p)));
+        let got = pixels_2x2(Depth::F32(&depth), &[1.0, 1.0, 0.0, 0.0]);
         assert_eq!(got, vec![(3, [0.5, 0.5, 0.5])]);
     }
 
@@ -646,43 +638,22 @@ mod tests {
     fn bad_label_and_shapes_are_errors() {
         let depth = [1u16; 4];
         let labels = [0u8, 2, 3, 1];
-        let err = Views::new(
-            1,
-            2,
-            2,
+        let err = view_2x2(
             Depth::U16(&depth),
             None,
             &[1.0, 1.0, 0.0, 0.0],
-            &ID,
             Some(&labels),
-            None,
         )
         .expect_err("label 1 is not allowed");
         assert!(
             matches!(err, FusionError::Input { ref arg, ref msg } if arg == "labels" && msg.contains("row 1, col 1"))
         );
         assert!(Views::new(0, 2, 2, Depth::U16(&[]), None, &[], &[], None, None).is_err());
-        assert!(Views::new(
-            1,
-            2,
-            2,
-            Depth::U16(&depth),
-            None,
-            &[1.0, 1.0, 0.0],
-            &ID,
-            None,
-            None
-        )
-        .is_err());
-        assert!(Views::new(
-            1,
-            2,
-            2,
+        assert!(view_2x2(Depth::U16(&depth), None, &[1.0, 1.0, 0.0], None).is_err());
+        assert!(view_2x2(
             Depth::U16(&depth),
             Some(&[0.0]),
             &[1.0, 1.0, 0.0, 0.0],
-            &ID,
-            None,
             None
         )
         .is_err());

@@ -202,17 +202,56 @@ impl Domain {
         Ok(a.into_pyarray(py).into_any())
     }
 
-    pub(super) fn xyz_slice<'a>(
+    /// A C-contiguous (N,3) float32 point array (`xyz`, `coord`), borrowed; its `as_slice` is
+    /// N x,y,z triples.
+    pub(super) fn points<'py>(
         self,
-        a: &'a PyReadonlyArrayDyn<'_, f32>,
+        obj: &Bound<'py, PyAny>,
         arg: &str,
-    ) -> PyResult<&'a [f32]> {
-        if a.ndim() != 2 || a.shape()[1] != 3 {
+    ) -> PyResult<PyReadonlyArrayDyn<'py, f32>> {
+        let a = self.borrow::<f32>(obj, arg, 2, "(N,3) float32")?;
+        if a.shape()[1] != 3 {
             return Err(self.value_error(format!(
                 "{arg}: expected (N,3) float32, got shape {:?}",
                 a.shape()
             )));
         }
-        Ok(a.as_slice()?)
+        Ok(a)
+    }
+
+    /// `borrow` of an array whose whole shape another argument fixes; `dtype` names its element
+    /// type, `like` that argument ("like depth", "to match xyz").
+    pub(super) fn borrow_exact<'py, T: numpy::Element>(
+        self,
+        obj: &Bound<'py, PyAny>,
+        arg: &str,
+        shape: &[usize],
+        dtype: &str,
+        like: &str,
+    ) -> PyResult<PyReadonlyArrayDyn<'py, T>> {
+        let dims: Vec<String> = shape.iter().map(ToString::to_string).collect();
+        let dims = if dims.len() == 1 {
+            format!("({},)", dims[0])
+        } else {
+            format!("({})", dims.join(","))
+        };
+        let a = self.borrow::<T>(obj, arg, shape.len(), &format!("{dims} {dtype}"))?;
+        if a.shape() != shape {
+            return Err(self.value_error(format!(
+                "{arg}: expected {dims} {like}, got {:?}",
+                a.shape()
+            )));
+        }
+        Ok(a)
+    }
+
+    /// `n` 4x4 transforms (`world_from_camera`, `world_from_link`, ...) as 16 f64 each, row-major.
+    pub(super) fn poses(self, obj: &Bound<'_, PyAny>, arg: &str, n: usize) -> PyResult<Vec<f64>> {
+        self.floats(
+            obj,
+            arg,
+            &[Some(n), Some(4), Some(4)],
+            &format!("({n},4,4)"),
+        )
     }
 }

@@ -68,35 +68,16 @@ impl<'py> ViewArrays<'py> {
             &[Some(k), Some(4)],
             &format!("({k},4) fx fy cx cy"),
         )?;
-        let poses = ARGS.floats(
-            world_from_camera,
-            "world_from_camera",
-            &[Some(k), Some(4), Some(4)],
-            &format!("({k},4,4)"),
-        )?;
+        let poses = ARGS.poses(world_from_camera, "world_from_camera", k)?;
         let labels = match labels {
             Some(l) => {
-                let a = ARGS.borrow::<u8>(l, "labels", 3, &format!("({k},{h},{w}) uint8"))?;
-                if a.shape() != [k, h, w] {
-                    return Err(ARGS.value_error(format!(
-                        "labels: expected ({k},{h},{w}) like depth, got {:?}",
-                        a.shape()
-                    )));
-                }
-                Some(a)
+                Some(ARGS.borrow_exact::<u8>(l, "labels", &[k, h, w], "uint8", "like depth")?)
             }
             None => None,
         };
         let rgb = match rgb {
             Some(c) => {
-                let a = ARGS.borrow::<u8>(c, "rgb", 4, &format!("({k},{h},{w},3) uint8"))?;
-                if a.shape() != [k, h, w, 3] {
-                    return Err(ARGS.value_error(format!(
-                        "rgb: expected ({k},{h},{w},3) like depth, got {:?}",
-                        a.shape()
-                    )));
-                }
-                Some(a)
+                Some(ARGS.borrow_exact::<u8>(c, "rgb", &[k, h, w, 3], "uint8", "like depth")?)
             }
             None => None,
         };
@@ -189,12 +170,7 @@ impl PyRobotModel {
         let kind = ARGS.borrow::<u8>(kind, "kind", 1, "(L,) uint8")?;
         let l = kind.len();
         let gripper = ARGS.borrow::<bool>(gripper, "gripper", 1, "(L,) bool")?;
-        let lfs = ARGS.floats(
-            link_from_shape,
-            "link_from_shape",
-            &[Some(l), Some(4), Some(4)],
-            &format!("({l},4,4)"),
-        )?;
+        let lfs = ARGS.poses(link_from_shape, "link_from_shape", l)?;
         let size = ARGS.floats(size, "size", &[Some(l), Some(3)], &format!("({l},3)"))?;
         let padding = ARGS.floats(padding, "padding", &[Some(l)], &format!("({l},)"))?;
         let scale = ARGS.floats(scale, "scale", &[Some(l)], &format!("({l},)"))?;
@@ -226,12 +202,7 @@ impl PyRobotModel {
         world_from_link: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyAny>> {
         let l = self.inner.num_links();
-        let poses = ARGS.floats(
-            world_from_link,
-            "world_from_link",
-            &[Some(l), Some(4), Some(4)],
-            &format!("({l},4,4)"),
-        )?;
+        let poses = ARGS.poses(world_from_link, "world_from_link", l)?;
         let posed = self.inner.posed(&poses)?;
         let v: Vec<f64> = posed
             .aabbs()
@@ -271,14 +242,9 @@ impl PyRobotModel {
         exact: bool,
     ) -> PyResult<Bound<'py, PyAny>> {
         let l = self.inner.num_links();
-        let poses = ARGS.floats(
-            world_from_link,
-            "world_from_link",
-            &[Some(l), Some(4), Some(4)],
-            &format!("({l},4,4)"),
-        )?;
-        let pts = ARGS.borrow::<f32>(xyz, "xyz", 2, "(N,3) float32")?;
-        let pts = ARGS.xyz_slice(&pts, "xyz")?;
+        let poses = ARGS.poses(world_from_link, "world_from_link", l)?;
+        let pts = ARGS.points(xyz, "xyz")?;
+        let pts = pts.as_slice()?;
         let posed = self.inner.posed(&poses)?;
         let out = py.detach(|| pipeline::classify_points(&posed, pts, exact));
         Ok(flat(py, out))
@@ -441,8 +407,8 @@ fn crop_mask<'py>(
         ARGS.vec3(workspace_max, "workspace_max")?,
         ARGS.real(Some(table_height), "table_height", 0.0)?,
     )?;
-    let pts = ARGS.borrow::<f32>(xyz, "xyz", 2, "(N,3) float32")?;
-    let pts = ARGS.xyz_slice(&pts, "xyz")?;
+    let pts = ARGS.points(xyz, "xyz")?;
+    let pts = pts.as_slice()?;
     let mask = py.detach(|| pipeline::crop_mask(pts, &ws));
     Ok(flat(py, mask))
 }
@@ -458,8 +424,8 @@ fn voxel_downsample<'py>(
 ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>, Bound<'py, PyAny>)> {
     let voxel_size = ARGS.real(Some(voxel_size), "voxel_size", 0.0)?;
     let origin = ARGS.vec3(origin, "origin")?;
-    let pts = ARGS.borrow::<f32>(xyz, "xyz", 2, "(N,3) float32")?;
-    let pts = ARGS.xyz_slice(&pts, "xyz")?;
+    let pts = ARGS.points(xyz, "xyz")?;
+    let pts = pts.as_slice()?;
     let n = pts.len() / 3;
     let colours = ARGS.borrow::<u8>(rgb, "rgb", 2, &format!("({n},3) uint8"))?;
     let labels = ARGS.borrow::<u8>(label, "label", 1, &format!("({n},) uint8"))?;
@@ -494,16 +460,10 @@ fn dbscan_clean<'py>(
         ARGS.size(min_points, "min_points", 5)?,
         ARGS.real(keep_ratio, "keep_ratio", 0.3)?,
     )?;
-    let pts = ARGS.borrow::<f32>(xyz, "xyz", 2, "(N,3) float32")?;
-    let pts = ARGS.xyz_slice(&pts, "xyz")?;
+    let pts = ARGS.points(xyz, "xyz")?;
+    let pts = pts.as_slice()?;
     let n = pts.len() / 3;
-    let labels = ARGS.borrow::<u8>(label, "label", 1, &format!("({n},) uint8"))?;
-    if labels.len() != n {
-        return Err(ARGS.value_error(format!(
-            "label: expected ({n},) to match xyz, got {:?}",
-            labels.shape()
-        )));
-    }
+    let labels = ARGS.borrow_exact::<u8>(label, "label", &[n], "uint8", "to match xyz")?;
     let mut out = labels.as_slice()?.to_vec();
     py.detach(|| dbscan::dbscan_clean(pts, &mut out, params))?;
     Ok(flat(py, out))
@@ -540,8 +500,8 @@ fn policy_features<'py>(
     if !table_height.is_finite() {
         return Err(ARGS.value_error(format!("table_height: must be finite, got {table_height}")));
     }
-    let pts = ARGS.borrow::<f32>(xyz, "xyz", 2, "(N,3) float32")?;
-    let pts = ARGS.xyz_slice(&pts, "xyz")?;
+    let pts = ARGS.points(xyz, "xyz")?;
+    let pts = pts.as_slice()?;
     let (f, c) = sample::policy_features(pts, table_height);
     Ok((ARGS.rows(py, f, 4)?, flat(py, c.to_vec())))
 }

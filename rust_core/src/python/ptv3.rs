@@ -43,8 +43,8 @@ fn ptv3_indices<'py>(
                 .map_err(|_| ARGS.value_error(format!("patch_size[{s}]: must be >= 1, got {v}")))
         })
         .collect::<PyResult<_>>()?;
-    let pts = ARGS.borrow::<f32>(coord, "coord", 2, "(N,3) float32")?;
-    let pts = ARGS.xyz_slice(&pts, "coord")?;
+    let pts = ARGS.points(coord, "coord")?;
+    let pts = pts.as_slice()?;
     let params = Ptv3Params {
         grid_size,
         patch_size,
