@@ -34,6 +34,15 @@ class PlanStep:
     location_names: tuple[str, ...] = ()
 
 
+def pick_and_place(obj: str, obj_names: tuple[str, ...], loc: str, loc_names: tuple[str, ...]) -> list[PlanStep]:
+    """The annotated plan of putting one object somewhere: grasp it, move it to the location, release."""
+    return [
+        PlanStep("grasp", obj, object_names=obj_names),
+        PlanStep("move grasped object", location_phrase=loc, location_names=loc_names),
+        PlanStep("release"),
+    ]
+
+
 class Task(ABC):
     """One task variation. Instances are built fresh per episode: `build` may keep state on self."""
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING
 
-from gondola_rt.sim.tasks.base import PlanStep, Task, register
+from gondola_rt.sim.tasks.base import PlanStep, Task, pick_and_place, register
 from gondola_rt.sim.tasks.colors import SEEN_COLORS, object_phrase, rgba
 from gondola_rt.sim.tasks.objects import (
     GRASP_CLEARANCE,
@@ -140,11 +140,7 @@ class PutCubeInBowl(_L1):
         return {"cube": self.cube_color, "bowl": self.bowl_color}
 
     def plan(self) -> list[PlanStep]:
-        return [
-            PlanStep("grasp", self.obj, object_names=("cube",)),
-            PlanStep("move grasped object", location_phrase=self.loc, location_names=("bowl",)),
-            PlanStep("release"),
-        ]
+        return pick_and_place(self.obj, ("cube",), self.loc, ("bowl",))
 
     def success(self, cell: "SimCell") -> bool:
         return resting_in(cell, "cube", "bowl", self.rim)
@@ -177,11 +173,7 @@ class StackBlocks(_L1):
         return {"top": self.top_color, "bottom": self.bottom_color}
 
     def plan(self) -> list[PlanStep]:
-        return [
-            PlanStep("grasp", self.obj, object_names=("block_top",)),
-            PlanStep("move grasped object", location_phrase=self.loc, location_names=("block_bottom",)),
-            PlanStep("release"),
-        ]
+        return pick_and_place(self.obj, ("block_top",), self.loc, ("block_bottom",))
 
     def success(self, cell: "SimCell") -> bool:
         return resting_on(cell, "block_top", "block_bottom") and not touches_robot(cell, "block_top")

@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING
 
-from gondola_rt.sim.tasks.base import PlanStep, Task, register
+from gondola_rt.sim.tasks.base import PlanStep, Task, pick_and_place, register
 from gondola_rt.sim.tasks.colors import SEEN_COLORS, UNSEEN_COLORS, object_phrase, rgba
 from gondola_rt.sim.tasks.novel_objects import add_star, add_toy_car, layout
 from gondola_rt.sim.tasks.objects import (
@@ -122,11 +122,7 @@ class PutStarInBowl(_L2):
         return {"star": self.star_color, "bowl": self.bowl_color}
 
     def plan(self) -> list[PlanStep]:
-        return [
-            PlanStep("grasp", self.obj, object_names=("star",)),
-            PlanStep("move grasped object", location_phrase=self.loc, location_names=("bowl",)),
-            PlanStep("release"),
-        ]
+        return pick_and_place(self.obj, ("star",), self.loc, ("bowl",))
 
     def success(self, cell: "SimCell") -> bool:
         return resting_in(cell, "star", "bowl", self.rim)
@@ -166,11 +162,7 @@ class StackToyOnBlock(_L2):
         return {"toy": self.toy_color, "block": self.block_color}
 
     def plan(self) -> list[PlanStep]:
-        return [
-            PlanStep("grasp", self.obj, object_names=("toy_car",)),
-            PlanStep("move grasped object", location_phrase=self.loc, location_names=("block",)),
-            PlanStep("release"),
-        ]
+        return pick_and_place(self.obj, ("toy_car",), self.loc, ("block",))
 
     def success(self, cell: "SimCell") -> bool:
         return resting_on(cell, "toy_car", "block") and not touches_robot(cell, "toy_car")

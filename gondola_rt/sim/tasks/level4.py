@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING
 
-from gondola_rt.sim.tasks.base import PlanStep, Task, register
+from gondola_rt.sim.tasks.base import PlanStep, Task, pick_and_place, register
 from gondola_rt.sim.tasks.colors import SEEN_COLORS, object_phrase, rgba
 from gondola_rt.sim.tasks.novel_objects import PressOrder, layout
 from gondola_rt.sim.tasks.objects import (
@@ -57,14 +57,6 @@ class _L4(Task):
         return object_phrase(kind, cell.object(name).color)
 
 
-def _pick_and_place(obj: str, obj_names: tuple[str, ...], loc: str, loc_names: tuple[str, ...]) -> list[PlanStep]:
-    return [
-        PlanStep("grasp", obj, object_names=obj_names),
-        PlanStep("move grasped object", location_phrase=loc, location_names=loc_names),
-        PlanStep("release"),
-    ]
-
-
 @register
 class StackThreeBlocks(_L4):
     name = "stack_three_blocks+0"
@@ -98,8 +90,8 @@ class StackThreeBlocks(_L4):
 
     def plan(self) -> list[PlanStep]:
         p = self.phrases
-        return (_pick_and_place(p["middle"], ("block_middle",), p["bottom"], ("block_bottom",))
-                + _pick_and_place(p["top"], ("block_top",), p["middle"], ("block_middle",)))
+        return (pick_and_place(p["middle"], ("block_middle",), p["bottom"], ("block_bottom",))
+                + pick_and_place(p["top"], ("block_top",), p["middle"], ("block_middle",)))
 
     def success(self, cell: "SimCell") -> bool:
         return (
@@ -149,8 +141,8 @@ class PutTwoInBox(_L4):
 
     def plan(self) -> list[PlanStep]:
         p = self.phrases
-        return (_pick_and_place(p["cube"], ("cube",), p["box"], ("box",))
-                + _pick_and_place(p["cylinder"], ("cylinder",), p["box"], ("box",)))
+        return (pick_and_place(p["cube"], ("cube",), p["box"], ("box",))
+                + pick_and_place(p["cylinder"], ("cylinder",), p["box"], ("box",)))
 
     def in_box(self, cell: "SimCell", name: str) -> bool:
         others = [n for n in self.ITEMS if n != name]

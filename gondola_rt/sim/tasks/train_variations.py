@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from gondola_rt.errors import SceneError
-from gondola_rt.sim.tasks.base import PlanStep, Task
+from gondola_rt.sim.tasks.base import PlanStep, Task, pick_and_place
 from gondola_rt.sim.tasks.colors import object_phrase, rgba
 from gondola_rt.sim.tasks.level1 import (
     CUBE,
@@ -379,11 +379,7 @@ class _PutCubeOnTarget(_L1):
         return {"cube": self.cube_color, "target": self.target_color}
 
     def plan(self) -> list[PlanStep]:
-        return [
-            PlanStep("grasp", self.obj, object_names=("cube",)),
-            PlanStep("move grasped object", location_phrase=self.loc, location_names=("target",)),
-            PlanStep("release"),
-        ]
+        return pick_and_place(self.obj, ("cube",), self.loc, ("target",))
 
     def success(self, cell: "SimCell") -> bool:
         return (inside_xy(cell, cell.object_pose("cube")[:2], "target") and cell.in_contact("cube", "target")
