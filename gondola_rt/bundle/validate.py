@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path, PurePosixPath
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 from gondola_rt.bundle.schema import (
     DTYPES, FORMAT, MANIFEST, PLANNER_GRAPHS, PRECISIONS, REQUIRED_SPECIAL_TOKENS, RESAMPLE, SUPPORTED_VERSIONS,
@@ -167,6 +167,16 @@ def _chat_template(v: Any, path: str) -> ChatTemplate:
     )
 
 
+def _image_encoder(d: Mapping[str, Any], path: str, sizes: Sequence[str]) -> dict[str, Any]:
+    """The fields of an image encoder's section (vision, sam2): its positive integer `sizes`, then
+    the normalisation (mean, std) and resampling its preprocessing uses, in that order."""
+    out: dict[str, Any] = {k: _get(d, k, path, _pos_int) for k in sizes}
+    out["mean"] = _get(d, "mean", path, _list(_num, length=3))
+    out["std"] = _get(d, "std", path, _list(_positive_num, length=3))
+    out["resample"] = _get(d, "resample", path, _one_of(RESAMPLE), default="bicubic")
+    return out
+
+
 def parse_manifest(data: Any) -> Manifest:
     """The typed manifest from its JSON value; BundleError naming the first bad field."""
     d = _obj(data, "(top level)")
@@ -191,25 +201,10 @@ def parse_manifest(data: Any) -> Manifest:
     llm_d = _get(d, "llm", "", _obj)
     llm = LLMSpec(**{k: _get(llm_d, k, "llm", _pos_int) for k in
                      ("num_layers", "num_kv_heads", "head_dim", "hidden_size", "vocab_size")})
-    vis_d = _get(d, "vision", "", _obj)
-    vision = VisionSpec(
-        image_size=_get(vis_d, "image_size", "vision", _pos_int),
-        num_image_tokens=_get(vis_d, "num_image_tokens", "vision", _pos_int),
-        max_llm_views=_get(vis_d, "max_llm_views", "vision", _pos_int),
-        mean=_get(vis_d, "mean", "vision", _list(_num, length=3)),
-        std=_get(vis_d, "std", "vision", _list(_positive_num, length=3)),
-        resample=_get(vis_d, "resample", "vision", _one_of(RESAMPLE), default="bicubic"),
-    )
-    sam_d = _get(d, "sam2", "", _obj)
-    sam2 = Sam2Spec(
-        image_size=_get(sam_d, "image_size", "sam2", _pos_int),
-        hidden_dim=_get(sam_d, "hidden_dim", "sam2", _pos_int),
-        embed_size=_get(sam_d, "embed_size", "sam2", _pos_int),
-        mask_size=_get(sam_d, "mask_size", "sam2", _pos_int),
-        mean=_get(sam_d, "mean", "sam2", _list(_num, length=3)),
-        std=_get(sam_d, "std", "sam2", _list(_positive_num, length=3)),
-        resample=_get(sam_d, "resample", "sam2", _one_of(RESAMPLE), default="bicubic"),
-    )
+    vision = VisionSpec(**_image_encoder(_get(d, "vision", "", _obj), "vision",
+                                         ("image_size", "num_image_tokens", "max_llm_views")))
+    sam2 = Sam2Spec(**_image_encoder(_get(d, "sam2", "", _obj), "sam2",
+                                     ("image_size", "hidden_dim", "embed_size", "mask_size")))
     if sam2.embed_size * 16 != sam2.image_size:
         raise _err("sam2.embed_size", f"must be image_size/16 = {sam2.image_size / 16:g}, got {sam2.embed_size}")
     if sam2.mask_size != 4 * sam2.embed_size:
