@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from gondola_rt.errors import OptionError
-from gondola_rt.util.options import action_chunks, split_values
+from gondola_rt.util.options import action_chunks, model_option, split_values
 from gondola_rt.util.suggest import did_you_mean
 
 RESULTS_FORMAT = "gondola-rt-sim-results/2"
@@ -54,36 +54,17 @@ class SimRun:
 
 def _policy_option(value: str) -> str:
     """'geometric', or a model bundle directory holding the learned policy (checked here, with its files)."""
-    if value == "geometric":
-        return value
-    if not Path(value).is_dir():
-        raise SimOptionError(f"--policy {value!r}: the learned ONNX policy is a model bundle directory with a policy "
-                             f"graph (neither 'geometric' nor a directory{did_you_mean(value, ['geometric'])}; write one "
-                             "with python export/lotus/export_policy.py --policy CKPT --clip DIR --out BUNDLE)")
-    from gondola_rt.policy.lotus import PolicyBundle, PolicyBundleError
-
-    try:
-        PolicyBundle.read(value)
-    except PolicyBundleError as e:
-        raise SimOptionError(f"--policy {value!r}: {e}") from None
-    return str(Path(value))
+    return model_option("policy", value, "--policy", SimOptionError,
+                        "the learned ONNX policy is a model bundle directory with a policy graph (neither "
+                        f"'geometric' nor a directory{did_you_mean(value, ['geometric'])}; write one with python "
+                        "export/lotus/export_policy.py --policy CKPT --clip DIR --out BUNDLE)")
 
 
 def _planner_option(value: str) -> str:
     """'oracle', or a model bundle directory (its manifest is checked here; the files when it loads)."""
-    if value == "oracle":
-        return value
-    from gondola_rt.bundle import BundleError, read_manifest
-
-    if not Path(value).is_dir():
-        raise SimOptionError(f"--planner {value!r}: neither 'oracle' nor a model bundle directory"
-                             f"{did_you_mean(value, ['oracle'])} (write one with python export/to_onnx.py "
-                             "--checkpoint DIR --out BUNDLE)")
-    try:
-        read_manifest(value)
-    except BundleError as e:
-        raise SimOptionError(f"--planner {value!r}: {e}") from None
-    return str(Path(value))
+    return model_option("planner", value, "--planner", SimOptionError,
+                        f"neither 'oracle' nor a model bundle directory{did_you_mean(value, ['oracle'])} (write one "
+                        "with python export/to_onnx.py --checkpoint DIR --out BUNDLE)")
 
 
 def _device_option(device: str | None, planner: str, policy: str) -> str | None:

@@ -15,7 +15,7 @@ from typing import Any, Mapping, Sequence
 
 from gondola_rt.errors import EvalError, OptionError
 from gondola_rt.sim.runner import EpisodeSpec
-from gondola_rt.util.options import AC_CHOICES
+from gondola_rt.util.options import AC_CHOICES, model_option
 from gondola_rt.util.suggest import did_you_mean
 
 SEED_STRIDE = 100_000  # scene seeds of one suite seed: s*STRIDE .. s*STRIDE + episodes - 1
@@ -163,24 +163,7 @@ def _model(inp: SuiteInput, key: str, builtin: str) -> str:
     value = _str(inp, key) or builtin
     if value == builtin:
         return value
-    where = inp.where[key]
-    if not Path(value).is_dir():
-        raise SuiteError(f"{where} {value!r}: neither {builtin!r} nor a model bundle directory{did_you_mean(value, [builtin])}")
-    if key == "planner":
-        from gondola_rt.bundle import BundleError, read_manifest
-
-        try:
-            read_manifest(value)
-        except BundleError as e:
-            raise SuiteError(f"{where} {value!r}: {e}") from None
-    else:
-        from gondola_rt.policy.lotus import PolicyBundle, PolicyBundleError
-
-        try:
-            PolicyBundle.read(value)
-        except PolicyBundleError as e:
-            raise SuiteError(f"{where} {value!r}: {e}") from None
-    return str(Path(value))
+    return model_option(key, value, inp.where[key], SuiteError)
 
 
 def build_suite(inp: SuiteInput) -> Suite:
