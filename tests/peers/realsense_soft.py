@@ -6,6 +6,8 @@ registered on the profiles, so `rs.align` has everything a real D435 gives it. F
 `rs.syncer` (the same matcher a pipeline uses) and are streamed at `fps` by a background thread of
 the `SoftRig`, with global-time timestamps in ms from the rig's clock plus a per-camera
 `time_offset_ms`. `stall()` stops a camera delivering (it stays open), `resume()` restarts it.
+`SoftRig.unplug(serial)` pulls a camera's cable: it stops delivering, leaves the context's device
+list, and its frame queue raises RuntimeError as librealsense does for a device that is gone.
 
 What software devices cannot do here (pyrealsense2 2.59): `software_device.add_to(context)` does
 not make the device visible to `context.query_devices()`, so `rs.pipeline` cannot open it
@@ -125,6 +127,7 @@ class SoftCamera:
         self.depth = np.zeros((h, w), np.uint16)
         self.rgb = np.zeros((h, w, 3), np.uint8)
         self.stalled = False
+        self.unplugged = False
         self.frame_number = 0
         self.sent = 0
         self.lock = threading.Lock()
@@ -178,8 +181,29 @@ class SoftCamera:
     def stall(self) -> None:
         self.stalled = True
 
+    def frames(self) -> "_SoftFrames":
+        return _SoftFrames(self)
+
     def resume(self) -> None:
         self.stalled = False
+
+
+class _SoftFrames:
+    """The camera's syncer as the driver's frame queue, until the camera is unplugged."""
+
+    def __init__(self, cam: SoftCamera) -> None:
+        self.cam = cam
+
+    def _syncer(self) -> rs.syncer:
+        if self.cam.unplugged or self.cam.syncer is None:
+            raise RuntimeError(f"No device connected: RealSense {self.cam.spec.serial} was disconnected")
+        return self.cam.syncer
+
+    def poll_for_frames(self):
+        return self._syncer().poll_for_frames()
+
+    def try_wait_for_frames(self, timeout_ms: int):
+        return self._syncer().try_wait_for_frames(timeout_ms)
 
 
 class SoftContext:
@@ -207,7 +231,11 @@ class SoftRig:
         return self.cameras[serial]
 
     def context(self) -> SoftContext:
-        return SoftContext(c.device for c in self.cameras.values())
+        return SoftContext(c.device for c in self.cameras.values() if not c.unplugged)
+
+    def unplug(self, serial: str) -> None:
+        cam = self.cameras[serial]
+        cam.unplugged = cam.stalled = True
 
     def open(self, spec, width: int, height: int, fps: int) -> CameraStream:
         cam = self.cameras.get(spec.serial)
@@ -216,7 +244,9 @@ class SoftRig:
                               f"(connected: {sorted(self.cameras)})")
         if (cam.spec.width, cam.spec.height) != (width, height):
             raise CameraError(f"camera {spec.name!r}: the soft device is {cam.spec.width}x{cam.spec.height}")
-        syncer = cam.start()
+        if cam.unplugged:
+            raise CameraError(f"camera {spec.name!r}: no RealSense with serial {spec.serial} is connected")
+        cam.start()
         self.opened.append(spec.serial)
         self._ensure_thread()
 
@@ -224,7 +254,7 @@ class SoftRig:
             cam.stop()
 
         return CameraStream(name=spec.name, serial=spec.serial, device=cam.device, depth_profile=cam.depth_profile,
-                            color_profile=cam.color_profile, frames=syncer, stop=stop)
+                            color_profile=cam.color_profile, frames=cam.frames(), stop=stop)
 
     def _ensure_thread(self) -> None:
         if self._thread is None:

@@ -52,7 +52,13 @@ running motion reaches a fraction of its path; `release_estop`. A protective sto
 (fast deceleration), stops the program and shows a popup; `unlock protective stop` clears it. An
 emergency stop also powers the arm off (robot mode POWER_OFF) until it is released and the arm is
 powered on and its brakes released. A dropped connection closes every client socket and refuses
-new ones (`refuse_s` seconds, or until `reset`).
+new ones (`refuse_s` seconds, or until `reset`). `rtde_truncated` sends each RTDE client streaming at that
+moment a data package cut off after its first bytes, then closes that connection (a controller that
+dies mid-packet; new connections are served normally); `rtde_malformed` sends each one a data
+package shorter than its recipe and a package of an unknown type, then streams on (a corrupt
+packet on a live link).
+`set dashboard_silent=true` makes the dashboard server accept connections and read lines but never
+answer, the greeting included (a hung PolyScope); `false` (or `reset`) ends it.
 
 Control channel: JSON lines on an ephemeral 127.0.0.1 port, printed as the first stdout line
 (`UR-EMULATOR READY control=<port> ...`). Commands: ping, state, log, counters, program_text,
@@ -487,6 +493,8 @@ class Controller:
         self.triggers: list[Trigger] = []
         self.errors: list[str] = []
         self.accepting_until: float | None = None  # refusing connections until this monotonic time
+        self.dashboard_silent = False  # accept, read, never answer
+        self.rtde_garble: dict[int, str] = {}  # id(RTDE connection) -> "truncated" | "malformed", sent once
 
     def _tcp_matrix(self, q: np.ndarray) -> np.ndarray:
         return kin.flange_from_joints(q) @ self.tcp
@@ -682,7 +690,7 @@ class Controller:
             t.start()
 
     def inject(self, fault: str, at_fraction: float | None = None, refuse_s: float | None = None) -> None:
-        if fault not in ("protective_stop", "emergency_stop", "drop_connection"):
+        if fault not in ("protective_stop", "emergency_stop", "drop_connection", "rtde_truncated", "rtde_malformed"):
             raise ValueError(f"unknown fault {fault!r}")
         if at_fraction is not None:
             with self.lock:
@@ -695,6 +703,11 @@ class Controller:
             self.protective_stop("injected protective stop (C153: collision detected)")
         elif trig.fault == "emergency_stop":
             self.emergency_stop("injected emergency stop (pendant e-stop pressed)")
+        elif trig.fault in ("rtde_truncated", "rtde_malformed"):
+            with self.lock:
+                streaming = [k for srv in self.servers for k, rc in getattr(srv, "rconns", {}).items() if rc.started]
+                self.rtde_garble.update(dict.fromkeys(streaming, trig.fault.split("_", 1)[1]))
+                self.log.add("events", event=trig.fault, connections=len(streaming))
         else:
             threading.Thread(target=self.drop_connections, args=(trig.refuse_s,), daemon=True).start()
 
@@ -1102,7 +1115,8 @@ class DashboardServer(_Server):
     name = "dashboard"
 
     def serve(self, conn: socket.socket) -> None:
-        conn.sendall(b"Connected: Universal Robots Dashboard Server\n")
+        if not self.ctrl.dashboard_silent:
+            conn.sendall(b"Connected: Universal Robots Dashboard Server\n")
         buf = b""
         while True:
             data = conn.recv(4096)
@@ -1112,6 +1126,9 @@ class DashboardServer(_Server):
             while b"\n" in buf:
                 line, buf = buf.split(b"\n", 1)
                 text = line.decode("utf-8", "replace").strip()
+                if self.ctrl.dashboard_silent:  # a hung PolyScope: the line is read, never answered
+                    self.ctrl.log.add("dashboard", line=text, reply=None)
+                    continue
                 reply = self.answer(text)
                 self.ctrl.log.add("dashboard", line=text, reply=reply)
                 conn.sendall((reply + "\n").encode())
@@ -1364,7 +1381,19 @@ class RtdeServer(_Server):
         while rc.started:
             with self.ctrl.lock:
                 payload = struct.pack(">B", rid) + b"".join(_pack(t, self.ctrl.output_value(n)) for n, t in zip(names, types))
+                garble = self.ctrl.rtde_garble.pop(id(rc.sock), None)
             try:
+                if garble == "truncated":  # the header announces the whole package; 5 bytes follow, then EOF
+                    with rc.send_lock:
+                        rc.sock.sendall(struct.pack(">HB", len(payload) + 3, DATA_PACKAGE) + payload[:5])
+                    self.ctrl.log.add("events", event="rtde_sent_truncated", announced=len(payload) + 3, sent=8)
+                    rc.sock.shutdown(socket.SHUT_RDWR)
+                    return
+                if garble == "malformed":  # one short package, one of an unknown type
+                    self._send(rc, DATA_PACKAGE, payload[: max(1, len(payload) // 3)])
+                    self._send(rc, 0x7A, os.urandom(29))
+                    self.ctrl.log.add("events", event="rtde_sent_malformed", recipe_bytes=len(payload),
+                                      sent_bytes=max(1, len(payload) // 3))
                 self._send(rc, DATA_PACKAGE, payload)
             except OSError:
                 return
@@ -1481,7 +1510,7 @@ class Emulator:
             return True
         if cmd == "set":
             with c.lock:
-                for k in ("remote_control", "unlock_delay"):
+                for k in ("remote_control", "unlock_delay", "dashboard_silent"):
                     if k in kw:
                         setattr(c, k, kw[k])
                 if "polyscope" in kw:

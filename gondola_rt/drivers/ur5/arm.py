@@ -334,7 +334,12 @@ class UR5Arm(MotionMixin, RecoveryMixin):
                 self._send("stopScript")
         finally:
             self._watchdog_armed = False
+            lost = self._lost and not self.dry_run
             self._disconnect_interfaces()
+            if lost:
+                # ur_rtde reconnects on its own after a broken stream and uploads its control script
+                # again (without the watchdog); the dashboard's stop ends whatever program that left
+                self._dashboard_stop()
 
     def __enter__(self) -> "UR5Arm":
         if self._receive is None:

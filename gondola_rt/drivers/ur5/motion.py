@@ -71,7 +71,8 @@ class MotionMixin:
             raise
         except Exception as e:  # moves return False rather than raise
             self._safe_stop(f"error during a move: {e}")
-            return self._fail(f"the move failed: {e}", fault=True)
+            # the status now, not the one read before the move (a stuck call reads as disconnected)
+            return self._fail(f"the move failed: {e}", self._status(), fault=True)
 
     def _move(self, target: list[float], v: float, a: float) -> bool:
         st = self._status()
