@@ -4,6 +4,8 @@ results/reliability/ (the normal suite's short run) and results/reliability-long
     python scripts/reliability_table.py --run             # run the tests (short), then write the table
     python scripts/reliability_table.py --run --long 20000  # also the fuzz tests at 20000 examples each
                                                           # (and the Rust proptest at 20000 cases)
+    python scripts/reliability_table.py --run --long-faults 100000  # also every fault-matrix point and
+                                                          # 100000 random poses at the UR emulator
     python scripts/reliability_table.py                   # only rewrite the table from the JSON files
 """
 
@@ -21,10 +23,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 SHORT, LONG = ROOT / "results" / "reliability", ROOT / "results" / "reliability-long"
 DOC = ROOT / "docs" / "reliability.md"
-TESTS = ["tests/test_bundle_hostile.py", "tests/test_fuzz_core.py"]
+TESTS = ["tests/test_bundle_hostile.py", "tests/test_fuzz_core.py", "tests/test_fault_matrix.py"]
 PANIC_TEST = "tests/test_ort_op_panic.py"
 ROWS = ["bundle_files", "bundle_manifest", "bundle_escape", "bundle_tokenizer", "bundle_hash", "fuzz_backproject",
-        "fuzz_cloud_steps", "fuzz_fuser", "fuzz_ptv3", "fuzz_matmul_q4", "fuzz_rust_ptv3", "ort_op_panic"]
+        "fuzz_cloud_steps", "fuzz_fuser", "fuzz_ptv3", "fuzz_matmul_q4", "fuzz_rust_ptv3", "ort_op_panic",
+        "fault_matrix", "random_poses"]
 BEGIN, END = "<!-- table: scripts/reliability_table.py -->", "<!-- end table -->"
 
 
@@ -60,6 +63,15 @@ def run(long_examples: int | None) -> int:
     return rc or rc_panic or rc_cargo
 
 
+def run_long_faults(poses: int) -> int:
+    env = dict(os.environ, GONDOLA_RELIABILITY_DIR=str(LONG), GONDOLA_FAULT_MATRIX="full",
+               GONDOLA_FAULT_POSES=str(poses))
+    LONG.mkdir(parents=True, exist_ok=True)
+    for row in ("fault_matrix", "random_poses"):
+        (LONG / f"{row}.json").unlink(missing_ok=True)
+    return _pytest(["tests/test_fault_matrix.py"], env)
+
+
 def _cargo(out: Path, cases: int | None) -> int:
     """The proptest harness of the pure-Rust core (a test build; the Python extension is not rebuilt)."""
     env = dict(os.environ, GONDOLA_RELIABILITY_DIR=str(out))
@@ -93,8 +105,12 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run", action="store_true", help="run the reliability tests first")
     ap.add_argument("--long", type=int, metavar="N", help="with --run: also fuzz N examples per entry point")
+    ap.add_argument("--long-faults", type=int, metavar="N",
+                    help="with --run: also every point of the fault matrix and N random poses at the UR emulator")
     a = ap.parse_args()
     rc = run(a.long) if a.run else 0
+    if a.run and a.long_faults:
+        rc = run_long_faults(a.long_faults) or rc
     text = DOC.read_text()
     if BEGIN not in text or END not in text:
         print(f"{DOC}: no {BEGIN} ... {END} block to fill", file=sys.stderr)
