@@ -59,7 +59,7 @@ fn ptv3_indices_is_ok_or_an_error() {
                 let mut c: Vec<f32> = a.into_iter().chain(b).collect();
                 let n = c.len();
                 for (i, v) in bad { if n > 0 { c[i % n] = v; } }
-                c.extend(std::iter::repeat(0.1).take(tail));
+                c.extend(std::iter::repeat_n(0.1, tail));
                 c
             }),
         stages,
