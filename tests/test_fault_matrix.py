@@ -22,7 +22,8 @@ The normal suite runs one point per fault; GONDOLA_FAULT_MATRIX=full adds the ot
 rest and at 30 % of the first move, camera faults before the first frame, the gripper faulting
 before the close, unparsable text from the first plan, NaN in the first pose, a target under the
 table, signals before the first move). Nothing skips; each test is bounded by `ur_emulator.bounded`. The counts go to
-results/reliability/fault_matrix.json and random_poses.json (scripts/reliability_table.py).
+results/reliability/fault_matrix.json and random_poses.json (scripts/reliability_table.py);
+fault_matrix.json only from a run of the whole matrix, not one narrowed by -k or node ids.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ import subprocess
 import sys
 import threading
 import time
+import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable
@@ -57,22 +59,25 @@ POSES = int(os.environ.get("GONDOLA_FAULT_POSES", "1000"))
 CELL = fc.soft_cell()
 SERIALS = [c.serial for c in CELL.cameras]
 _passed: list[str] = []
+_started: list[str] = []  # the test functions that began (one entry per parametrized case)
 
 
 # --- fixtures -----------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def emulator():
+def emulator(request):
     try:
         import rtde_control  # noqa: F401
     except ImportError as e:
         pytest.fail(f"the fault matrix needs the real ur_rtde client ({e})", pytrace=False)
     with emu_mod.started_emulator(cell="d435x3") as proc:
         yield proc
-    _write_rows()
+    selected = [i.originalname for i in request.session.items if Path(i.path) == Path(__file__)]
+    _write_rows(selected)
 
 
 @pytest.fixture
-def emu(emulator):
+def emu(emulator, request):
+    _started.append(request.node.originalname)
     with emu_mod.bounded(emulator, TEST_LIMIT_S) as e:
         yield e
 
@@ -606,14 +611,31 @@ def test_random_poses_outside_the_envelope_never_reach_the_socket(emu):
                f"{len(seen)} moveL, every one inside the envelope, none outside", failures=0)
 
 
+# the fault_matrix rows a test function adds when it passes: 1, except these
+ROWS_PER_TEST = {"test_rtde_refused_at_connect_and_on_recovery": 2, "test_dashboard_silent_at_connect_and_on_recovery": 2,
+                 "test_random_poses_outside_the_envelope_never_reach_the_socket": 0}
+
+
+def _rows(tests: list[str]) -> int:
+    return sum(ROWS_PER_TEST.get(t, 1) for t in tests)
+
+
 def _expected() -> int:
     return (len(ARM_FAULTS) * len(ARM_POINTS) + 5 + len(CAMERA_FAULTS) * (2 if FULL else 1) + len(GRIPPER_ROWS)
             + (3 if FULL else 2) + len(REFUSALS) + sum(len(p) for p in CHILD_FAULTS.values()))
 
 
-def _write_rows() -> None:
-    if not _passed:
+def _write_rows(selected: list[str]) -> None:
+    """The fault_matrix row, written only when every case of the matrix was selected: a run narrowed
+    by -k or node ids leaves the file as it was (a row from part of the matrix would read as the
+    whole). Failures are the rows of the cases that began and did not pass; cases that never began
+    (a run stopped by -x or Ctrl-C) are counted apart as not run."""
+    if _rows(selected) != _expected():
+        warnings.warn(f"fault_matrix.json not written: {_rows(selected)} of the matrix's {_expected()} rows were "
+                      "selected (the row is written by a run of the whole module)", stacklevel=1)
         return
+    failures = _rows(_started) - len(_passed)
+    not_run = _expected() - _rows(_started)
     kinds: dict[str, int] = {}
     for name in _passed:
         kinds[name.split(":")[0]] = kinds.get(name.split(":")[0], 0) + 1
@@ -625,5 +647,6 @@ def _write_rows() -> None:
                outcome=", ".join(f"{k} {v}" for k, v in kinds.items()) + ": arm stopped, no motion command and no "
                "gripper write but a stop after the fault, the message names it, the recording loads up to it"
                + (f"; in {len(_inert)} faults at rest a moveL packet sent within one RTDE period of the stop reached "
-                  "the controller, whose script had ended: not executed" if _inert else ""),
-               failures=max(0, _expected() - len(_passed)), rows=sorted(_passed), inert_moveL_packets=sorted(_inert))
+                  "the controller, whose script had ended: not executed" if _inert else "")
+               + (f"; {not_run} not run (the run stopped early)" if not_run else ""),
+               failures=failures, not_run=not_run, rows=sorted(_passed), inert_moveL_packets=sorted(_inert))
