@@ -11,6 +11,12 @@ appended; every line is flushed and fsync'ed. So whatever is in `episode.jsonl` 
 its arrays, and an interrupted run (Ctrl-C, crash, power loss) loses at most the step in flight.
 A torn last line is skipped by `load_episode` (`truncated=True`).
 
+A full disk (ENOSPC, a quota, or the process's file-size limit) stops the recording with a
+`RecordSpaceError` naming the file and saying "no space left": the step being written is dropped
+(its temporary `.npz` removed, a half-written line cut off again), so the recording stays one that
+`load_episode` reads, with every step before it; the loop stops the arm and closes the recording
+with an end line when there is room for one.
+
 The begin line holds the instruction and the recorder's `meta` (task, seed, cell: what the runs
 that create a recorder know), the loop's action chunk and limits. `find_episodes` lists the
 episodes under a directory (`--record DIR` writes `DIR/<task>/seed<S>_ac<AC>/`).
@@ -23,6 +29,7 @@ rerun) reads recordings through this module.
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import time
@@ -37,6 +44,13 @@ from gondola_rt.labels import Label
 from gondola_rt.util.fields import field_of
 
 JSONL = "episode.jsonl"
+# the write errors of a full disk, a full quota and a file over RLIMIT_FSIZE
+NO_SPACE = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG})
+
+
+class RecordSpaceError(RecordError):
+    """The disk (or the file-size limit) is full: the message names the file that could not be
+    written and what the recording holds."""
 
 
 def _jsonable(o: Any) -> Any:
@@ -77,20 +91,47 @@ class EpisodeRecorder:
             raise FileExistsError(f"{path} already holds an episode; record into a new directory")
         self.save_images = save_images
         self.compress = compress
-        self._file = open(path, "a", encoding="utf-8")
+        self.path = path
+        # unbuffered: a write that fails leaves nothing queued to land later, after another line
+        self._fd: int | None = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
         _fsync_dir(self.directory)
         self.num_steps = 0
+        self.failed: str | None = None  # the message of the write that stopped the recording
 
     @property
     def closed(self) -> bool:
-        return self._file.closed
+        return self._fd is None
+
+    def _holds(self) -> str:
+        n = self.num_steps
+        last = "no step" if n == 0 else "step 0" if n == 1 else f"steps 0..{n - 1}"
+        return f"the recording {self.directory} holds {last} (gondola_rt.record.load_episode reads it)"
+
+    def _write_failed(self, path: Path, what: str, e: OSError) -> RecordError:
+        why = e.strerror or str(e)
+        if e.errno in NO_SPACE:
+            err: RecordError = RecordSpaceError(f"{path}: no space left to write {what} ({why}); {self._holds()}")
+        else:
+            err = RecordError(f"{path}: cannot write {what} ({why}); {self._holds()}")
+        self.failed = str(err)
+        return err
 
     def _line(self, obj: dict[str, Any]) -> None:
-        if self._file.closed:
+        if self._fd is None:
             raise RecordError(f"recorder for {self.directory} is closed")
-        self._file.write(json.dumps(obj, default=_jsonable) + "\n")
-        self._file.flush()
-        os.fsync(self._file.fileno())
+        data = (json.dumps(obj, default=_jsonable) + "\n").encode("utf-8")
+        start = os.fstat(self._fd).st_size
+        try:
+            view = memoryview(data)
+            while view:
+                view = view[os.write(self._fd, view):]
+            os.fsync(self._fd)
+        except OSError as e:
+            try:  # cut a half-written line off again: every line in the file stays whole
+                os.ftruncate(self._fd, start)
+            except OSError:
+                pass  # the loader skips a torn last line
+            raise self._write_failed(self.path, f"the {obj.get('type')} line", e) from None
 
     def begin(self, instruction: str, **meta: Any) -> None:
         self._line({"type": "begin", "instruction": instruction, "wall_time": time.time(), **self.meta, **meta})
@@ -145,10 +186,14 @@ class EpisodeRecorder:
             npz_name = f"step_{index:04d}.npz"
             final = self.directory / npz_name
             tmp = self.directory / (npz_name + ".tmp")
-            with open(tmp, "wb") as f:
-                (np.savez_compressed if self.compress else np.savez)(f, **arrays)
-                f.flush()
-                os.fsync(f.fileno())
+            try:
+                with open(tmp, "wb") as f:
+                    (np.savez_compressed if self.compress else np.savez)(f, **arrays)
+                    f.flush()
+                    os.fsync(f.fileno())
+            except OSError as e:
+                tmp.unlink(missing_ok=True)  # the partial file would hold the space the end line needs
+                raise self._write_failed(final, f"step {index}'s arrays", e) from None
             os.replace(tmp, final)
             _fsync_dir(self.directory)
         line = {"type": "step", **info, "index": index, "arrays": npz_name}
@@ -160,17 +205,24 @@ class EpisodeRecorder:
         return self.directory / npz_name if npz_name else None
 
     def end(self, **result: Any) -> None:
-        """Write the closing line and close the file (idempotent once closed)."""
-        if self._file.closed:
+        """Write the closing line and close the file (idempotent once closed). After a write that
+        failed, the end line is tried once and a second failure is not raised: the first one is
+        what the caller is handling, and the recording without an end line loads all the same."""
+        if self._fd is None:
             return
+        failed_before = self.failed is not None
         try:
             self._line({"type": "end", "wall_time": time.time(), **result})
+        except RecordError:
+            if not failed_before:
+                raise
         finally:
             self.close()
 
     def close(self) -> None:
-        if not self._file.closed:
-            self._file.close()
+        if self._fd is not None:
+            fd, self._fd = self._fd, None
+            os.close(fd)
 
     def __enter__(self) -> "EpisodeRecorder":
         return self

@@ -23,11 +23,12 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 SHORT, LONG = ROOT / "results" / "reliability", ROOT / "results" / "reliability-long"
 DOC = ROOT / "docs" / "reliability.md"
-TESTS = ["tests/test_bundle_hostile.py", "tests/test_fuzz_core.py", "tests/test_fault_matrix.py"]
+TESTS = ["tests/test_bundle_hostile.py", "tests/test_fuzz_core.py", "tests/test_fault_matrix.py",
+         "tests/test_resource_limits.py"]
 PANIC_TEST = "tests/test_ort_op_panic.py"
 ROWS = ["bundle_files", "bundle_manifest", "bundle_escape", "bundle_tokenizer", "bundle_hash", "fuzz_backproject",
         "fuzz_cloud_steps", "fuzz_fuser", "fuzz_ptv3", "fuzz_matmul_q4", "fuzz_rust_ptv3", "ort_op_panic",
-        "fault_matrix", "random_poses"]
+        "fault_matrix", "random_poses", "disk_full", "bundle_memory", "camera_busy"]
 BEGIN, END = "<!-- table: scripts/reliability_table.py -->", "<!-- end table -->"
 
 

@@ -40,8 +40,10 @@ def _audit(event: str, args: tuple) -> None:
 
 
 sys.addaudithook(_audit)
-# a lazy import reads the package's own code; anything else outside the bundle is a failure
-_CODE = [Path(errors.__file__).resolve().parent, Path(sys.prefix).resolve(), Path(sys.base_prefix).resolve()]
+# a lazy import reads the package's own code, and the memory check the kernel's figures (/proc,
+# the cgroup's files under /sys); anything else outside the bundle is a failure
+_CODE = [Path(errors.__file__).resolve().parent, Path(sys.prefix).resolve(), Path(sys.base_prefix).resolve(),
+         Path("/proc"), Path("/sys/fs/cgroup")]
 
 
 @pytest.fixture(scope="module")

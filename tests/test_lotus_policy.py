@@ -210,3 +210,21 @@ def test_sim_option_and_one_episode(bundle, tmp_path):
     out = run_episodes([EpisodeSpec("pick_cube+0", 0, 1)], "d435x3", max_steps=2, policy=str(path))
     assert out[0].status != "error", out[0].reason
     assert out[0].num_steps >= 1 and out[0].stage_ms.get("policy", 0) > 0
+
+
+def test_a_policy_that_does_not_fit_is_refused_before_its_session(bundle, monkeypatch):
+    """The memory check (gondola_rt.bundle.memory) runs for the policy's graph too, before onnxruntime."""
+    import onnxruntime as ort
+
+    from gondola_rt.bundle import memory
+
+    path, _ = bundle
+
+    def refuse(*a, **k):
+        raise AssertionError("a session was created")
+
+    monkeypatch.setattr(ort, "InferenceSession", refuse)
+    monkeypatch.setattr(memory, "available_memory", lambda: (64 << 20, "a test figure"))
+    with pytest.raises(PolicyBundleError, match=r"graphs policy need about \d+ MiB to load .* more than the 64 MiB "
+                       r"available \(a test figure\)"):
+        LotusPolicy(path, num_threads=1)

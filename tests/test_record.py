@@ -180,3 +180,34 @@ def test_rerun_export_has_depth_masks_orientation_and_metadata(tmp_path):
     (doc,) = got[("/episode", "TextDocument:text")]
     for text in ("put_cube_in_bowl+0", "seed 7", "cell d435x3", "put the red cube in the bowl", "success"):
         assert text in doc
+
+
+def test_a_line_that_does_not_fit_is_cut_off_again(tmp_path, monkeypatch):
+    """A full disk in the middle of a JSON line: RecordSpaceError naming episode.jsonl, the half line
+    removed, the end line tried once without raising again; the steps before it load."""
+    import errno
+    import os
+
+    from gondola_rt.record import RecordSpaceError
+
+    rec = EpisodeRecorder(tmp_path / "ep")
+    rec.begin("pick")
+    rec.record_step({"index": 0}, key_poses=np.zeros((1, 9)))
+    real = os.write
+
+    def write(fd, data):
+        if fd != rec._fd:
+            return real(fd, data)
+        real(fd, bytes(data[:10]))
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "write", write)
+    with pytest.raises(RecordSpaceError, match=r"episode\.jsonl: no space left to write the step line \(No space "
+                       r"left on device\); the recording .* holds step 0 "):
+        rec.record_step({"index": 1})
+    rec.end(status="error")  # its failure is not raised: the caller handles the first one
+    monkeypatch.undo()
+    assert rec.closed
+    ep = load_episode(tmp_path / "ep")
+    assert [s.index for s in ep.steps] == [0] and not ep.truncated and not ep.complete
+    assert (tmp_path / "ep" / "episode.jsonl").read_bytes().endswith(b"\n")

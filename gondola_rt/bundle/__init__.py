@@ -7,6 +7,7 @@ read by the planner and the motion policy alike.
   the field path;
 - `hashing`: each listed file's sha256 against the manifest's;
 - `providers`: which onnxruntime execution providers the sessions get (`--device`, GONDOLA_EP);
+- `memory`: whether the graphs to load fit in the memory available, before any session;
 - `sessions`: session options and one checked session per graph (`load_bundle`).
 
 Importing this package loads neither onnxruntime nor the planner, the policy or the simulator.

@@ -1,5 +1,6 @@
 """onnxruntime sessions over a checked bundle: session options, the execution providers, the Rust
-int4 kernels swapped in on the CPU, and each session's real I/O against the manifest."""
+int4 kernels swapped in on the CPU, and each session's real I/O against the manifest. Before the
+first session, the graphs to load are checked to fit in the memory available (`memory`)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from gondola_rt.bundle.hashing import verify_files
+from gondola_rt.bundle.memory import check_fits
 from gondola_rt.bundle.providers import CPU as CPU_PROVIDER
 from gondola_rt.bundle.providers import ProviderChoice, ProviderReport, check_session_providers, choose_providers
 from gondola_rt.bundle.schema import MANIFEST, BundleError, GraphSpec, Manifest
@@ -125,6 +127,7 @@ def load_bundle(
     for g in wanted:
         if g not in m.graphs:
             raise BundleError(f"{root / MANIFEST}: graphs.{g}: missing (asked to load it)")
+    check_fits(root, [(g, [root / f.file for f in m.graphs[g].files()]) for g in wanted])
     choice = choose_providers(providers)
     import onnxruntime as ort
 

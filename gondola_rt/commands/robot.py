@@ -315,10 +315,12 @@ def _report(r: RobotRun, what: str, res: Any, ur5: Any, gripper: Any, wall_s: fl
 
 
 def _guarded(body: Callable[[], int]) -> int:
-    """Device errors are one message and exit 1; Ctrl-C is exit 130 (the drivers stopped the arm)."""
+    """Device errors and a recording that cannot be written (a full disk) are one message and exit 1;
+    Ctrl-C is exit 130 (the drivers stopped the arm)."""
     from gondola_rt.drivers.realsense import CameraError
     from gondola_rt.drivers.rg6 import RG6Error
     from gondola_rt.drivers.ur5 import URError
+    from gondola_rt.errors import RecordError
 
     try:
         return body()
@@ -327,6 +329,9 @@ def _guarded(body: Callable[[], int]) -> int:
         return EXIT_INTERRUPTED
     except (URError, RG6Error, CameraError, RobotNotReady) as e:
         print(f"gondola-rt --robot: {e}", file=sys.stderr)
+        return EXIT_FAILED
+    except RecordError as e:  # --record could not be written (a full disk): the loop stopped the arm first
+        print(f"gondola-rt --robot: --record: {e}; the arm was stopped", file=sys.stderr)
         return EXIT_FAILED
 
 

@@ -283,8 +283,10 @@ def _provenance(run: SimRun, argv: Sequence[str] | None, episodes: Sequence[dict
 
 
 def run(run: SimRun, argv: Sequence[str] | None = None) -> int:
-    from gondola_rt.util.results_log import ResultsLog, read_log, write_json
-    from gondola_rt.sim.runner import plan_episodes, print_progress, run_episodes, summarize, format_table
+    from gondola_rt.errors import RecordError
+    from gondola_rt.record import RecordSpaceError
+    from gondola_rt.util.results_log import ResultsFileError, ResultsLog, read_log, write_json
+    from gondola_rt.sim.runner import STATUS_ERROR, plan_episodes, print_progress, run_episodes, summarize, format_table
 
     print(_describe(run), file=sys.stderr, flush=True)
     specs = plan_episodes(run.tasks, run.episodes, run.seed, run.action_chunks)
@@ -300,16 +302,27 @@ def run(run: SimRun, argv: Sequence[str] | None = None) -> int:
 
     def progress(done, total, o):
         nonlocal log
-        if log is None:  # opened at the first outcome: a run that fails before it leaves the old log as it was
-            log = ResultsLog(log_file, run.settings, fresh=fresh)
-        log.append(o.to_dict())
         print_progress(len(specs) - len(pending) + done, len(specs), o)
+        # a full disk is no episode's outcome: every episode after it would fail the same way
+        full = o.status == STATUS_ERROR and o.reason.startswith(f"{RecordSpaceError.__name__}: ")
+        try:
+            if log is None:  # opened at the first outcome: a run that fails before it leaves the old log as it was
+                log = ResultsLog(log_file, run.settings, fresh=fresh)
+            log.append(o.to_dict())
+        except OSError as e:
+            why = f"{log_file}: cannot append the episode to the log ({e.strerror or e})"
+            raise RecordError(f"{o.reason.split(': ', 1)[1]}; {why}" if full else why) from None
+        if full:
+            raise RecordSpaceError(o.reason.split(": ", 1)[1])
 
+    stopped: RecordError | None = None
     try:
         if pending:
             run_episodes(pending, run.cell_path, jobs=run.jobs, record_root=run.record, max_steps=run.max_steps,
                          progress=progress, planner=run.planner, policy=run.policy, cameras=run.cameras,
                          device=run.device)
+    except RecordError as e:  # the disk is full: stop here, then write what finished (if there is room)
+        stopped = e
     except ValueError as e:  # BundleError / ProviderError: the planner's bundle cannot be used
         from gondola_rt.bundle import BundleError
         from gondola_rt.bundle.providers import ProviderError
@@ -327,9 +340,20 @@ def run(run: SimRun, argv: Sequence[str] | None = None) -> int:
         interrupted = True
     finally:
         if log is not None:
-            log.close()
-    logged = read_log(log_file)[1] if log is not None or not fresh else {}
+            try:
+                log.close()
+            except OSError as e:  # its last line could not be written either
+                stopped = stopped or RecordError(f"{log_file}: cannot write the log ({e.strerror or e})")
+    try:
+        logged = read_log(log_file)[1] if log is not None or not fresh else {}
+    except (ResultsFileError, OSError):
+        if stopped is None:
+            raise
+        logged = {}  # the full disk took the log's header too
     episodes = [logged[k] for k in ((s.task, s.seed, s.action_chunk) for s in specs) if k in logged]
+    if stopped is not None:
+        print(f"gondola-rt: error: {stopped}; the run stopped after {len(episodes)} of {len(specs)} episodes (make "
+              f"room, then finish it with the same options and --resume --out {run.out})", file=sys.stderr)
     if interrupted:
         print(f"interrupted after {len(episodes)} of {len(specs)} episodes; writing what finished (finish the run "
               f"with the same options and --resume --out {run.out})", file=sys.stderr)
@@ -365,6 +389,8 @@ def run(run: SimRun, argv: Sequence[str] | None = None) -> int:
     print(f"results: {out} ({len(episodes)} episodes, {doc['wall_s']:.0f} s)", file=sys.stderr)
     if interrupted:
         return 130
+    if stopped is not None:
+        return 1
     errors = [o for o in outcomes if o.status == "error"]
     if errors:
         print(f"{len(errors)} episode(s) raised an error (status 'error' in the results), e.g. "

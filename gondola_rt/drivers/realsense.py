@@ -48,6 +48,26 @@ class CameraConfigError(CameraError):
     """The device disagrees with the cell file (intrinsics, size, depth scale)."""
 
 
+class CameraBusyError(CameraError):
+    """Another process (or another `RealSenseCameras` in this one) has the camera open."""
+
+
+# how librealsense says a device is taken: the kernel's EBUSY through V4L2 when another process has it
+# (Linux: "xioctl(VIDIOC_S_FMT) failed, errno=16 Last Error: Device or resource busy"), and a sensor
+# this process already opened or streams ("open(...) failed. UVC device is streaming!")
+_BUSY = ("device or resource busy", "errno=16", "already opened", "device is streaming")
+
+
+def busy_error(spec: CameraSpec, e: BaseException) -> CameraBusyError | None:
+    """The CameraBusyError for librealsense's error `e` when it says the camera is taken, else None."""
+    if not any(k in str(e).lower() for k in _BUSY):
+        return None
+    return CameraBusyError(
+        f"camera {spec.name!r} (serial {spec.serial}) is busy: another process has it open ({e}). Close the "
+        "other program (realsense-viewer, a second gondola-rt, a ROS camera node), or leave this camera out "
+        "(--cams)")
+
+
 class RealSenseImportError(CameraError):
     """pyrealsense2 cannot be imported: `what` is the real cause, `fix` what to do about it."""
 
@@ -187,6 +207,9 @@ class PipelineSource:
         try:
             profile = pipe.start(cfg)
         except RuntimeError as e:
+            busy = busy_error(spec, e)
+            if busy is not None:
+                raise busy from e
             raise CameraError(
                 f"camera {spec.name!r} ({spec.serial}): cannot start depth z16 + colour rgb8 {width}x{height}@{fps}: "
                 f"{e}. Check it is on USB 3 (rs-enumerate-devices), not opened by another program, and that the hub "
@@ -369,7 +392,15 @@ class RealSenseCameras:
         where = str(cell.path) if cell.path is not None else f"cell {cell.name!r}"
         try:
             for spec in self.specs:
-                self.streams.append(self.source.open(spec, self.width, self.height, self.fps))
+                try:
+                    self.streams.append(self.source.open(spec, self.width, self.height, self.fps))
+                except CameraError:
+                    raise
+                except RuntimeError as e:  # librealsense's own, from a source that does not map it
+                    busy = busy_error(spec, e)
+                    if busy is None:
+                        raise
+                    raise busy from e
             self.calibration = [read_calibration(s) for s in self.streams]
             for spec, cal in zip(self.specs, self.calibration):
                 bad = check_calibration(spec, cal, cell_where=where, tol_px=tol_px)

@@ -27,6 +27,7 @@ from numpy.typing import NDArray
 from gondola_rt.errors import BundleError, PolicyError
 from gondola_rt.labels import Label
 from gondola_rt.bundle import FORMAT, MANIFEST, session_options, sha256_file
+from gondola_rt.bundle.memory import check_fits
 from gondola_rt.interfaces import KeyPoses
 from gondola_rt.policy.protocol import GroundingError
 from gondola_rt.util.fields import field_of
@@ -151,6 +152,7 @@ class PolicyBundle:
     graph_file: Path
     text: dict[str, NDArray[np.float32]]  # action name -> (L, D) CLIP token embeddings
     text_dim: int
+    external_data: tuple[Path, ...] = ()  # the graph's listed external data files
 
     @classmethod
     def read(cls, path: str | Path) -> "PolicyBundle":
@@ -171,8 +173,8 @@ class PolicyBundle:
                                     "export one with export/lotus/export_policy.py --policy CKPT)")
         spec = PolicySpec.from_manifest(section, str(mpath))
         graph_file = _checked(root, graph, "graphs.policy")
-        for k, extra in enumerate(graph.get("external_data") or []):
-            _checked(root, extra, f"graphs.policy.external_data[{k}]")
+        external = tuple(_checked(root, extra, f"graphs.policy.external_data[{k}]")
+                         for k, extra in enumerate(graph.get("external_data") or []))
         text_d = section.get("text") or {}
         text_file = _checked(root, text_d, "policy.text")
         try:
@@ -193,7 +195,7 @@ class PolicyBundle:
             text[name] = np.ascontiguousarray(embeds[off : off + length])
         if not text:
             raise PolicyBundleError(f"{mpath}: policy.text.actions: empty")
-        return cls(root, spec, graph_file, text, int(embeds.shape[1]))
+        return cls(root, spec, graph_file, text, int(embeds.shape[1]), external)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -228,6 +230,8 @@ class LotusPolicy:
             if len(orders) != self.spec.num_stages or not all(0 <= o < 4 for o in orders):
                 raise PolicyError(f"orders: expected {self.spec.num_stages} values in 0..3, got {orders}")
         self.orders = orders
+        check_fits(self.bundle.path, [("policy", [self.bundle.graph_file, *self.bundle.external_data])],
+                   error=PolicyBundleError)
         so = session_options(num_threads or None, what="LotusPolicy num_threads")
         try:
             self.session = ort.InferenceSession(str(self.bundle.graph_file), sess_options=so,

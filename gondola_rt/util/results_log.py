@@ -110,5 +110,9 @@ def write_json(path: Path, doc: Mapping[str, Any]) -> None:
     """Atomically: a temporary file beside it, then rename."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=1) + "\n")
+    try:
+        tmp.write_text(json.dumps(doc, indent=1) + "\n")
+    except OSError:
+        tmp.unlink(missing_ok=True)  # a full disk: leave no half-written file behind
+        raise
     os.replace(tmp, path)

@@ -138,12 +138,15 @@ class SoftCamera:
             self.rgb = np.ascontiguousarray(rgb, dtype=np.uint8)
 
     def start(self) -> rs.syncer:
-        self.syncer = rs.syncer()
+        # the sensors first: a second opener gets librealsense's "already opened" and leaves the
+        # holder's syncer in place, as a second process cannot touch the first one's stream
         self.depth_sensor.open(self.depth_profile)
         self.color_sensor.open(self.color_profile)
-        self.depth_sensor.start(self.syncer)
-        self.color_sensor.start(self.syncer)
-        return self.syncer
+        syncer = rs.syncer()
+        self.depth_sensor.start(syncer)
+        self.color_sensor.start(syncer)
+        self.syncer = syncer
+        return syncer
 
     def stop(self) -> None:
         if self.syncer is None:
