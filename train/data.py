@@ -49,6 +49,7 @@ class Sample:
     masks: list[list[dict]]            # per [SEG] in text order: one RLE per view
     plan: dict | None = None           # planning / long-horizon: action, object_phrase, location_phrase
     task: str = ""
+    phrases: list[str] = field(default_factory=list)  # per [SEG] in text order: the phrase it grounds
 
 
 @dataclass
@@ -93,7 +94,8 @@ def _plan_sample(line: dict, path: Path) -> Sample:
         raise DataError(f"{path}: line {line.get('id')!r}: 'conversations' must be one human and one gpt turn")
     return Sample(dataset=line["dataset"], id=line["id"], images=tuple(line["images"]),
                   turns=[(conv[0]["value"], conv[1]["value"])], masks=[m["rle"] for m in line.get("masks", [])],
-                  plan=dict(line["plan"]), task=line.get("task", ""))
+                  plan=dict(line["plan"]), task=line.get("task", ""),
+                  phrases=[m.get("phrase", "") for m in line.get("masks", [])])
 
 
 def _refer_samples(line: dict, chunk: int) -> list[Sample]:
@@ -106,7 +108,8 @@ def _refer_samples(line: dict, chunk: int) -> list[Sample]:
             q = f"Please segment one of the {o['name']}."
             turns.append((((IMAGE_TOKEN + "\n") * len(line["images"]) if i == 0 else "") + q, "Sure, [SEG]."))
         out.append(Sample(dataset="referring", id=f"{line['id']}#{start}", images=tuple(line["images"]),
-                          turns=turns, masks=[o["rle"] for o in part], task=line.get("task", "")))
+                          turns=turns, masks=[o["rle"] for o in part], task=line.get("task", ""),
+                          phrases=[o["name"] for o in part]))
     return out
 
 
@@ -124,6 +127,16 @@ def load_samples(root: str | Path, datasets: Sequence[str] = DATASETS, *, refer_
         else:
             out[name] = [_plan_sample(line, path) for line in lines]
     return out
+
+
+def phrase_words(phrase: str) -> list[str]:
+    """The words of a grounded phrase ("lime cube" -> lime, cube): the auxiliary phrase loss's classes."""
+    return [w for w in phrase.lower().replace(".", " ").split() if w]
+
+
+def word_vocabulary(samples: dict[str, list[Sample]]) -> list[str]:
+    """Every word of every [SEG] phrase of the training set, sorted (a stable class order)."""
+    return sorted({w for group in samples.values() for s in group for p in s.phrases for w in phrase_words(p)})
 
 
 def corpus(samples: dict[str, list[Sample]]) -> list[str]:
@@ -171,6 +184,7 @@ class Batch:
     labels: torch.Tensor           # [B,S]
     vision: torch.Tensor           # [B*K,3,I,I]
     seg_sample: list[int]          # sample index of each [SEG] (text order)
+    seg_phrases: list[str]         # the phrase of each [SEG], same order
     sam_views: list[list[int]]     # per sample: the views whose masks are supervised ([] = none)
     sam: torch.Tensor | None       # [sum views,3,J,J] the selected views, sample-major
     gt: torch.Tensor | None        # [P,V,H,W] float ground truth of each [SEG] on its sample's views
@@ -200,12 +214,13 @@ def collate(samples: Sequence[Sample], encoded: Sequence[Encoded], frames_vit: F
         lab[b, :len(e.labels)] = torch.tensor(e.labels)
     vit = np.concatenate([frames_vit.get(s.images) for s in samples])
     vision = torch.from_numpy(_normalise(vit, *vit_norm))
-    seg_sample, sam_views, sam_px, gts = [], [], [], []
+    seg_sample, seg_phrases, sam_views, sam_px, gts = [], [], [], [], []
     for b, (s, e) in enumerate(zip(samples, encoded)):
         n_seg = e.ids.count(seg_id)
         if n_seg != len(s.masks):
             raise DataError(f"sample {s.id}: {n_seg} [SEG] tokens but {len(s.masks)} masks")
         seg_sample += [b] * n_seg
+        seg_phrases += list(s.phrases) if len(s.phrases) == n_seg else [""] * n_seg
         if not n_seg:
             sam_views.append([])
             continue
@@ -219,11 +234,12 @@ def collate(samples: Sequence[Sample], encoded: Sequence[Encoded], frames_vit: F
     if gts and len({g.shape for g in gts}) != 1:
         raise DataError("masks of one batch differ in view count or size; use one camera layout per dataset")
     gt = torch.from_numpy(np.stack(gts).astype(np.float32)) if gts else None
-    return Batch(ids, att, lab, vision, seg_sample, sam_views, sam, gt, list(samples))
+    return Batch(ids, att, lab, vision, seg_sample, seg_phrases, sam_views, sam, gt, list(samples))
 
 
 def count_image_context(ids: Sequence[int], ctx_id: int) -> int:
     return sum(1 for t in ids if t == ctx_id)
 
 
-__all__ = ["Sample", "Frames", "load_samples", "corpus", "encode", "collate", "Batch", "IMG_CONTEXT"]
+__all__ = ["Sample", "Frames", "load_samples", "corpus", "encode", "collate", "Batch", "IMG_CONTEXT",
+           "phrase_words", "word_vocabulary"]

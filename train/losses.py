@@ -6,6 +6,13 @@
   (image encoder + decoder, no memory: `GondolaPlanner.sam2_encode/sam2_decode`); the logits
   resized as the runtime does (bilinear to the SAM2 size, then to the camera size); BCE + Dice.
 
+From scratch the LLM's last hidden state at [SEG] collapses to one vector whatever the phrase (the
+next-token loss there is the same "." for every phrase, and the decoder, never given a varying
+prompt, learns to ignore it): the masks then find "an object", not the named one. The paper starts
+from a pretrained LLM whose hidden states already carry the phrase; from scratch, an auxiliary loss
+(`PhraseHead`, training only, not exported) makes the prompt name the phrase's words (multi-label
+BCE over the training phrases' words), which gives the decoder something to condition on.
+
 From scratch the decoder's IoU head starts random, so the runtime's best-IoU pick would choose a
 random one of the three masks: every mask gets the grounding loss, and the IoU head learns each
 mask's real IoU (MSE), so the pick is meaningful once trained.
@@ -20,7 +27,29 @@ import torch.nn.functional as F
 
 from export.gondola.model import GondolaPlanner
 
-from .data import IGNORE, Batch
+from .data import IGNORE, Batch, phrase_words
+
+
+class PhraseHead(torch.nn.Module):
+    """Training-only probe: the words of each [SEG]'s phrase from its SAM2 prompt vector."""
+
+    def __init__(self, prompt_dim: int, words: list[str]):
+        super().__init__()
+        self.words = list(words)
+        self.index = {w: i for i, w in enumerate(self.words)}
+        self.linear = torch.nn.Linear(prompt_dim, len(self.words))
+
+    def targets(self, phrases: list[str]) -> torch.Tensor:
+        t = torch.zeros(len(phrases), len(self.words))
+        for i, p in enumerate(phrases):
+            for w in phrase_words(p):
+                if w in self.index:
+                    t[i, self.index[w]] = 1.0
+        return t
+
+    def loss(self, prompts: torch.Tensor, phrases: list[str]) -> torch.Tensor:
+        t = self.targets(phrases).to(prompts.device)
+        return F.binary_cross_entropy_with_logits(self.linear(prompts), t)
 
 
 @dataclass
@@ -60,7 +89,8 @@ def image_embeds(model: GondolaPlanner, batch: Batch, ctx_id: int) -> torch.Tens
 
 
 def forward(model: GondolaPlanner, batch: Batch, *, ctx_id: int, seg_id: int, w_plan: float = 1.0,
-            w_bce: float = 1.0, w_dice: float = 1.0, w_iou: float = 0.1, keep: bool = False) -> StepOut:
+            w_bce: float = 1.0, w_dice: float = 1.0, w_iou: float = 0.1, keep: bool = False,
+            phrase_head: PhraseHead | None = None, w_phrase: float = 1.0) -> StepOut:
     embeds = image_embeds(model, batch, ctx_id)
     out = model.language_model.model(inputs_embeds=embeds, attention_mask=batch.attention_mask, use_cache=False)
     hidden = out.last_hidden_state  # post final norm
@@ -75,6 +105,10 @@ def forward(model: GondolaPlanner, batch: Batch, *, ctx_id: int, seg_id: int, w_
     if batch.gt is not None and int(seg_pos.sum()):
         seg_hidden = hidden[seg_pos]  # [P,H], sample-major then position: the [SEG] order
         prompts = model.text_hidden_fcs(seg_hidden)  # [P,C]
+        if phrase_head is not None:
+            phrase = phrase_head.loss(prompts, batch.seg_phrases)
+            loss = loss + w_phrase * phrase
+            parts["phrase"] = phrase.item()
         emb, s0, s1 = model.sam2_encode(batch.sam)  # rows: the selected views, sample-major
         starts, n = {}, 0
         for b, views in enumerate(batch.sam_views):

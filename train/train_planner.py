@@ -39,8 +39,8 @@ from gondola_rt.loop.plan_text import PlanParseError, parse_plan
 from gondola_rt.planner.prompt import IMG_CONTEXT
 
 from . import nano
-from .data import Frames, Sample, collate, corpus, encode, load_samples
-from .losses import forward
+from .data import Frames, Sample, collate, corpus, encode, load_samples, word_vocabulary
+from .losses import PhraseHead, forward
 
 STATE = "train_state.pt"
 LOG = "log.jsonl"
@@ -211,10 +211,13 @@ def write_export_checkpoint(ctx: Ctx, work: Path, args: argparse.Namespace, extr
     return nano.write_checkpoint(model, ctx.cfg, ctx.tok, work / CKPT, extra=extra)
 
 
-def save_state(work: Path, ctx: Ctx, opt, step: int, epoch: int, pos: int, args: argparse.Namespace) -> None:
+def save_state(work: Path, ctx: Ctx, opt, step: int, epoch: int, pos: int, args: argparse.Namespace,
+               head=None) -> None:
     tmp = work / (STATE + ".tmp")
     torch.save({"model": ctx.model.state_dict(), "optimizer": opt.state_dict(), "step": step, "epoch": epoch,
-                "pos": pos, "config": ctx.cfg, "args": vars(args)}, tmp)
+                "pos": pos, "config": ctx.cfg, "args": vars(args),
+                **({"phrase_head": {"words": head.words, "weights": head.state_dict()}} if head is not None else {})},
+               tmp)
     tmp.replace(work / STATE)
 
 
@@ -248,10 +251,17 @@ def log_line(work: Path, obj: dict) -> None:
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description="Train a Gondola planner: from scratch (gondola-nano) or the paper's "
                                              "LoRA fine-tuning of a checkpoint.")
-    ap.add_argument("--mode", choices=("scratch", "lora"), default="scratch",
-                    help="scratch: every weight from random init (gondola-nano); lora: fine-tune --init-checkpoint "
-                         "with frozen encoders and LoRA on the LLM (the paper's recipe)")
-    ap.add_argument("--init-checkpoint", type=Path, default=None, help="lora: the checkpoint to fine-tune (Sa2VA layout)")
+    ap.add_argument("--mode", choices=("scratch", "full", "lora"), default="scratch",
+                    help="scratch: every weight from random init (gondola-nano); full: every weight from "
+                         "--init-checkpoint (a second stage); lora: fine-tune --init-checkpoint with frozen encoders "
+                         "and LoRA on the LLM (the paper's recipe)")
+    ap.add_argument("--init-checkpoint", type=Path, default=None,
+                    help="full, lora: the checkpoint to start from (Sa2VA layout; its tokenizer is kept)")
+    ap.add_argument("--mask-weight", type=float, default=1.0,
+                    help="weight of the mask losses (BCE and Dice) against the plan's cross-entropy")
+    ap.add_argument("--phrase-weight", type=float, default=None,
+                    help="weight of the auxiliary phrase loss on the [SEG] prompts (train/losses.py: PhraseHead; "
+                         "training only, not exported); default 1 for scratch and full, 0 for lora")
     ap.add_argument("--lora-rank", type=int, default=128)
     ap.add_argument("--grad-accum", type=int, default=1, help="micro-batches per optimizer step")
     ap.add_argument("--device", default="cpu", help="torch device: cpu or cuda (torchrun: one GPU per process)")
@@ -289,9 +299,12 @@ TINY = dict(llm=dict(hidden_size=32, num_hidden_layers=1, num_attention_heads=2,
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     if args.lr is None:
-        args.lr = 1e-3 if args.mode == "scratch" else 2e-5
-    if args.mode == "lora" and args.init_checkpoint is None:
-        print("error: --mode lora needs --init-checkpoint DIR (the Sa2VA-layout checkpoint to fine-tune)", file=sys.stderr)
+        args.lr = {"scratch": 1e-3, "full": 3e-4, "lora": 2e-5}[args.mode]
+    if args.phrase_weight is None:
+        args.phrase_weight = 0.0 if args.mode == "lora" else 1.0
+    if args.mode != "scratch" and args.init_checkpoint is None:
+        print(f"error: --mode {args.mode} needs --init-checkpoint DIR (the Sa2VA-layout checkpoint to start from)",
+              file=sys.stderr)
         return 2
     if args.grad_accum < 1:
         print(f"error: --grad-accum must be >= 1, got {args.grad_accum}", file=sys.stderr)
@@ -323,17 +336,22 @@ def main(argv: list[str] | None = None) -> int:
 
     tok_file = work / TOKENIZER
     state = torch.load(state_file, map_location="cpu", weights_only=False) if args.resume else None
-    if args.mode == "lora":
+    if args.mode != "scratch":
         from export.gondola.checkpoint import load_checkpoint
-
-        from .lora import add_lora, freeze_for_lora
 
         loaded = load_checkpoint(args.init_checkpoint)
         model, tok = loaded.model.train(), loaded.tokenizer
         cfg = json.loads((args.init_checkpoint / "config.json").read_text(encoding="utf-8"))
         torch.manual_seed(args.seed)
-        add_lora(model.language_model, args.lora_rank)
-        freeze_for_lora(model)
+        if args.mode == "lora":
+            from .lora import add_lora, freeze_for_lora
+
+            add_lora(model.language_model, args.lora_rank)
+            freeze_for_lora(model)
+        else:  # the loader hands out an inference model: every weight trains again
+            model.requires_grad_(True)
+            if cfg.get("tie_word_embeddings"):
+                model.language_model.tie_weights()
         if rank == 0 and not args.resume:
             tok.save(str(tok_file))
     else:
@@ -347,15 +365,25 @@ def main(argv: list[str] | None = None) -> int:
             bos, eos = nano.special_ids(tok)
             cfg = nano.nano_config_dict(tok.get_vocab_size(), bos, eos, **(TINY if args.tiny else {}))
         model = nano.init_model(cfg, args.seed)
+    head = None
+    if args.phrase_weight > 0:
+        torch.manual_seed(args.seed + 1)
+        head = PhraseHead(model.text_hidden_fcs[2].out_features, word_vocabulary(groups)).to(device)
     model.to(device)
     ctx = build_ctx(model, tok, cfg, device)
-    params = [p for p in model.parameters() if p.requires_grad]
+    params = [p for p in model.parameters() if p.requires_grad] + (list(head.parameters()) if head else [])
     opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=args.weight_decay, betas=(0.9, 0.95))
     step, epoch, pos = 0, 0, 0
     if state is not None:
         model.load_state_dict(state["model"])
-        if cfg.get("tie_word_embeddings") and args.mode == "scratch":
+        if cfg.get("tie_word_embeddings") and args.mode != "lora":
             model.language_model.tie_weights()
+        if head is not None:
+            if "phrase_head" not in state or state["phrase_head"]["words"] != head.words:
+                print(f"error: {state_file} was saved without this phrase head (its --phrase-weight or training "
+                      "data differ); resume with the run's own options", file=sys.stderr)
+                return 2
+            head.load_state_dict(state["phrase_head"]["weights"])
         opt.load_state_dict(state["optimizer"])
         step, epoch, pos = state["step"], state["epoch"], state["pos"]
         if rank == 0:
@@ -394,7 +422,8 @@ def main(argv: list[str] | None = None) -> int:
                 rng = random.Random(args.seed * 1_000_003 + step * args.grad_accum + k)
                 mine = samples[rank::world] or samples[:1]  # a short last batch: a rank repeats one sample
                 batch = make_batch(ctx, mine, args.data, args.mask_views or None, rng)
-                out = forward(model, batch, ctx_id=ctx.ctx_id, seg_id=ctx.seg_id)
+                out = forward(model, batch, ctx_id=ctx.ctx_id, seg_id=ctx.seg_id, w_bce=args.mask_weight,
+                              w_dice=args.mask_weight, phrase_head=head, w_phrase=args.phrase_weight)
                 (out.loss / args.grad_accum if args.grad_accum > 1 else out.loss).backward()
             if world > 1:
                 all_reduce_grads(params, world)
@@ -404,12 +433,13 @@ def main(argv: list[str] | None = None) -> int:
             el = time.perf_counter() - t0
             bar.update(1)
             bar.set_postfix(loss=f"{out.parts['loss']:.3f}", plan=f"{out.parts['plan']:.3f}",
-                            dice=f"{out.parts.get('dice', float('nan')):.3f}", sps=f"{seen / el:.2f}")
+                            dice=f"{out.parts.get('dice', float('nan')):.3f}",
+                            phrase=f"{out.parts.get('phrase', float('nan')):.3f}", sps=f"{seen / el:.2f}")
             if step % args.log_every == 0 and rank == 0:
                 log_line(work, {"step": step, "epoch": epoch, "lr": lr, "grad_norm": gnorm,
                                 "samples_per_s": seen / el, **out.parts})
             if step % args.save_every == 0 and rank == 0:
-                save_state(work, ctx, opt, step, epoch, pos, args)
+                save_state(work, ctx, opt, step, epoch, pos, args, head)
             if agree((args.max_minutes and el > args.max_minutes * 60) or (args.max_steps and step >= args.max_steps), world, device):
                 stopped = True
                 break
@@ -418,7 +448,7 @@ def main(argv: list[str] | None = None) -> int:
             epoch, pos = epoch + 1, 0
         tv = time.perf_counter()
         if rank == 0:
-            save_state(work, ctx, opt, step, epoch, pos, args)
+            save_state(work, ctx, opt, step, epoch, pos, args, head)
             write_export_checkpoint(ctx, work, args, {"step": step, "epoch": epoch, "seed": args.seed, "mode": args.mode})
             last_val = validate(ctx, val, args.val_data)
             last_val.update(step=step, epoch=epoch, val_s=time.perf_counter() - tv)

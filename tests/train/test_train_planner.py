@@ -139,3 +139,47 @@ def test_two_processes_equal_one_with_gradient_accumulation(synthetic_dataset, t
     # Adam's first steps amplify rounding in near-zero gradients a little; a wrong all-reduce or
     # sample split moves the weights as far apart as the training moved them
     assert apart < 0.01 * moved, (float(apart), float(moved))
+
+
+def test_phrase_head_targets_the_words_of_each_seg_phrase(synthetic_dataset):
+    from train.data import word_vocabulary
+    from train.losses import PhraseHead
+
+    groups, tok, cfg, model = _tiny(synthetic_dataset)
+    words = word_vocabulary(groups)
+    assert words == sorted(set(words)) and words, words
+    ctx = build_ctx(model, tok, cfg)
+    samples = groups["planning"][:2] + groups["referring"][:2]
+    batch = make_batch(ctx, samples, synthetic_dataset, None, random.Random(0))
+    assert len(batch.seg_phrases) == len(batch.seg_sample) == batch.gt.shape[0]
+    assert all(p for p in batch.seg_phrases), batch.seg_phrases
+    head = PhraseHead(model.text_hidden_fcs[2].out_features, words)
+    t = head.targets(batch.seg_phrases)
+    for row, phrase in zip(t, batch.seg_phrases):
+        named = {words[i] for i in row.nonzero().flatten().tolist()}
+        assert named == set(phrase.lower().split()), (phrase, named)
+    # the auxiliary loss adds to the objective and trains the prompt path (text_hidden_fcs) and the head
+    plain = forward(model, batch, ctx_id=ctx.ctx_id, seg_id=ctx.seg_id)
+    aux = forward(model, batch, ctx_id=ctx.ctx_id, seg_id=ctx.seg_id, phrase_head=head, w_phrase=2.0)
+    assert aux.loss.item() == pytest.approx(plain.loss.item() + 2.0 * aux.parts["phrase"], rel=1e-5)
+    aux.loss.backward()
+    assert head.linear.weight.grad is not None and head.linear.weight.grad.abs().sum() > 0
+    assert model.text_hidden_fcs[0].weight.grad.abs().sum() > 0
+
+
+def test_full_mode_trains_every_weight_of_a_checkpoint(synthetic_dataset, tmp_path):
+    assert _run(synthetic_dataset, tmp_path / "first", "--max-steps", "1") == 0
+    init = tmp_path / "first" / "checkpoint"
+    args = ["--data", str(synthetic_dataset), "--val-data", str(synthetic_dataset), "--epochs", "1", "--batch-size", "2",
+            "--val-max", "1", "--no-progress", "--threads", "1", "--max-steps", "2", "--lr", "1e-3"]
+    assert main(["--mode", "full", "--out", str(tmp_path / "no-init"), *args]) == 2  # needs --init-checkpoint
+    assert main(["--mode", "full", "--init-checkpoint", str(init), "--out", str(tmp_path / "second"), *args]) == 0
+    before = load_checkpoint(init).model.state_dict()
+    after = load_checkpoint(tmp_path / "second" / "checkpoint").model.state_dict()
+    assert after.keys() == before.keys()
+    changed = {k for k in before if not torch.equal(before[k], after[k])}
+    assert any(k.startswith("vision_model.") for k in changed)
+    assert any(".image_encoder." in k for k in changed)
+    assert any(".self_attn.q_proj." in k for k in changed)
+    state = torch.load(tmp_path / "second" / STATE, weights_only=False)
+    assert state["phrase_head"]["words"]  # the default auxiliary loss ran and its head is resumable
