@@ -5,8 +5,11 @@ Same module tree as Sa2VA/Gondola (`export.gondola.model.GondolaPlanner`): an In
 LayerNorm-Linear-GELU-Linear projector, a Qwen2 LLM (qwen_chat template), SAM2 with a small
 Hiera, its prompt encoder and mask decoder, and the [SEG] projection `text_hidden_fcs`.
 
-SAM2 runs at 128 px (mask logits 32x32, bilinear to 128 and on to the camera, as the runtime
-does): the Hiera encoder dominates a training step on CPU, and 256 px costs four times as much.
+SAM2 runs at 256 px (mask logits 64x64, bilinear to 256 and on to the camera, as the runtime
+does). The objects of the stand-in's 256x256 views are small (median 154 pixels, a tenth under 70):
+logits of 32x32 (SAM2 at 128 px) can at best reach a mean IoU of 0.54 on them and lose a tenth
+entirely, 64x64 can reach 0.84 (the ground truth area-downsampled, upsampled as the runtime does
+and thresholded). At this Hiera width 256 px costs about a third more per training step than 128.
 
 The tokenizer is a byte-level BPE trained on the dataset's own text (prompts, plans, referring
 queries) plus the template's and Sa2VA's special tokens, as `export/gondola/tiny.py` builds them.
@@ -40,11 +43,11 @@ VISION = dict(hidden_size=96, num_hidden_layers=3, num_attention_heads=4, interm
 LLM = dict(hidden_size=192, num_hidden_layers=4, num_attention_heads=6, num_key_value_heads=2,
            intermediate_size=512, tie_word_embeddings=True, rope_theta=10000.0, max_position_embeddings=2048)
 SAM2 = dict(
-    image_size=128, embed_dim=16, num_heads=1, stages=[1, 1, 2, 1], global_att_blocks=[3],
-    window_spec=[8, 4, 4, 2], window_pos_embed_bkg_spatial_size=[4, 4], d_model=64,
+    image_size=256, embed_dim=16, num_heads=1, stages=[1, 1, 2, 1], global_att_blocks=[3],
+    window_spec=[8, 4, 4, 2], window_pos_embed_bkg_spatial_size=[8, 8], d_model=64,
     backbone_channel_list=[128, 64, 32, 16], fpn_top_down_levels=[2, 3],
     memory_out_dim=16, memory_attention_num_layers=1, memory_attention_dim_feedforward=64,
-    memory_attention_feat_sizes=[8, 8], fuser_num_layers=1, num_maskmem=7,
+    memory_attention_feat_sizes=[16, 16], fuser_num_layers=1, num_maskmem=7,
 )
 
 
