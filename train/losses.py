@@ -59,6 +59,7 @@ class StepOut:
     logits: torch.Tensor | None = None
     mask_logits: torch.Tensor | None = None   # [P,V,3,H,W] at camera size
     iou_pred: torch.Tensor | None = None      # [P,V,3]
+    prompts: torch.Tensor | None = None       # [P,C] the SAM2 prompt of each [SEG]
 
 
 def dice_loss(logits: torch.Tensor, target: torch.Tensor, eps: float = 1.0) -> torch.Tensor:
@@ -136,6 +137,7 @@ def forward(model: GondolaPlanner, batch: Batch, *, ctx_id: int, seg_id: int, w_
         loss = loss + w_bce * bce + w_dice * dice + w_iou * iou_l
         parts.update(bce=bce.item(), dice=dice.item(), iou=iou_l.item())
         if keep:
-            mask_logits, iou_pred = up.detach(), iou.reshape(P, V, 3).detach()
+            mask_logits, iou_pred, kept_prompts = up.detach(), iou.reshape(P, V, 3).detach(), prompts.detach()
     parts["loss"] = loss.item()
-    return StepOut(loss, parts, logits.detach() if keep else None, mask_logits, iou_pred)
+    return StepOut(loss, parts, logits.detach() if keep else None, mask_logits, iou_pred,
+                   kept_prompts if keep and mask_logits is not None else None)

@@ -148,6 +148,7 @@ def validate(ctx: Ctx, samples: list[Sample], root: Path) -> dict:
     ctx.model.eval()
     act = obj = 0
     ious, ious_vis = [], []
+    prompts, phrases = [], []
     for s in samples:
         text = greedy_text(ctx, s, root)
         try:
@@ -161,6 +162,9 @@ def validate(ctx: Ctx, samples: list[Sample], root: Path) -> dict:
         if s.masks:
             batch = make_batch(ctx, [s], root, None, random.Random(0))
             out = forward(ctx.model, batch, ctx_id=ctx.ctx_id, seg_id=ctx.seg_id, keep=True)
+            if out.prompts is not None:
+                prompts.append(out.prompts)
+                phrases += batch.seg_phrases
             best = out.iou_pred.argmax(-1)  # [P,V]
             P, V = best.shape
             pred = out.mask_logits[torch.arange(P)[:, None], torch.arange(V)[None, :], best] > 0
@@ -175,7 +179,18 @@ def validate(ctx: Ctx, samples: list[Sample], root: Path) -> dict:
     n = max(1, len(samples))
     return {"act_acc": act / n, "obj_acc": obj / n, "grd_iou": float(np.mean(ious)) if ious else float("nan"),
             "grd_iou_visible": float(np.mean(ious_vis)) if ious_vis else float("nan"), "n": len(samples),
-            "n_masks": len(ious)}
+            "n_masks": len(ious), "prompt_cos": prompt_cosine(torch.cat(prompts) if prompts else None, phrases)}
+
+
+def prompt_cosine(prompts: torch.Tensor | None, phrases: list[str]) -> float:
+    """Mean cosine between the SAM2 prompts of [SEG]s whose phrases differ: near 1 means the prompt
+    does not say which object to segment (the decoder can then only find "an object")."""
+    if prompts is None or len(set(phrases)) < 2:
+        return float("nan")
+    x = torch.nn.functional.normalize(prompts.float(), dim=-1)
+    cos = x @ x.T
+    differ = torch.tensor([[a != b for b in phrases] for a in phrases])
+    return float(cos[differ].mean())
 
 
 def val_subset(samples: list[Sample], n: int) -> list[Sample]:
@@ -454,7 +469,8 @@ def main(argv: list[str] | None = None) -> int:
             last_val.update(step=step, epoch=epoch, val_s=time.perf_counter() - tv)
             log_line(work, {"validation": last_val})
             print(f"validation after step {step}: act {last_val['act_acc']:.3f} obj {last_val['obj_acc']:.3f} "
-                  f"grd IoU {last_val['grd_iou']:.3f} (visible {last_val['grd_iou_visible']:.3f}) on {last_val['n']} "
+                  f"grd IoU {last_val['grd_iou']:.3f} (visible {last_val['grd_iou_visible']:.3f}), [SEG] prompt cosine "
+                  f"across phrases {last_val['prompt_cos']:.3f} on {last_val['n']} "
                   f"held-out lines ({last_val['val_s']:.0f} s)", flush=True)
         if world > 1:
             import torch.distributed as dist

@@ -183,3 +183,14 @@ def test_full_mode_trains_every_weight_of_a_checkpoint(synthetic_dataset, tmp_pa
     assert any(".self_attn.q_proj." in k for k in changed)
     state = torch.load(tmp_path / "second" / STATE, weights_only=False)
     assert state["phrase_head"]["words"]  # the default auxiliary loss ran and its head is resumable
+
+
+def test_prompt_cosine_reads_one_for_a_collapsed_prompt_and_zero_for_distinct_ones():
+    from train.train_planner import prompt_cosine
+
+    same = torch.ones(3, 4)
+    assert prompt_cosine(same, ["red cube", "blue cube", "red cube"]) == pytest.approx(1.0)
+    assert prompt_cosine(torch.eye(3), ["a", "b", "c"]) == pytest.approx(0.0)
+    # pairs with the same phrase do not count; one phrase only has no pair to compare
+    assert prompt_cosine(torch.tensor([[1.0, 0], [1.0, 0], [0, 1.0]]), ["a", "a", "b"]) == pytest.approx(0.0)
+    assert np.isnan(prompt_cosine(same, ["a", "a", "a"]))
