@@ -200,7 +200,12 @@ class EpisodeRecorder:
         if plan is not None:
             line.setdefault("plan_text", field_of(plan, "text"))
             line.setdefault("planner_timings_ms", field_of(plan, "timings_ms"))
-        self._line(line)
+        try:
+            self._line(line)
+        except RecordError:
+            if npz_name:  # arrays no line lists: they would only hold space
+                (self.directory / npz_name).unlink(missing_ok=True)
+            raise
         self.num_steps += 1
         return self.directory / npz_name if npz_name else None
 

@@ -184,7 +184,8 @@ def test_rerun_export_has_depth_masks_orientation_and_metadata(tmp_path):
 
 def test_a_line_that_does_not_fit_is_cut_off_again(tmp_path, monkeypatch):
     """A full disk in the middle of a JSON line: RecordSpaceError naming episode.jsonl, the half line
-    removed, the end line tried once without raising again; the steps before it load."""
+    and the step's arrays removed, the end line tried once without raising again; the steps before
+    it load."""
     import errno
     import os
 
@@ -204,7 +205,8 @@ def test_a_line_that_does_not_fit_is_cut_off_again(tmp_path, monkeypatch):
     monkeypatch.setattr(os, "write", write)
     with pytest.raises(RecordSpaceError, match=r"episode\.jsonl: no space left to write the step line \(No space "
                        r"left on device\); the recording .* holds step 0 "):
-        rec.record_step({"index": 1})
+        rec.record_step({"index": 1}, key_poses=np.ones((1, 9)))
+    assert not (tmp_path / "ep" / "step_0001.npz").exists()  # its arrays went with the line
     rec.end(status="error")  # its failure is not raised: the caller handles the first one
     monkeypatch.undo()
     assert rec.closed
