@@ -7,6 +7,9 @@ results/reliability/ (the normal suite's short run) and results/reliability-long
     python scripts/reliability_table.py --run --long-faults 100000  # also every fault-matrix point and
                                                           # 100000 random poses at the UR emulator
     python scripts/reliability_table.py                   # only rewrite the table from the JSON files
+
+The soak's long run is scripts/soak.py with --reliability-dir results/reliability-long (its
+docstring has the command); --run runs only its short test.
 """
 
 from __future__ import annotations
@@ -24,11 +27,13 @@ ROOT = Path(__file__).resolve().parents[1]
 SHORT, LONG = ROOT / "results" / "reliability", ROOT / "results" / "reliability-long"
 DOC = ROOT / "docs" / "reliability.md"
 TESTS = ["tests/test_bundle_hostile.py", "tests/test_fuzz_core.py", "tests/test_fault_matrix.py",
-         "tests/test_resource_limits.py"]
+         "tests/test_resource_limits.py", "tests/test_soak.py"]
 PANIC_TEST = "tests/test_ort_op_panic.py"
 ROWS = ["bundle_files", "bundle_manifest", "bundle_escape", "bundle_tokenizer", "bundle_hash", "fuzz_backproject",
         "fuzz_cloud_steps", "fuzz_fuser", "fuzz_ptv3", "fuzz_matmul_q4", "fuzz_rust_ptv3", "ort_op_panic",
-        "fault_matrix", "random_poses", "disk_full", "bundle_memory", "camera_busy"]
+        "fault_matrix", "random_poses", "disk_full", "bundle_memory", "camera_busy", "soak"]
+# long-run rows no --run option runs again: scripts/soak.py writes soak.json (half an hour or more)
+KEPT_LONG = {"soak.json"}
 BEGIN, END = "<!-- table: scripts/reliability_table.py -->", "<!-- end table -->"
 
 
@@ -44,7 +49,8 @@ def run(long_examples: int | None) -> int:
     SHORT.mkdir(parents=True, exist_ok=True)
     for d in (SHORT, LONG) if long_examples else (SHORT,):  # a failing test writes no counts: no stale row
         for p in d.glob("*.json"):
-            p.unlink()
+            if not (d == LONG and p.name in KEPT_LONG):
+                p.unlink()
     rc = _pytest(TESTS, env)
     junit = SHORT / "ort_op_panic.xml"
     rc_panic = _pytest([PANIC_TEST], env, junit)
