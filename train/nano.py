@@ -65,6 +65,15 @@ def build_tokenizer(texts: Iterable[str], bpe_vocab: int = BPE_VOCAB):
     return tok
 
 
+def sam2_at(image_size: int) -> dict:
+    """The SAM2 overrides for another input size (the sizes that follow it: the Hiera's background
+    position grid at stride 32, the memory attention's feature grid at stride 16)."""
+    if image_size < 64 or image_size % 32:
+        raise ValueError(f"SAM2 image size must be a multiple of 32 and at least 64, got {image_size}")
+    return dict(image_size=image_size, window_pos_embed_bkg_spatial_size=[image_size // 32] * 2,
+                memory_attention_feat_sizes=[image_size // 16] * 2)
+
+
 def nano_config_dict(vocab_size: int, bos_id: int, eos_id: int, *, llm: dict | None = None,
                      vision: dict | None = None, sam2: dict | None = None) -> dict:
     """config.json of gondola-nano (overrides for tests shrink it further)."""

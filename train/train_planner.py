@@ -300,6 +300,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--save-every", type=int, default=50, help="train_state.pt every N steps")
     ap.add_argument("--resume", action="store_true", help="continue from WORK_DIR/train_state.pt")
     ap.add_argument("--bpe-vocab", type=int, default=nano.BPE_VOCAB)
+    ap.add_argument("--sam2-size", type=int, default=None,
+                    help=f"scratch: SAM2's input size in px (default {nano.SAM2['image_size']}, 128 with --tiny; mask "
+                         "logits are a quarter of it)")
     ap.add_argument("--tiny", action="store_true", help="a much smaller model (tests)")
     ap.add_argument("--no-progress", action="store_true")
     return ap.parse_args(argv)
@@ -308,7 +311,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 TINY = dict(llm=dict(hidden_size=32, num_hidden_layers=1, num_attention_heads=2, num_key_value_heads=1,
                      intermediate_size=64),
             vision=dict(hidden_size=32, num_hidden_layers=1, num_attention_heads=2, intermediate_size=64),
-            sam2=dict(d_model=32))
+            sam2=dict(d_model=32, **nano.sam2_at(128)))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -378,7 +381,10 @@ def main(argv: list[str] | None = None) -> int:
             if rank == 0:
                 tok.save(str(tok_file))
             bos, eos = nano.special_ids(tok)
-            cfg = nano.nano_config_dict(tok.get_vocab_size(), bos, eos, **(TINY if args.tiny else {}))
+            sizes = dict(TINY if args.tiny else {})
+            if args.sam2_size:
+                sizes["sam2"] = {**sizes.get("sam2", {}), **nano.sam2_at(args.sam2_size)}
+            cfg = nano.nano_config_dict(tok.get_vocab_size(), bos, eos, **sizes)
         model = nano.init_model(cfg, args.seed)
     head = None
     if args.phrase_weight > 0:

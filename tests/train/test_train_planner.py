@@ -194,3 +194,11 @@ def test_prompt_cosine_reads_one_for_a_collapsed_prompt_and_zero_for_distinct_on
     # pairs with the same phrase do not count; one phrase only has no pair to compare
     assert prompt_cosine(torch.tensor([[1.0, 0], [1.0, 0], [0, 1.0]]), ["a", "a", "b"]) == pytest.approx(0.0)
     assert np.isnan(prompt_cosine(same, ["a", "a", "a"]))
+
+
+def test_sam2_sizes_follow_the_input_size():
+    assert nano.SAM2["image_size"] == 256
+    assert nano.sam2_at(128) == {"image_size": 128, "window_pos_embed_bkg_spatial_size": [4, 4],
+                                 "memory_attention_feat_sizes": [8, 8]}
+    with pytest.raises(ValueError, match="multiple of 32"):
+        nano.sam2_at(100)
