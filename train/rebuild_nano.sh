@@ -7,7 +7,7 @@
 # continues from WORK_DIR/run/train_state.pt. The new bundle goes to WORK_DIR/bundle; copy it over
 # models/gondola-nano (and update its PROVENANCE.md) once its metrics are checked.
 # Env: PYTHON (default .venv/bin/python), GONDOLA_RT (default .venv/bin/gondola-rt), EPISODES (online
-# episodes per task, default 5, as docs/results.md). About 75 minutes on 2 CPU cores.
+# episodes per task, default 5, as docs/results.md). About 90 minutes on 2 CPU cores (the training about 55).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 WORK=${1:-results/gondola-nano}
@@ -21,21 +21,21 @@ mkdir -p "$WORK"
 "$RT" data build "$WORK/data_train" --all --episodes 8 --seed 0 --cell gembench4 --jobs 1 --quiet
 "$RT" data build "$WORK/data_val" --variations "$L1" --episodes 3 --seed 5000 --cell gembench4 --jobs 1 --quiet
 
-# 2. training (one CPU thread: on a shared 2-core machine two threads were several times slower).
-# The shipped run had a 44-minute budget (--max-minutes 44), which ended it at step 1616 of the
-# 5-epoch schedule; --max-steps 1616 stops there on any machine.
+# 2. training (one CPU thread: on a shared 2-core machine two threads were several times slower):
+# 5 epochs of 365 steps, SAM2 at 256 px, the auxiliary phrase loss at weight 2 (docs/training.md)
 RESUME=()
 [[ -f "$WORK/run/train_state.pt" ]] && RESUME=(--resume)
 "$PY" -m train.train_planner --data "$WORK/data_train" --val-data "$WORK/data_val" --out "$WORK/run" \
-    --epochs 5 --max-steps 1616 --batch-size 8 --lr 1e-3 --seed 0 --threads 1 --val-max 48 "${RESUME[@]}"
+    --epochs 5 --batch-size 8 --lr 1e-3 --seed 0 --threads 1 --val-max 48 --phrase-weight 2 "${RESUME[@]}"
 
 # 3. export (int8) and the runtime's offline metrics on the held-out seeds
 "$PY" export/to_onnx.py --checkpoint "$WORK/run/checkpoint" --out "$WORK/bundle" --quant int8 --threads 1 --overwrite
 "$PY" -m train.eval_onnx "$WORK/bundle" "$WORK/data_val" --threads 1 --quiet --out "$WORK/offline.json"
 
-# 4. online: level 1 in the stand-in, the bundle and the oracle on the same seeds
-"$RT" --sim --cell gembench4 --level 1 --episodes "$EPISODES" --ac 1 --jobs 2 --planner "$WORK/bundle" \
+# 4. online: level 1 in the stand-in, the bundle and the oracle on the same seeds, 1000.. (the
+# training episodes use seeds 0..7 of each variation, the validation set 5000..)
+"$RT" --sim --cell gembench4 --level 1 --episodes "$EPISODES" --seed 1000 --ac 1 --jobs 2 --planner "$WORK/bundle" \
     --out "$WORK/online_nano.json" --overwrite
-"$RT" --sim --cell gembench4 --level 1 --episodes "$EPISODES" --ac 1 --planner oracle \
+"$RT" --sim --cell gembench4 --level 1 --episodes "$EPISODES" --seed 1000 --ac 1 --planner oracle \
     --out "$WORK/online_oracle.json" --overwrite
 echo "rebuilt: $WORK/bundle (offline: $WORK/offline.json; online: $WORK/online_nano.json vs $WORK/online_oracle.json)"
