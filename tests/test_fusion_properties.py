@@ -84,9 +84,11 @@ def test_no_point_is_left_inside_an_arm_link(core, s, padding, scale):
     inside = core.RobotModel(**deflated).contains_exact(out["xyz"], s.world_from_link)
     assert not np.any(inside == 2)
     assert not np.any(ref.robot_classify(out["xyz"], deflated, s.world_from_link) == 2)
-    # gripper points keep label 1 unless a mask label outranks them in the voxel; as for the arm,
-    # a voxel mean of points just outside a convex link can sag inside it, so test deflated links
-    in_gripper = ref.robot_classify(out["xyz"], deflated, s.world_from_link) == 1
+    # gripper points keep label 1 unless a mask label outranks them in the voxel. The gripper has
+    # boxes, whose edges let a voxel mean of outside points sag deeper than the capsule bound above;
+    # a mean deeper than the voxel's diagonal inside a link has every point of its voxel inside too
+    deep = dict(robot, padding=robot["padding"] - np.sqrt(3) * params.voxel_size - 1e-6)
+    in_gripper = ref.robot_classify(out["xyz"], deep, s.world_from_link) == 1
     assert np.all(np.isin(out["label"][in_gripper], [1, 2, 3]))
 
 
