@@ -37,6 +37,28 @@ class TextEmbeddings:
         raise KeyError(name)
 
 
+def load_text_table(path: str | Path) -> TextEmbeddings:
+    """Token embeddings trained with the policy instead of a CLIP encoder (train/train_policy.py's
+    `policy_text.npz`: `embeds` (ΣL, D) float32, `actions`, `offset`, `length`)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"--text {path}: no such file (train/train_policy.py writes policy_text.npz)")
+    z = np.load(path, allow_pickle=False)
+    try:
+        embeds, names, offset, length = z["embeds"], z["actions"], z["offset"], z["length"]
+    except KeyError as e:
+        raise ValueError(f"{path}: missing array {e.args[0]!r} (expected embeds, actions, offset, length)") from None
+    if embeds.ndim != 2 or not (len(names) == len(offset) == len(length)) or len(names) == 0:
+        raise ValueError(f"{path}: embeds {embeds.shape}, {len(names)} actions, {len(offset)} offsets, "
+                         f"{len(length)} lengths do not fit together")
+    entries = []
+    for n, o, ln in zip(names, offset, length):
+        if o < 0 or ln < 1 or o + ln > len(embeds):
+            raise ValueError(f"{path}: action {str(n)!r} rows {o}..{o + ln} outside the {len(embeds)} rows")
+        entries.append({"name": str(n), "offset": int(o), "length": int(ln)})
+    return TextEmbeddings(np.ascontiguousarray(embeds, np.float32), tuple(entries), f"learned:{path.name}")
+
+
 def load_clip_text(path: str | Path):
     """(tokenizer, CLIPTextModel) from a local directory (no downloads)."""
     from transformers import AutoTokenizer, CLIPTextModel

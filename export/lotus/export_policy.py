@@ -1,12 +1,14 @@
 """Export a 3D-LOTUS++ motion-planner checkpoint into a model bundle's `policy` graph (docs/policy.md §5).
 
-    python export/lotus/export_policy.py --policy CKPT [--policy-config YAML] --clip DIR --out BUNDLE
-                                         [--quant fp32|int8] [--actions "grasp,push down,..."]
+    python export/lotus/export_policy.py --policy CKPT [--policy-config YAML] (--clip DIR | --text NPZ)
+                                         --out BUNDLE [--quant fp32|int8] [--actions "grasp,push down,..."]
                                          [--skip-parity] [--opset 18] [--threads N]
 
 CKPT is the state dict the training run saved (torch.save); YAML its training config (default: the
 released 3D-LOTUS++ config). DIR is a local CLIP text encoder (openai/clip-vit-base-patch32, or a
-tiny one from `python -m export.lotus.tiny --clip DIR`) for the action vocabulary's token embeddings.
+tiny one from `python -m export.lotus.tiny --clip DIR`) for the action vocabulary's token embeddings;
+NPZ instead gives the token embeddings directly (a policy trained with learned action embeddings,
+train/train_policy.py's `policy_text.npz`; its action list replaces `--actions`).
 When BUNDLE already holds a manifest.json (a planner bundle), the policy files are added to it and its
 manifest gains `graphs.policy` and `policy`; otherwise a policy-only bundle is written.
 `export_policy_into` is the function `export/to_onnx.py --policy` calls.
@@ -75,21 +77,27 @@ def merge_manifest(bundle: Path, graph_entry: dict, section: dict, quant: str) -
 
 
 def export_policy_into(bundle: str | Path, checkpoint: str | Path, *, config: str | Path | None = None,
-                       clip: str | Path, quant: str = "fp32", actions: Sequence[str] | None = None,
+                       clip: str | Path | None = None, text_table: str | Path | None = None, quant: str = "fp32",
+                       actions: Sequence[str] | None = None,
                        parity: bool = True, opset: int = 18, threads: int | None = 1,
                        log: Callable[[str], None] = print):
     """Write the policy graph, its text embeddings and parity report into `bundle`, update the manifest."""
     import torch
 
     from export.lotus.onnx_policy import export_policy
-    from export.lotus.clip_text import DEFAULT_ACTIONS, load_clip_text, text_embeddings
+    from export.lotus.clip_text import DEFAULT_ACTIONS, load_clip_text, load_text_table, text_embeddings
 
     bundle, checkpoint = Path(bundle), Path(checkpoint)
     if not checkpoint.is_file():
         raise FileNotFoundError(f"--policy {checkpoint}: no such checkpoint file")
+    if (clip is None) == (text_table is None):
+        raise ValueError("give exactly one of clip (a CLIP text encoder directory) and text_table (learned embeddings)")
     model = load_policy(checkpoint, config)
-    tok, text_model = load_clip_text(clip)
-    text = text_embeddings(tok, text_model, list(actions or DEFAULT_ACTIONS), encoder=Path(clip).name)
+    if text_table is not None:
+        text = load_text_table(text_table)
+    else:
+        tok, text_model = load_clip_text(clip)
+        text = text_embeddings(tok, text_model, list(actions or DEFAULT_ACTIONS), encoder=Path(clip).name)
     source = {"checkpoint": str(checkpoint), "sha256": _sha(checkpoint),
               "config": str(config) if config else "released", "config_json": model.config.to_dict()}
     threads_before = torch.get_num_threads()
@@ -117,6 +125,8 @@ def add_policy_arguments(p: argparse.ArgumentParser) -> None:
                    help="the policy checkpoint's training config YAML (default: the released 3D-LOTUS++ config)")
     p.add_argument("--clip", type=Path, default=None,
                    help="local CLIP text encoder directory for the policy's action embeddings")
+    p.add_argument("--policy-text", type=Path, default=None,
+                   help="instead of --clip: the action token embeddings trained with the policy (policy_text.npz)")
 
 
 def check_policy_args(args: argparse.Namespace) -> str | None:
@@ -125,8 +135,14 @@ def check_policy_args(args: argparse.Namespace) -> str | None:
         return None
     if not Path(args.policy).is_file():
         return f"--policy {args.policy}: not a checkpoint file (a torch state dict, e.g. model.pt)"
-    if args.clip is None or not Path(args.clip).is_dir():
-        return f"--policy needs --clip DIR, a local CLIP text encoder directory (got {args.clip})"
+    text = getattr(args, "policy_text", None)
+    if text is not None:
+        if args.clip is not None:
+            return "--policy: give --clip DIR or --policy-text NPZ, not both"
+        if not Path(text).is_file():
+            return f"--policy-text {text}: no such file"
+    elif args.clip is None or not Path(args.clip).is_dir():
+        return f"--policy needs --clip DIR, a local CLIP text encoder directory (got {args.clip}), or --policy-text NPZ"
     if args.policy_config is not None and not Path(args.policy_config).is_file():
         return f"--policy-config {args.policy_config}: no such file"
     return None
@@ -139,7 +155,8 @@ def policy_precision(bundle_quant: str) -> str:
 
 def export_policy_from_args(args: argparse.Namespace, log: Callable[[str], None] = print):
     return export_policy_into(args.out, args.policy, config=args.policy_config, clip=args.clip,
-                              quant=policy_precision(args.quant), parity=not args.skip_parity,
+                              text_table=getattr(args, "policy_text", None), quant=policy_precision(args.quant),
+                              parity=not args.skip_parity,
                               opset=args.opset, threads=args.threads or 1, log=log)
 
 
@@ -147,7 +164,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python export/lotus/export_policy.py", description=__doc__.split("\n\n")[0])
     p.add_argument("--policy", required=True, type=Path, help="the motion planner checkpoint (a torch state dict)")
     p.add_argument("--policy-config", type=Path, default=None, help="its training config YAML (default: released)")
-    p.add_argument("--clip", required=True, type=Path, help="local CLIP text encoder directory")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--clip", type=Path, help="local CLIP text encoder directory")
+    src.add_argument("--text", type=Path, help="learned action token embeddings (policy_text.npz) instead of CLIP")
     p.add_argument("--out", required=True, type=Path, help="bundle directory (created, or extended)")
     p.add_argument("--quant", choices=("fp32", "int8"), default="fp32")
     p.add_argument("--actions", default=None, help="comma-separated action vocabulary (default: 3D-LOTUS++'s 8)")
@@ -161,7 +180,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     actions = [a.strip() for a in args.actions.split(",") if a.strip()] if args.actions else None
     try:
-        export_policy_into(args.out, args.policy, config=args.policy_config, clip=args.clip, quant=args.quant,
+        export_policy_into(args.out, args.policy, config=args.policy_config, clip=args.clip, text_table=args.text,
+                           quant=args.quant,
                            actions=actions, parity=not args.skip_parity, opset=args.opset, threads=args.threads)
     except Exception as e:  # noqa: BLE001 - a CLI: one line, then the status
         print(f"error: {type(e).__name__}: {e}", file=sys.stderr)

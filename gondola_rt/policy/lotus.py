@@ -210,6 +210,47 @@ class PolicyInput:
     sampled: bool  # the cloud had more than max_points points
 
 
+def policy_input(cloud: Any, *, max_points: int, seed: int = 0, table_height: float = 0.0) -> PolicyInput:
+    """The network's input from the fused cloud (3D-LOTUS++'s prepare_motion_planner_input): at most
+    `max_points` points (a `seed`ed sample beyond), `feat = [xyz - centroid, z - table]` with the table
+    height from the cloud's own features when present, else `table_height`. The runtime and the
+    training data (train/policy_data.py) both build the policy input here."""
+    from gondola_rt import _core
+
+    xyz, label = field_of(cloud, "xyz"), field_of(cloud, "label")
+    if xyz is None or label is None:
+        raise GroundingError(f"cloud {type(cloud).__name__} has no xyz/label arrays")
+    xyz = np.asarray(xyz)
+    label = np.asarray(label).reshape(-1)
+    if xyz.ndim != 2 or xyz.shape[1] != 3:
+        raise PolicyError(f"cloud.xyz: expected (N,3), got shape {xyz.shape}")
+    if len(label) != len(xyz):
+        raise PolicyError(f"cloud.label: {len(label)} labels for {len(xyz)} points")
+    if len(xyz) == 0:
+        raise GroundingError("the fused cloud is empty: no points for the motion policy")
+    xyz = np.ascontiguousarray(xyz, np.float32)
+    if not np.isfinite(xyz).all():
+        bad = int(np.argwhere(~np.isfinite(xyz))[0, 0])
+        raise PolicyError(f"cloud.xyz: non-finite coordinates (first at point {bad}: {xyz[bad].tolist()})")
+    if label.size and (label.min() < 0 or label.max() > 3):
+        raise PolicyError(f"cloud.label: values must be 0..3 (obstacle, robot, object, target), got "
+                          f"{sorted(set(np.unique(label).tolist()) - {0, 1, 2, 3})}")
+    table = float(table_height)
+    feats = field_of(cloud, "features")
+    if feats is not None:
+        f = np.asarray(feats)
+        if f.shape == (len(xyz), 4):
+            if not np.isfinite(f).all():
+                raise PolicyError("cloud.features: non-finite values")
+            table = float(np.median(xyz[:, 2].astype(np.float64) - f[:, 3]))  # features[:, 3] = z - table
+    sampled = len(xyz) > max_points
+    if sampled:
+        keep = _core.sample_indices(len(xyz), max_points, seed).astype(np.int64)
+        xyz, label = np.ascontiguousarray(xyz[keep]), label[keep]
+    feat, centroid = _core.policy_features(xyz, table)
+    return PolicyInput(feat, label.astype(np.int64), centroid, table, sampled)
+
+
 class LotusPolicy:
     """`Policy` over the bundle's `policy` graph. `orders`: the serialisation order per stage
     (0 z, 1 z-trans, 2 hilbert, 3 hilbert-trans), or None to draw them i.i.d. uniform per call from
@@ -280,40 +321,7 @@ class LotusPolicy:
     # -- Policy -----------------------------------------------------------------------------------
     def prepare(self, cloud: Any) -> PolicyInput:
         """The network's input from the fused cloud (3D-LOTUS++'s prepare_motion_planner_input)."""
-        from gondola_rt import _core
-
-        xyz, label = field_of(cloud, "xyz"), field_of(cloud, "label")
-        if xyz is None or label is None:
-            raise GroundingError(f"cloud {type(cloud).__name__} has no xyz/label arrays")
-        xyz = np.asarray(xyz)
-        label = np.asarray(label).reshape(-1)
-        if xyz.ndim != 2 or xyz.shape[1] != 3:
-            raise PolicyError(f"cloud.xyz: expected (N,3), got shape {xyz.shape}")
-        if len(label) != len(xyz):
-            raise PolicyError(f"cloud.label: {len(label)} labels for {len(xyz)} points")
-        if len(xyz) == 0:
-            raise GroundingError("the fused cloud is empty: no points for the motion policy")
-        xyz = np.ascontiguousarray(xyz, np.float32)
-        if not np.isfinite(xyz).all():
-            bad = int(np.argwhere(~np.isfinite(xyz))[0, 0])
-            raise PolicyError(f"cloud.xyz: non-finite coordinates (first at point {bad}: {xyz[bad].tolist()})")
-        if label.size and (label.min() < 0 or label.max() > 3):
-            raise PolicyError(f"cloud.label: values must be 0..3 (obstacle, robot, object, target), got "
-                              f"{sorted(set(np.unique(label).tolist()) - {0, 1, 2, 3})}")
-        table = self.table_height
-        feats = field_of(cloud, "features")
-        if feats is not None:
-            f = np.asarray(feats)
-            if f.shape == (len(xyz), 4):
-                if not np.isfinite(f).all():
-                    raise PolicyError("cloud.features: non-finite values")
-                table = float(np.median(xyz[:, 2].astype(np.float64) - f[:, 3]))  # features[:, 3] = z - table
-        sampled = len(xyz) > self.spec.max_points
-        if sampled:
-            keep = _core.sample_indices(len(xyz), self.spec.max_points, self.seed).astype(np.int64)
-            xyz, label = np.ascontiguousarray(xyz[keep]), label[keep]
-        feat, centroid = _core.policy_features(xyz, table)
-        return PolicyInput(feat, label.astype(np.int64), centroid, table, sampled)
+        return policy_input(cloud, max_points=self.spec.max_points, seed=self.seed, table_height=self.table_height)
 
     def predict(self, action: str, cloud: Any) -> KeyPoses:
         if action == "release":
@@ -358,4 +366,5 @@ class LotusPolicy:
         return KeyPoses(dec["poses"])
 
 
-__all__ = ["LotusPolicy", "PolicyBundle", "PolicyBundleError", "PolicySpec", "decode", "euler_xyz_to_quat"]
+__all__ = ["LotusPolicy", "PolicyBundle", "PolicyBundleError", "PolicyInput", "PolicySpec", "decode",
+           "euler_xyz_to_quat", "policy_input"]

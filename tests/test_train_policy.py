@@ -1,0 +1,157 @@
+"""The 3D-LOTUS++ motion policy's training: the data pipeline (simulated episodes -> the runtime's
+fusion and policy input -> replayed geometric targets), a few training steps that lower the losses,
+a resumable run whose checkpoint exports and runs in the runtime, and the shipped bundle on a fused
+cloud."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("pybullet")
+
+from gondola_rt.cell import load_cell  # noqa: E402
+from gondola_rt.data.build import BuildConfig, build  # noqa: E402
+from gondola_rt.policy.lotus import NEEDS  # noqa: E402
+from train.policy_data import ACTIONS, EpisodeReader, PolicyCache, build_cache, episode_dirs  # noqa: E402
+from train.train_policy import LearnedText, main, preset_config, quat_to_euler_xyz_deg, step_sample  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+SHIPPED = ROOT / "models" / "lotus-nano"
+VARIATIONS = ("put_cube_in_bowl+0",)  # grasp, move to a location, release
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("policy-data") / "data"
+    build(BuildConfig(str(out), VARIATIONS, episodes=1, seed=3), progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def cache(dataset, tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("policy-cache") / "cache.npz"
+    build_cache([dataset], path, progress=False, log=lambda s: None)
+    return path
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_cache_holds_the_runtime_input_and_the_replayed_primitives(cache):
+    c = PolicyCache(cache)
+    rep = c.report
+    assert len(c) >= 4 and rep["episodes"] == 1
+    # the replayed geometric policy gives the pose the demonstration went to next
+    assert rep["replay_agreement_m"]["n"] >= 3 and rep["replay_agreement_m"]["within_1cm"] == 1.0, rep
+    for i in range(len(c)):
+        feat, label, aid, pose, valid, centroid, table = c.sample(i)
+        assert feat.shape[1] == 4 and 0 < len(feat) <= 4096
+        assert np.abs(feat[:, :3].mean(0)).max() < 1e-3  # centred, as policy_features does
+        assert set(np.unique(label)) <= {0, 1, 2, 3}
+        for want in NEEDS.get(ACTIONS[aid], ()):  # the labels the action's masks painted survive fusion
+            assert (label == want).any(), (ACTIONS[aid], np.unique(label))
+        assert valid[0] and pose[valid].shape[1] == 9
+        assert pose[valid][-1, 8] == 1.0  # the primitive's last pose stops the plan
+    grasp = [i for i in range(len(c)) if ACTIONS[c.action_id[i]] == "grasp"]
+    assert grasp and any(ACTIONS[a] == "move grasped object" for a in c.action_id)
+    # gripper down: Euler x = ±180, y = 0
+    e = quat_to_euler_xyz_deg(c.pose[grasp[0]][:1, 3:7])
+    assert abs(abs(e[0, 0]) - 180) < 1e-3 and abs(e[0, 1]) < 1e-3
+
+
+def test_a_few_steps_lower_the_losses(cache):
+    c = PolicyCache(cache)
+    cfg = preset_config("tiny")
+    from export.lotus.model import MotionPlannerPTV3CA
+
+    torch.manual_seed(0)
+    model = MotionPlannerPTV3CA(cfg).train()
+    text = LearnedText(c.actions, 2, cfg.action.txt_ft_size, seed=0)
+    opt = torch.optim.AdamW(list(model.parameters()) + list(text.parameters()), lr=3e-3)
+    ids = list(range(min(3, len(c))))
+
+    def total():
+        rng = np.random.default_rng(0)
+        with torch.no_grad():
+            return {k: sum(float(step_sample(model, text, c, i, rng, 0.0, [0] * 5)[1][k]) for i in ids)
+                    for k in ("loss", "rot", "open")}
+
+    model.eval()
+    first = total()
+    model.train()
+    for s in range(25):
+        rng = np.random.default_rng(s)
+        opt.zero_grad()
+        for i in ids:
+            step_sample(model, text, c, i, rng, 0.0)[1]["loss"].backward()
+        opt.step()
+    model.eval()
+    last = total()
+    assert last["loss"] < 0.8 * first["loss"], (first, last)
+    assert last["rot"] < 0.5 * first["rot"], (first, last)
+
+
+def test_run_resumes_exports_and_runs_in_the_runtime(cache, dataset, tmp_path):
+    from export.lotus.export_policy import export_policy_into
+    from gondola_rt.policy.lotus import LotusPolicy
+
+    work = tmp_path / "run"
+    common = ["--train", str(cache), "--val", str(cache), "--out", str(work), "--preset", "tiny", "--epochs", "2",
+              "--accum", "2", "--text-tokens", "2", "--no-progress"]
+    assert main(common + ["--max-steps", "2"]) == 0
+    s1 = json.loads((work / "summary.json").read_text())
+    assert s1["step"] == 2
+    assert main(common + ["--resume"]) == 0
+    s2 = json.loads((work / "summary.json").read_text())
+    assert s2["step"] > s1["step"] and s2["epoch"] == 2
+    log = [json.loads(x) for x in (work / "log.jsonl").read_text().splitlines()]
+    assert sum("validation" in x for x in log) >= 2
+    bundle = tmp_path / "bundle"
+    exp = work / "export"
+    export_policy_into(bundle, exp / "model.pt", config=exp / "config.yaml", text_table=exp / "policy_text.npz",
+                       quant="fp32", parity=False, log=lambda s: None)  # parity: tests/export/
+    policy = LotusPolicy(bundle, table_height=load_cell("gembench4").table_height)
+    assert set(ACTIONS) <= set(policy.actions)
+    cloud = _fused_cloud(dataset)
+    poses = policy.predict("grasp", cloud).poses
+    assert poses.shape == (5, 9) and np.isfinite(poses).all()
+    lo, hi = cloud.xyz.min(0) - 0.16, cloud.xyz.max(0) + 0.16  # decoding: a point plus at most 15 bins of 1 cm
+    assert ((poses[:, :3] >= lo) & (poses[:, :3] <= hi)).all()
+    assert np.allclose(np.linalg.norm(poses[:, 3:7], axis=1), 1, atol=1e-5)
+
+
+def _fused_cloud(dataset: Path, keystep: int = 0):
+    reader = EpisodeReader("gembench4")
+    ep = episode_dirs(dataset, list(VARIATIONS))[0]
+    meta = json.loads((ep / "meta.json").read_text())
+    z = np.load(ep / "state.npz")
+    line = next(json.loads(s) for s in (ep / "planning.jsonl").read_text().splitlines()
+                if json.loads(s)["keystep"] == keystep)
+    return reader.cloud(ep, meta, z, keystep, line)
+
+
+@pytest.mark.skipif(not (SHIPPED / "manifest.json").is_file(), reason="models/lotus-nano is not in this checkout")
+def test_shipped_bundle_on_a_fused_cloud(dataset):
+    from gondola_rt.policy import GeometricPolicy
+    from gondola_rt.policy.lotus import LotusPolicy
+
+    cell = load_cell("gembench4")
+    policy = LotusPolicy(SHIPPED, table_height=cell.table_height)
+    cloud = _fused_cloud(dataset)
+    poses = policy.predict("grasp", cloud).poses
+    assert poses.shape == (5, 9) and np.isfinite(poses).all()
+    lo, hi = np.asarray(cell.workspace.min), np.asarray(cell.workspace.max)
+    assert ((poses[:, :3] >= lo) & (poses[:, :3] <= hi)).all(), (poses[:, :3], lo, hi)
+    # the first pose goes towards the cube: within 10 cm of the geometric policy's pre-grasp
+    geo = GeometricPolicy(table_height=cell.table_height).predict("grasp", cloud).poses
+    assert np.linalg.norm(poses[0, :3] - geo[0, :3]) < 0.10, (poses[0], geo[0])

@@ -1,0 +1,51 @@
+#!/usr/bin/env bash
+# Rebuild models/lotus-nano (the learned 3D-LOTUS++ motion policy) from scratch: datasets, the fused
+# cache, training, export, and the online comparison with the geometric policy.
+#
+#   bash train/rebuild_policy.sh [WORK_DIR]      (default WORK_DIR: results/lotus-nano)
+#
+# Steps resume where they stopped: the dataset builds skip finished episodes, the training run
+# continues from WORK_DIR/run/last.pt. The new bundle goes to WORK_DIR/bundle; copy it over
+# models/lotus-nano (and update its PROVENANCE.md) once its metrics are checked.
+# Env: PYTHON (default .venv/bin/python), GONDOLA_RT (default .venv/bin/gondola-rt), EPISODES (online
+# episodes per task, default 20), MINUTES (training time limit, default 38), QUANT (fp32 or int8,
+# default fp32). About 2 h on 2 CPU cores: data 10 min, training 38 min, online 60-70 min.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+WORK=${1:-results/lotus-nano}
+PY=${PYTHON:-.venv/bin/python}
+RT=${GONDOLA_RT:-.venv/bin/gondola-rt}
+EPISODES=${EPISODES:-20}
+MINUTES=${MINUTES:-38}
+QUANT=${QUANT:-fp32}
+L1=pick_cube+0,push_button+0,put_cube_in_bowl+0,stack_blocks+0,open_drawer+0,slide_block+0
+mkdir -p "$WORK"
+export OMP_NUM_THREADS=1
+
+# 1. data: every training variation, 16 episodes each (seeds 0..15); validation: level 1, seeds 5000..
+"$RT" data build "$WORK/data_train" --all --episodes 16 --seed 0 --cell gembench4 --jobs 2 --quiet
+"$RT" data build "$WORK/data_val" --variations "$L1" --episodes 3 --seed 5000 --cell gembench4 --jobs 1 --quiet
+
+# 2. every keystep fused once (the runtime's fusion and policy input), targets replayed from the
+# geometric policy (train/policy_data.py)
+"$PY" -m train.policy_data "$WORK/data_train" --out "$WORK/train.npz"
+"$PY" -m train.policy_data "$WORK/data_val" --out "$WORK/val.npz"
+
+# 3. training (one CPU thread): the nano preset, 5 epochs, stopping after MINUTES of training
+RESUME=()
+[[ -f "$WORK/run/last.pt" ]] && RESUME=(--resume)
+"$PY" train/train_policy.py --train "$WORK/train.npz" --val "$WORK/val.npz" --out "$WORK/run" --preset nano \
+    --epochs 5 --accum 8 --lr 1e-3 --rot-deg 20 --seed 0 --threads 1 --max-minutes "$MINUTES" "${RESUME[@]}"
+
+# 4. export the best epoch (by validation position error) as a policy-only bundle
+rm -rf "$WORK/bundle"
+"$PY" export/lotus/export_policy.py --policy "$WORK/run/export/model.pt" --policy-config "$WORK/run/export/config.yaml" \
+    --text "$WORK/run/export/policy_text.npz" --out "$WORK/bundle" --quant "$QUANT" --threads 1
+
+# 5. online: level 1 in the stand-in on unseen seeds 1000.. (training uses 0..15, validation 5000..),
+# the learned policy and the geometric one on the same scenes, the oracle planner for both
+"$RT" --sim --cell gembench4 --level 1 --episodes "$EPISODES" --seed 1000 --ac 1 --planner oracle \
+    --policy "$WORK/bundle" --jobs 1 --out "$WORK/online_lotus.json" --overwrite
+"$RT" --sim --cell gembench4 --level 1 --episodes "$EPISODES" --seed 1000 --ac 1 --planner oracle \
+    --policy geometric --jobs 1 --out "$WORK/online_geometric.json" --overwrite
+echo "rebuilt: $WORK/bundle (training: $WORK/run/summary.json; online: $WORK/online_lotus.json vs $WORK/online_geometric.json)"
