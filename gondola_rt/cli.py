@@ -9,8 +9,9 @@ import re
 import sys
 from typing import NoReturn, Sequence
 
-SIM_OPTIONS = ("task", "level", "list_tasks", "episodes", "ac", "record", "out", "jobs", "resume", "overwrite")
-SIM_DEFAULTS = {"seed": 0, "planner": "oracle", "policy": "geometric", "max_steps": 25}
+SIM_OPTIONS = ("task", "level", "list_tasks", "episodes", "ac", "record", "out", "jobs", "resume", "overwrite",
+               "planner")
+SIM_DEFAULTS = {"seed": 0, "policy": "geometric", "max_steps": 25}
 RUN_OPTIONS = ("cell", "cams", "device")  # --sim and --robot
 DEFAULT_OUT_HELP = "results/sim_results.json"  # gondola_rt.commands.sim.DEFAULT_OUT (not imported: --help stays light)
 CELL_NAMES = ("d435x3", "gembench4")  # gondola_rt.cell.BUILTIN_CELLS (not imported: --help stays light)
@@ -121,11 +122,12 @@ def _port(text: str) -> int:
 def _add_sim_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group(
         "simulation (--sim)",
-        "Run task episodes in the pybullet stand-in of the cell: observe, plan (ground-truth plan and "
-        "masks, or the ONNX planner of --planner BUNDLE), fuse (Rust core), act (geometric primitives) under the safety envelope, re-plan. Prints "
+        "Run task episodes in the pybullet stand-in of the cell: observe, plan (the shipped gondola-nano "
+        "planner on ONNX, the ground-truth oracle, or the ONNX planner of --planner BUNDLE), fuse (Rust core), act (geometric primitives) under the safety envelope, re-plan. Prints "
         "progress, a per-task and per-level success table with the time per loop step by stage, and "
         "writes the results as JSON. Without --task or --level it runs a short demo: one episode of the "
-        "first task of each level, at AC=1 and AC=5 unless --ac is given.",
+        "first task of each level, at AC=1 and AC=5 unless --ac is given, and with a learned planner the "
+        "oracle on the same episodes beside it.",
     )
     g.add_argument("--sim", action="store_true", help="run the pybullet stand-in")
     g.add_argument("--task", action="append", metavar="NAME",
@@ -137,10 +139,12 @@ def _add_sim_options(p: argparse.ArgumentParser) -> None:
                    help="episodes per task and action chunk, seeds S..S+N-1 (default: 1)")
     g.add_argument("--seed", type=int, default=SIM_DEFAULTS["seed"], metavar="S",
                    help="first scene seed (default: %(default)s)")
-    g.add_argument("--planner", default=SIM_DEFAULTS["planner"], metavar="oracle|BUNDLE",
-                   help="the planner: 'oracle' = the task's ground-truth plan with the simulator's masks; or a "
-                   "model bundle directory written by export/to_onnx.py = the ONNX Gondola planner (execution "
-                   "provider: --device) (default: oracle)")
+    g.add_argument("--planner", metavar="nano|oracle|BUNDLE",
+                   help="the planner: 'nano' = the shipped gondola-nano bundle (models/gondola-nano, trained on the "
+                   "stand-in; its cell gembench4 becomes the default --cell); 'oracle' = the task's ground-truth plan "
+                   "with the simulator's masks, the reference setting; or a model bundle directory written by "
+                   "export/to_onnx.py (execution provider: --device). The demo runs the oracle on the same episodes "
+                   "beside a learned planner (default: nano)")
     g.add_argument("--policy", default=SIM_DEFAULTS["policy"], metavar="geometric|BUNDLE",
                    help="the motion policy: 'geometric' = primitives from the labelled cloud; or a model bundle "
                    "directory with a policy graph = the learned 3D-LOTUS++ policy on ONNX (docs/policy.md; random "

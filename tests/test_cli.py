@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -45,13 +46,14 @@ def test_help_needs_no_pybullet():
     [
         (["--task", "pick_cube+0"], "--task needs --sim"),
         (["--episodes", "3"], "--episodes needs --sim"),
-        (["--planner", "oracle", "--seed", "4"], "--seed needs --sim"),
+        (["--policy", "geometric", "--seed", "4"], "--seed needs --sim"),
+        (["--planner", "oracle"], "--planner needs --sim"),
         (["--sim", "--task", "pick_cub+0"], "--task: unknown task(s) 'pick_cub+0' (did you mean 'pick_cube+0'"),
         (["--sim", "--task", "pick_cube+0,nope"], "unknown task(s) 'nope'"),
         (["--sim", "--level", "5"], "--level '5': levels are 1, 2, 3, 4"),
         (["--sim", "--ac", "3"], "--ac '3': the action chunk is 1"),
         (["--sim", "--ac", "1,x"], "--ac 'x'"),
-        (["--sim", "--planner", "bundles/gondola-2b"], "--planner 'bundles/gondola-2b': neither 'oracle' nor a model bundle directory"),
+        (["--sim", "--planner", "bundles/gondola-2b"], "--planner 'bundles/gondola-2b': neither 'nano', 'oracle' nor a model bundle directory"),
         (["--sim", "--policy", "policy.onnx"], "--policy 'policy.onnx': the learned ONNX policy"),
         (["--sim", "--cell", "d435x4"], "--cell 'd435x4': unknown cell 'd435x4'"),
         (["--sim", "--episodes", "0"], "argument --episodes: expected a positive integer, got 0"),
@@ -86,7 +88,7 @@ def test_tiny_run_writes_valid_json(capsys, tmp_path):
     import gondola_rt._core  # noqa: F401  (a missing extra is a failure, not a skip)
     out = tmp_path / "r" / "results.json"
     rc = main(["--sim", "--task", "push_button+0", "--cell", "gembench4", "--ac", "1,5", "--seed", "3",
-               "--out", str(out)])
+               "--planner", "oracle", "--out", str(out)])
     assert rc == 0
     captured = capsys.readouterr()
     assert "push_button+0 seed 3 AC=1: SUCCESS" in captured.err and "AC=5" in captured.err
@@ -107,15 +109,28 @@ def test_demo_runs_one_episode_per_level(capsys, tmp_path):
     import gondola_rt._core  # noqa: F401  (a missing extra is a failure, not a skip)
     from gondola_rt.sim.tasks import all_tasks
 
+    from gondola_rt.models import SHIPPED, models_dir
+
     out = tmp_path / "demo.json"
-    assert main(["--sim", "--cell", "gembench4", "--out", str(out)]) == 0
-    err = capsys.readouterr().err
-    assert "demo (no --task or --level given)" in err
+    assert main(["--sim", "--out", str(out)]) == 0
+    captured = capsys.readouterr()
+    assert "demo (no --task or --level given)" in captured.err
+    assert "ONNX planner gondola-nano (shipped" in captured.err
     doc = json.loads(out.read_text())
     levels = sorted({t.level for t in all_tasks().values()})
     assert doc["config"]["demo"] and sorted(doc["config"]["levels"].values()) == levels
     assert doc["config"]["action_chunks"] == [1, 5]
+    # the default planner is the shipped bundle, on the cell it was trained on
+    nano = SHIPPED["nano"]
+    assert Path(doc["config"]["planner"]).resolve() == (models_dir() / nano.folder).resolve()
+    assert doc["config"]["cell_option"] == nano.cell
     assert len(doc["episodes"]) == 2 * len(levels) and all(e["status"] != "error" for e in doc["episodes"])
+    # the oracle ran the same episodes beside it, and the comparison table says so
+    ref = doc["oracle_reference"]
+    key = [(e["task"], e["seed"], e["action_chunk"]) for e in doc["episodes"]]
+    assert [(e["task"], e["seed"], e["action_chunk"]) for e in ref["episodes"]] == key
+    assert ref["summary"]["1"]["all"]["episodes"] == len(levels)
+    assert "oracle (same episodes)" in captured.out and "gondola-nano" in captured.out
 
 
 def test_robot_check_reports_every_part_and_fails(capsys):

@@ -18,7 +18,7 @@ import pytest
 from gondola_rt.cli import main
 
 REPO = Path(__file__).resolve().parents[1]
-CHEAP = ["--sim", "--task", "push_button+0", "--cell", "gembench4", "--max-steps", "3"]
+CHEAP = ["--sim", "--task", "push_button+0", "--cell", "gembench4", "--max-steps", "3", "--planner", "oracle"]
 
 
 def _error(capsys, argv) -> str:
@@ -282,7 +282,7 @@ def test_device_that_this_build_lacks_names_the_package(capsys, synth, tmp_path)
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--sim", "--device", "cpu"], "--device cpu has no effect: the oracle planner and the geometric policy"),
+    (["--sim", "--planner", "oracle", "--device", "cpu"], "--device cpu has no effect: the oracle planner and the geometric policy"),
     (["--robot", "ur5", "--device", "cpu"], "--device cpu has no effect without --planner BUNDLE"),
     (["--robot", "ur5", "--device", "cpu", "--check"], "--device cpu has no effect with --check"),
 ])
@@ -341,3 +341,22 @@ def test_resume_with_record_runs_the_missing_episodes_and_refuses_a_partial_reco
     assert "1 of 2 episodes finished, running the other 1" in err and "[2/2] push_button+0 seed 1" in err
     doc = json.loads((rec / "results.json").read_text())
     assert [e["seed"] for e in doc["episodes"]] == [0, 1] and doc["resumed_episodes"] == 1
+
+
+def test_a_missing_shipped_planner_is_a_clear_error(capsys, tmp_path, monkeypatch):
+    monkeypatch.setenv("GONDOLA_MODELS", str(tmp_path))
+    msg = _error(capsys, ["--sim", "--out", str(tmp_path / "r.json")])
+    assert "--planner nano (the default): the shipped planner 'nano' is not in $GONDOLA_MODELS" in msg
+    assert f"{tmp_path / 'gondola-nano'} has no manifest.json" in msg and "--planner oracle" in msg
+    assert not (tmp_path / "r.json").exists()
+
+
+def test_the_shipped_planner_on_another_cell_says_it_was_trained_elsewhere(capsys, tmp_path):
+    from gondola_rt.models import SHIPPED
+
+    out = tmp_path / "r.json"
+    assert main(["--sim", "--planner", "nano", "--cell", "d435x3", "--task", "push_button+0", "--max-steps", "1",
+                 "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert f"was trained on the {SHIPPED['nano'].cell} cell's cameras only; on --cell d435x3" in err
+    assert json.loads(out.read_text())["config"]["cell_option"] == "d435x3"

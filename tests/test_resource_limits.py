@@ -32,7 +32,7 @@ from reliability_record import record as record_row  # noqa: E402
 from gondola_rt.record import find_episodes, load_episode  # noqa: E402
 
 CHILD = HERE / "limits_child.py"
-SIM_ARGS = ["--sim", "--task", "pick_cube+0", "--episodes", "2", "--max-steps", "3"]
+SIM_ARGS = ["--sim", "--task", "pick_cube+0", "--episodes", "2", "--max-steps", "3", "--planner", "oracle"]
 TMPFS_SIZE = "8m"
 
 

@@ -50,6 +50,7 @@ class SimRun:
     settings: dict[str, Any] = field(default_factory=dict)  # what the log's episodes were run with
     done: dict[tuple[str, int, int], dict[str, Any]] = field(default_factory=dict)  # --resume: from the log
     resume: bool = False
+    note: str = ""  # a warning for the run's header (a shipped planner on another cell than its training cell)
 
 
 def _policy_option(value: str) -> str:
@@ -60,10 +61,19 @@ def _policy_option(value: str) -> str:
                         "export/lotus/export_policy.py --policy CKPT --clip DIR --out BUNDLE)")
 
 
-def _planner_option(value: str) -> str:
-    """'oracle', or a model bundle directory (its manifest is checked here; the files when it loads)."""
+def _planner_option(value: str | None) -> str:
+    """'oracle', or a model bundle directory (its manifest is checked here; the files when it loads):
+    a shipped model's name (None: the default, 'nano') is its directory under models/."""
+    from gondola_rt.models import DEFAULT_PLANNER, ShippedModelError, shipped, shipped_path
+
+    m = shipped(DEFAULT_PLANNER if value is None else value, "planner")
+    if m is not None:
+        try:
+            value = str(shipped_path(m))
+        except ShippedModelError as e:
+            raise SimOptionError(f"--planner {m.name}{' (the default)' if value is None else ''}: {e}") from None
     return model_option("planner", value, "--planner", SimOptionError,
-                        f"neither 'oracle' nor a model bundle directory{did_you_mean(value, ['oracle'])} (write one "
+                        f"neither 'nano', 'oracle' nor a model bundle directory{did_you_mean(value, ['oracle', 'nano'])} (write one "
                         "with python export/to_onnx.py --checkpoint DIR --out BUNDLE)")
 
 
@@ -200,8 +210,15 @@ def resolve(args: Any) -> SimRun:
     except ValueError as e:
         raise SimOptionError(str(e)) from None
 
+    from gondola_rt.models import shipped_by_path
+
+    trained = shipped_by_path(planner) if planner != "oracle" else None
+    note = ""
+    if trained is not None and args.cell is not None and args.cell != trained.cell:
+        note = (f"note: the planner {trained.folder} was trained on the {trained.cell} cell's cameras only; on "
+                f"--cell {args.cell} expect a lower success rate")
     try:
-        cell = choose_cell(args.cell, args.cams)
+        cell = choose_cell(args.cell or (trained.cell if trained else None), args.cams)
     except CellOptionError as e:
         raise SimOptionError(str(e)) from None
     cell_path = str(cell.cell.path)
@@ -228,6 +245,7 @@ def resolve(args: Any) -> SimRun:
         action_chunks=acs, cell=cell.option, cell_path=cell_path, cameras=cell.cameras, planner=planner,
         policy=policy, device=device, max_steps=args.max_steps, jobs=args.jobs, record=args.record, out=str(out),
         demo=demo, log=str(log), settings=settings, done=done, resume=bool(getattr(args, "resume", False)),
+        note=note,
     )
 
 
@@ -245,7 +263,7 @@ def _describe(run: SimRun) -> str:
     eps = f"{run.episodes} episode{'s' if run.episodes > 1 else ''}"
     acs = " and ".join(f"AC={a}" for a in run.action_chunks)
     head = "demo (no --task or --level given): " if run.demo else ""
-    planner = "oracle planner" if run.planner == "oracle" else f"ONNX planner {run.planner}"
+    planner = "oracle planner" if run.planner == "oracle" else f"ONNX planner {_planner_name(run.planner)}"
     policy = "geometric policy" if run.policy == "geometric" else f"ONNX policy {run.policy}"
     device = f", --device {run.device}" if run.device else ""
     s = (f"gondola-rt --sim {head}{eps} of {what}; {planner} + {policy}{device}, {acs}, "
@@ -253,7 +271,58 @@ def _describe(run: SimRun) -> str:
          f"at most {run.max_steps} steps")
     if run.demo and missing:
         s += f" (no tasks registered at level {', '.join(map(str, missing))})"
-    return s
+    if run.demo and run.planner != "oracle":
+        s += "; then the oracle planner on the same episodes, for reference"
+    return s + (f"\n{run.note}" if run.note else "")
+
+
+def _planner_name(planner: str, short: bool = False) -> str:
+    """'gondola-nano (shipped, PATH)' for a shipped bundle, else the bundle path; `short`: the folder name."""
+    from gondola_rt.models import shipped_by_path
+
+    m = shipped_by_path(planner)
+    if short:
+        return m.folder if m else Path(planner).name
+    return f"{m.folder} (shipped, {planner})" if m else planner
+
+
+def _oracle_reference(run: SimRun, specs: Sequence[Any]) -> list[Any]:
+    """The demo's reference: the same episodes with the oracle planner (not logged, not recorded)."""
+    from gondola_rt.sim.runner import print_progress, run_episodes
+
+    print(f"reference: the oracle planner on the same {len(specs)} episodes", file=sys.stderr, flush=True)
+    done: list[Any] = []
+
+    def progress(_done, total, o):
+        print_progress(len(done) + 1, total, o)
+        done.append(o)
+
+    run_episodes(list(specs), run.cell_path, jobs=run.jobs, record_root=None, max_steps=run.max_steps,
+                 progress=progress, planner="oracle", policy=run.policy, cameras=run.cameras,
+                 device=run.device if run.policy != "geometric" else None)
+    return done
+
+
+def format_comparison(learned: dict[str, Any], oracle: dict[str, Any], name: str) -> str:
+    """Success per level and AC, the learned planner beside the oracle on the same episodes."""
+    head = f"{'planner':<32} {'AC':>2} " + " ".join(f"{'L' + lv:>11}" for lv in _levels(learned)) + f" {'all':>11}"
+    lines = [head, "-" * len(head)]
+    for ac in learned:
+        for who, summary in ((name, learned), ("oracle (same episodes)", oracle)):
+            s = summary.get(ac)
+            if s is None:
+                continue
+            cells = [_cell(s["levels"].get(lv)) for lv in _levels(learned)]
+            lines.append(f"{who[:32]:<32} {ac:>2} " + " ".join(f"{c:>11}" for c in cells) + f" {_cell(s['all']):>11}")
+    return "\n".join(lines) + "\n"
+
+
+def _levels(summary: dict[str, Any]) -> list[str]:
+    return sorted({lv for s in summary.values() for lv in s["levels"]})
+
+
+def _cell(r: dict[str, Any] | None) -> str:
+    return "-" if r is None else f"{r['successes']}/{r['episodes']} {100 * r['success_rate']:3.0f}%"
 
 
 def _outcome(d: dict[str, Any]) -> Any:
@@ -361,6 +430,18 @@ def run(run: SimRun, argv: Sequence[str] | None = None) -> int:
     summary = summarize(outcomes)
     if outcomes:
         print(format_table(summary), end="")
+    reference: dict[str, Any] | None = None
+    if run.demo and run.planner != "oracle" and outcomes and not interrupted and stopped is None:
+        try:
+            ref = _oracle_reference(run, [s for s in specs if (s.task, s.seed, s.action_chunk) in logged])
+        except KeyboardInterrupt:
+            interrupted = True
+            print("interrupted during the oracle reference; the learned planner's episodes are written",
+                  file=sys.stderr)
+        else:
+            reference = {"planner": "oracle", "summary": summarize(ref), "episodes": [o.to_dict() for o in ref]}
+            print("\nthe learned planner beside the oracle on the same episodes:")
+            print(format_comparison(summary, reference["summary"], _planner_name(run.planner, short=True)), end="")
     doc = {
         "format": RESULTS_FORMAT,
         "command": ["gondola-rt", *(argv if argv is not None else sys.argv[1:])],
@@ -379,6 +460,8 @@ def run(run: SimRun, argv: Sequence[str] | None = None) -> int:
         "summary": summary,
         "episodes": episodes,
     }
+    if reference is not None:
+        doc["oracle_reference"] = reference
     out = Path(run.out)
     try:
         write_json(out, doc)
