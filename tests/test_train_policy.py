@@ -22,7 +22,7 @@ from train.train_policy import LearnedText, main, preset_config, quat_to_euler_x
 
 ROOT = Path(__file__).resolve().parent.parent
 SHIPPED = ROOT / "models" / "lotus-nano"
-VARIATIONS = ("put_cube_in_bowl+0",)  # grasp, move to a location, release
+VARIATIONS = ("put_cube_in_bowl+0", "push_button+0")  # grasp, move to a location, release; push down
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +50,7 @@ def one_thread():
 def test_cache_holds_the_runtime_input_and_the_replayed_primitives(cache):
     c = PolicyCache(cache)
     rep = c.report
-    assert len(c) >= 4 and rep["episodes"] == 1
+    assert len(c) >= 5 and rep["episodes"] == 2 and rep["skipped_keysteps"] == 0, rep
     # the replayed geometric policy gives the pose the demonstration went to next
     assert rep["replay_agreement_m"]["n"] >= 3 and rep["replay_agreement_m"]["within_1cm"] == 1.0, rep
     for i in range(len(c)):
@@ -64,6 +64,12 @@ def test_cache_holds_the_runtime_input_and_the_replayed_primitives(cache):
         assert pose[valid][-1, 8] == 1.0  # the primitive's last pose stops the plan
     grasp = [i for i in range(len(c)) if ACTIONS[c.action_id[i]] == "grasp"]
     assert grasp and any(ACTIONS[a] == "move grasped object" for a in c.action_id)
+    # push down goes above, presses and comes back above: at the keystep above the button the
+    # targets are the press and the return (not nothing: the return is the same pose as the start)
+    push = [i for i in range(len(c)) if ACTIONS[c.action_id[i]] == "push down"]
+    assert sorted(int(c.valid[i].sum()) for i in push) == [2, 3], [c.pose[i][c.valid[i]] for i in push]
+    later = next(i for i in push if c.valid[i].sum() == 2)
+    assert c.pose[later][0, 2] < c.pose[later][1, 2] - 0.05  # the press is below the return
     # gripper down: Euler x = ±180, y = 0
     e = quat_to_euler_xyz_deg(c.pose[grasp[0]][:1, 3:7])
     assert abs(abs(e[0, 0]) - 180) < 1e-3 and abs(e[0, 1]) < 1e-3
@@ -132,7 +138,7 @@ def test_run_resumes_exports_and_runs_in_the_runtime(cache, dataset, tmp_path):
 
 def _fused_cloud(dataset: Path, keystep: int = 0):
     reader = EpisodeReader("gembench4")
-    ep = episode_dirs(dataset, list(VARIATIONS))[0]
+    ep = episode_dirs(dataset, ["put_cube_in_bowl+0"])[0]  # keystep 0: grasp the cube
     meta = json.loads((ep / "meta.json").read_text())
     z = np.load(ep / "state.npz")
     line = next(json.loads(s) for s in (ep / "planning.jsonl").read_text().splitlines()

@@ -20,8 +20,8 @@ closing, has no keystep of its own), so it does not give the whole primitive. Th
 replayed instead: one `GeometricPolicy` per episode is called at the first keystep of each plan
 step on that keystep's fused cloud, with the feedback the loop gave it (`on_plan`, `on_executed`),
 which returns the poses it froze there (at most 5, `stop` = 1 on the last). A later keystep of the
-same step targets the poses after the last one it has reached (position within 2 cm and the same
-gripper state). `replay_agreement` in the cache's report compares the replay's next pose with
+same step targets the poses after the one it has reached: the first pose, from the step's progress
+so far on, within 2 cm of the keystep's TCP with the same gripper state. `replay_agreement` in the cache's report compares the replay's next pose with
 `action` where both exist.
 
 `build_cache` writes one npz: the concatenated `feat` (ΣN, 4) float32 and `label` (ΣN,) int8 with
@@ -135,12 +135,14 @@ class EpisodeReader:
             else:
                 poses = current[1]
                 tcp, opened = state["tcp_pose"][k, :3], bool(state["gripper_open"][k])
-                hits = [j for j in range(len(poses)) if np.linalg.norm(poses[j, :3] - tcp) < MATCH_M
+                # the first pose at or after the progress so far that the arm is at: a primitive can come
+                # back to a pose (push down: above, press, above), so not the last match
+                hits = [j for j in range(done, len(poses)) if np.linalg.norm(poses[j, :3] - tcp) < MATCH_M
                         and (poses[j, 7] > 0.5) == opened]
                 if not hits:
                     out.skipped += 1
                     continue
-                done = max(hits) + 1
+                done = hits[0] + 1
             rest = poses[done:MAX_TRAJ + done]
             if len(rest) == 0:
                 out.skipped += 1

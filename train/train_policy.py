@@ -143,7 +143,7 @@ def indices_for(coord: np.ndarray, cfg: LotusConfig, orders) -> dict:
 
 
 def losses(outputs, coord: torch.Tensor, rel: torch.Tensor, ebins: torch.Tensor, pose: torch.Tensor,
-           valid: torch.Tensor, cfg: LotusConfig) -> dict[str, torch.Tensor]:
+           valid: torch.Tensor, cfg: LotusConfig, heatmap: str = "plain") -> dict[str, torch.Tensor]:
     pos, rot, open_l, stop_l = outputs
     a = cfg.action
     t, _, n, nb = pos.shape
@@ -152,7 +152,11 @@ def losses(outputs, coord: torch.Tensor, rel: torch.Tensor, ebins: torch.Tensor,
     shift = (torch.arange(nb, dtype=torch.float32) - a.pos_bins) * a.pos_bin_size  # (2B,)
     cands = coord.t()[:, :, None] + shift  # (3, N, 2B)
     dist = (rel[:, :, None, None] - cands[None]).abs()  # (T, 3, N, 2B)
-    target = (dist <= a.pos_bin_size).float().reshape(t, 3, -1)
+    near = dist <= a.pos_bin_size
+    if heatmap == "dist":  # 1 / distance inside one bin: the closest candidates dominate
+        target = (near.float() / dist.clamp(min=1e-4)).reshape(t, 3, -1)
+    else:  # plain: uniform over the candidates within one bin
+        target = near.float().reshape(t, 3, -1)
     empty = target.sum(-1) == 0
     if empty.any():  # no candidate within one bin: the nearest one
         nearest = dist.reshape(t, 3, -1).argmin(-1)
@@ -169,7 +173,7 @@ def losses(outputs, coord: torch.Tensor, rel: torch.Tensor, ebins: torch.Tensor,
 
 
 def step_sample(model: MotionPlannerPTV3CA, text: LearnedText, cache, i: int, rng: np.random.Generator,
-                rot_deg: float, orders=None):
+                rot_deg: float, orders=None, heatmap: str = "plain"):
     """Forward and losses of cache sample i (augmented with `rng` when rot_deg > 0)."""
     cfg = model.config
     feat, label, aid, pose, valid, centroid, _ = cache.sample(i)
@@ -180,7 +184,7 @@ def step_sample(model: MotionPlannerPTV3CA, text: LearnedText, cache, i: int, rn
     feat_t = torch.as_tensor(feat2)
     out = model.forward_dict(feat_t, torch.as_tensor(label), text(aid), ix)
     ls = losses(out, feat_t[:, :3], torch.as_tensor(rel), torch.as_tensor(euler_bins(euler, cfg.action.euler_resolution)),
-                torch.as_tensor(pose), torch.as_tensor(valid), cfg)
+                torch.as_tensor(pose), torch.as_tensor(valid), cfg, heatmap)
     return out, ls
 
 
@@ -194,7 +198,7 @@ def quat_angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 @torch.no_grad()
-def validate(model: MotionPlannerPTV3CA, text: LearnedText, cache, seed: int = 0) -> dict:
+def validate(model: MotionPlannerPTV3CA, text: LearnedText, cache, seed: int = 0, heatmap: str = "plain") -> dict:
     from export.lotus.model import decode
 
     model.eval()
@@ -203,7 +207,7 @@ def validate(model: MotionPlannerPTV3CA, text: LearnedText, cache, seed: int = 0
     for i in range(len(cache)):
         feat, label, aid, pose, valid, centroid, table = cache.sample(i)
         orders = rng.integers(0, 4, model.num_stages).tolist()
-        out, ls = step_sample(model, text, cache, i, rng, 0.0, orders)
+        out, ls = step_sample(model, text, cache, i, rng, 0.0, orders, heatmap)
         loss.append(float(ls["loss"]))
         dec = decode(out, feat[:, :3], centroid, table, model.config)["poses"]
         v = valid.astype(bool)
@@ -266,6 +270,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--weight-decay", type=float, default=0.05)
     p.add_argument("--warmup", type=int, default=30, help="optimizer steps of linear warm-up")
+    p.add_argument("--heatmap", choices=("plain", "dist"), default="plain",
+                   help="position target: uniform over the candidates within one bin (plain), or 1/distance (dist)")
+    p.add_argument("--init", type=Path, default=None,
+                   help="start from an export directory of an earlier run (model.pt + policy_text.npz); the "
+                        "optimizer and schedule start afresh")
     p.add_argument("--rot-deg", type=float, default=20.0, help="random z rotation range (± degrees; 0 = off)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)
@@ -307,6 +316,15 @@ def main(argv: list[str] | None = None) -> int:
     params = list(model.parameters()) + list(text.parameters())
     opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=args.weight_decay)
     step, epoch, pos, best = 0, 0, 0, None
+    if args.init is not None and state is None:
+        model.load_state_dict(torch.load(args.init / "model.pt", map_location="cpu", weights_only=True))
+        z = np.load(args.init / "policy_text.npz")
+        if tuple(str(a) for a in z["actions"]) != text.actions or z["embeds"].size != text.embeds.numel():
+            print(f"error: --init {args.init}: its text table does not fit --text-tokens {args.text_tokens}", file=sys.stderr)
+            return 2
+        with torch.no_grad():
+            text.embeds.copy_(torch.as_tensor(z["embeds"]).reshape(text.embeds.shape))
+        print(f"initialised from {args.init}")
     if state is not None:
         model.load_state_dict(state["model"])
         text.load_state_dict(state["text"])
@@ -338,7 +356,7 @@ def main(argv: list[str] | None = None) -> int:
             while k < args.accum and pos < n_train:
                 i = int(order[pos])
                 rng = np.random.default_rng([args.seed, epoch, pos])
-                _, ls = step_sample(model, text, train, i, rng, args.rot_deg)
+                _, ls = step_sample(model, text, train, i, rng, args.rot_deg, heatmap=args.heatmap)
                 (ls["loss"] / args.accum).backward()
                 for key in parts:
                     parts[key] += ls[key].item()
@@ -363,9 +381,10 @@ def main(argv: list[str] | None = None) -> int:
             epoch, pos = epoch + 1, 0
         tv = time.perf_counter()
         meta = {"step": step, "epoch": epoch, "pos": pos, "seed": args.seed, "preset": args.preset,
+                "heatmap": args.heatmap, "init": str(args.init) if args.init else None,
                 "train": str(args.train), "samples": n_train, "samples_per_s": seen / max(1e-9, tv - t0)}
         if val is not None:
-            res = validate(model, text, val, args.seed)
+            res = validate(model, text, val, args.seed, args.heatmap)
             res.update(step=step, epoch=epoch, val_s=time.perf_counter() - tv)
             log.write(json.dumps({"validation": res}) + "\n")
             log.flush()
