@@ -17,7 +17,7 @@ def test_gondola_nano_completes_a_level1_episode(tmp_path, capsys):
                  "--cell", "gembench4", "--ac", "1", "--out", str(out)])
     err = capsys.readouterr().err
     assert code == 0, err
-    assert f"ONNX planner {BUNDLE}" in err
+    assert f"ONNX planner gondola-nano (shipped, {BUNDLE})" in err
     (ep,) = json.loads(out.read_text())["episodes"]
     assert ep["history"] == ["grasp the magenta cube", "move the grasped object up"], ep
     assert ep["success"] and ep["status"] == "success", ep

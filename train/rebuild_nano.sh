@@ -3,11 +3,12 @@
 #
 #   bash train/rebuild_nano.sh [WORK_DIR]        (default WORK_DIR: results/gondola-nano)
 #
-# Steps resume where they stopped: the dataset builds skip finished episodes, the training run
-# continues from WORK_DIR/run/train_state.pt. The new bundle goes to WORK_DIR/bundle; copy it over
+# Steps resume where they stopped: the dataset builds skip finished episodes, each training stage
+# continues from its train_state.pt. The new bundle goes to WORK_DIR/bundle; copy it over
 # models/gondola-nano (and update its PROVENANCE.md) once its metrics are checked.
 # Env: PYTHON (default .venv/bin/python), GONDOLA_RT (default .venv/bin/gondola-rt), EPISODES (online
-# episodes per task, default 5, as docs/results.md). About 90 minutes on 2 CPU cores (the training about 55).
+# episodes per task, default 5, as docs/results.md). About 2.5 hours on 2 CPU cores (the two training
+# stages about 50 + 60 minutes).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 WORK=${1:-results/gondola-nano}
@@ -21,19 +22,30 @@ mkdir -p "$WORK"
 "$RT" data build "$WORK/data_train" --all --episodes 8 --seed 0 --cell gembench4 --jobs 1 --quiet
 "$RT" data build "$WORK/data_val" --variations "$L1" --episodes 3 --seed 5000 --cell gembench4 --jobs 1 --quiet
 
-# 2. training (one CPU thread: on a shared 2-core machine two threads were several times slower):
-# 5 epochs of 365 steps, SAM2 at 256 px, the auxiliary phrase loss at weight 2 (docs/training.md)
+# 2. training (one CPU thread: on a shared 2-core machine two threads were several times slower).
+# Stage 1, from random weights: 5 epochs of 365 steps on the 8-episode set, SAM2 at 256 px, the
+# auxiliary phrase loss at weight 2 (docs/training.md)
 RESUME=()
 [[ -f "$WORK/run/train_state.pt" ]] && RESUME=(--resume)
 "$PY" -m train.train_planner --data "$WORK/data_train" --val-data "$WORK/data_val" --out "$WORK/run" \
     --epochs 5 --batch-size 8 --lr 1e-3 --seed 0 --threads 1 --val-max 48 --phrase-weight 2 "${RESUME[@]}"
 
+# Stage 2, every weight from stage 1's checkpoint: the set grown to 16 episodes per variation
+# (seeds 0..15; the first 8 are stage 1's episodes), 3 epochs of 764 steps at half the peak rate
+[[ -d "$WORK/data_train16" ]] || cp -r "$WORK/data_train" "$WORK/data_train16"
+"$RT" data build "$WORK/data_train16" --all --episodes 16 --seed 0 --cell gembench4 --jobs 2 --quiet
+RESUME=()
+[[ -f "$WORK/run2/train_state.pt" ]] && RESUME=(--resume)
+"$PY" -m train.train_planner --mode full --init-checkpoint "$WORK/run/checkpoint" --data "$WORK/data_train16" \
+    --val-data "$WORK/data_val" --out "$WORK/run2" --epochs 3 --batch-size 8 --lr 5e-4 --seed 1 --threads 1 \
+    --val-max 48 --phrase-weight 2 "${RESUME[@]}"
+
 # 3. export (int8) and the runtime's offline metrics on the held-out seeds
-"$PY" export/to_onnx.py --checkpoint "$WORK/run/checkpoint" --out "$WORK/bundle" --quant int8 --threads 1 --overwrite
+"$PY" export/to_onnx.py --checkpoint "$WORK/run2/checkpoint" --out "$WORK/bundle" --quant int8 --threads 1 --overwrite
 "$PY" -m train.eval_onnx "$WORK/bundle" "$WORK/data_val" --threads 1 --quiet --out "$WORK/offline.json"
 
 # 4. online: level 1 in the stand-in, the bundle and the oracle on the same seeds, 1000.. (the
-# training episodes use seeds 0..7 of each variation, the validation set 5000..)
+# training episodes use seeds 0..15 of each variation, the validation set 5000..)
 "$RT" --sim --cell gembench4 --level 1 --episodes "$EPISODES" --seed 1000 --ac 1 --jobs 2 --planner "$WORK/bundle" \
     --out "$WORK/online_nano.json" --overwrite
 "$RT" --sim --cell gembench4 --level 1 --episodes "$EPISODES" --seed 1000 --ac 1 --planner oracle \
