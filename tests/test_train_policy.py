@@ -158,6 +158,7 @@ def test_shipped_bundle_on_a_fused_cloud(dataset):
     assert poses.shape == (5, 9) and np.isfinite(poses).all()
     lo, hi = np.asarray(cell.workspace.min), np.asarray(cell.workspace.max)
     assert ((poses[:, :3] >= lo) & (poses[:, :3] <= hi)).all(), (poses[:, :3], lo, hi)
-    # the first pose goes towards the cube: within 10 cm of the geometric policy's pre-grasp
+    # the first pose goes to the cube: over it within 5 cm of the geometric policy's pre-grasp in xy
+    # (not in z: this bundle sometimes goes straight to the grasp height, docs/policy_training.md)
     geo = GeometricPolicy(table_height=cell.table_height).predict("grasp", cloud).poses
-    assert np.linalg.norm(poses[0, :3] - geo[0, :3]) < 0.10, (poses[0], geo[0])
+    assert np.linalg.norm(poses[0, :2] - geo[0, :2]) < 0.05, (poses[0], geo[0])

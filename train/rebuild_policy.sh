@@ -9,7 +9,7 @@
 # models/lotus-nano (and update its PROVENANCE.md) once its metrics are checked.
 # Env: PYTHON (default .venv/bin/python), GONDOLA_RT (default .venv/bin/gondola-rt), EPISODES (online
 # episodes per task, default 20), MINUTES (training time limit, default 38), QUANT (fp32 or int8,
-# default fp32). About 2 h on 2 CPU cores: data 10 min, training 38 + 19 min, online 30-40 min.
+# default fp32). About 1.5 h on 2 CPU cores: data 10 min, training 38 min, online 30-40 min.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 WORK=${1:-results/lotus-nano}
@@ -31,21 +31,16 @@ export OMP_NUM_THREADS=1
 "$PY" -m train.policy_data "$WORK/data_train" --out "$WORK/train.npz"
 "$PY" -m train.policy_data "$WORK/data_val" --out "$WORK/val.npz"
 
-# 3. training (one CPU thread): the nano preset from random weights, 5 epochs with the plain heatmap,
-# stopping after MINUTES of training; then 3 epochs from its best epoch with the 1/distance heatmap
+# 3. training (one CPU thread): the nano preset from random weights, 5 epochs, plain heatmap,
+# stopping after MINUTES of training
 RESUME=()
 [[ -f "$WORK/run/last.pt" ]] && RESUME=(--resume)
 "$PY" train/train_policy.py --train "$WORK/train.npz" --val "$WORK/val.npz" --out "$WORK/run" --preset nano \
     --epochs 5 --accum 8 --lr 1e-3 --rot-deg 20 --seed 0 --threads 1 --max-minutes "$MINUTES" "${RESUME[@]}"
-RESUME=()
-[[ -f "$WORK/finetune/last.pt" ]] && RESUME=(--resume)
-"$PY" train/train_policy.py --train "$WORK/train.npz" --val "$WORK/val.npz" --out "$WORK/finetune" --preset nano \
-    --init "$WORK/run/export" --heatmap dist --epochs 3 --accum 8 --lr 5e-4 --warmup 10 --rot-deg 20 --seed 1 \
-    --threads 1 --max-minutes 19 "${RESUME[@]}"
 
 # 4. export the best epoch (by validation position error) as a policy-only bundle
 rm -rf "$WORK/bundle"
-E="$WORK/finetune/export"
+E="$WORK/run/export"
 "$PY" export/lotus/export_policy.py --policy "$E/model.pt" --policy-config "$E/config.yaml" \
     --text "$E/policy_text.npz" --out "$WORK/bundle" --quant "$QUANT" --threads 1
 
