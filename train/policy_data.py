@@ -21,8 +21,9 @@ replayed instead: one `GeometricPolicy` per episode is called at the first keyst
 step on that keystep's fused cloud, with the feedback the loop gave it (`on_plan`, `on_executed`),
 which returns the poses it froze there (at most 5, `stop` = 1 on the last). A later keystep of the
 same step targets the poses after the one it has reached: the first pose, from the step's progress
-so far on, within 2 cm of the keystep's TCP with the same gripper state. `replay_agreement` in the cache's report compares the replay's next pose with
-`action` where both exist.
+so far on, within 2 cm of the keystep's TCP with the same gripper state (a primitive can come back
+to a pose: push down goes above, presses, and returns above). `replay_agreement` in the cache's
+report compares the replay's next pose with `action` where both exist.
 
 `build_cache` writes one npz: the concatenated `feat` (ΣN, 4) float32 and `label` (ΣN,) int8 with
 per-sample `offset`/`count`, `centroid` (S, 3), `table` (S,), `action_id` (S,), the target poses
