@@ -187,9 +187,10 @@ def run_episode(
     status, reason = "max_steps", f"no success within {max_steps} steps"
     hooks = {n: getattr(policy, n, None) for n in ("reset", "on_plan", "on_executed")}
 
-    if recorder is not None:
-        recorder.begin(instruction, action_chunk=action_chunk, max_steps=max_steps, speed=speed, accel=accel)
     try:
+        # inside the try: a Ctrl-C while the begin line is being synced still closes the recording
+        if recorder is not None:
+            recorder.begin(instruction, action_chunk=action_chunk, max_steps=max_steps, speed=speed, accel=accel)
         if hooks["reset"]:
             hooks["reset"]()
         for index in range(max_steps):
