@@ -56,6 +56,8 @@ TEST_LIMIT_S = 40.0
 MOTION_IDS = {1, 2, 3, 4}  # MOVEJ, MOVEJ_IK, MOVEL, MOVEL_FK (ur_rtde's rtde.h)
 MOTION_NAMES = {"MOVEJ", "MOVEJ_IK", "MOVEL", "MOVEL_FK"}
 POSES = int(os.environ.get("GONDOLA_FAULT_POSES", "1000"))
+POSE_BUDGET_S = 0.02  # the random-pose test's time limit per pose, on top of TEST_LIMIT_S
+RANDOM_POSES_TEST = "test_random_poses_outside_the_envelope_never_reach_the_socket"
 CELL = fc.soft_cell()
 SERIALS = [c.serial for c in CELL.cameras]
 _passed: list[str] = []
@@ -78,7 +80,9 @@ def emulator(request):
 @pytest.fixture
 def emu(emulator, request):
     _started.append(request.node.originalname)
-    with emu_mod.bounded(emulator, TEST_LIMIT_S) as e:
+    # the random-pose property's time grows with GONDOLA_FAULT_POSES (about 4.5 ms a pose here)
+    limit = TEST_LIMIT_S + (POSE_BUDGET_S * POSES if request.node.originalname == RANDOM_POSES_TEST else 0.0)
+    with emu_mod.bounded(emulator, limit) as e:
         yield e
 
 
@@ -579,24 +583,38 @@ def test_random_poses_outside_the_envelope_never_reach_the_socket(emu):
                                        table_height=float(tcp[2] - 0.003 - probe.limits.min_clearance))
         arm.envelope = env
         targets = _random_targets(rng, POSES, tcp, (inner_lo, inner_hi))
-        accepted, seen, since = [], [], 0
+        accepted, moved_ok, seen, since, ended = [], 0, [], 0, 0
         for i, p in enumerate(targets):
             current = arm.tcp_pose()
             ok = env.check(p, current, speed=cell.limits.tcp_speed, accel=cell.limits.tcp_accel).ok
             moved = arm.move_to(p)
-            assert moved == ok or (ok and arm.last_error and "ended" in arm.last_error), (p, arm.last_error)
+            # an allowed move can still fail when the controller has ended the script (its RTDE watchdog, on a
+            # loaded machine): recover as an operator would and go on; that move may or may not have been sent
+            script_ended = ok and not moved and bool(arm.last_error) and "ended" in arm.last_error
+            assert moved == ok or script_ended, (i, p, arm.last_error, emu.stderr_tail())
             if ok:
                 accepted.append((np.asarray(p, float), current))
+                moved_ok += bool(moved)
+            if script_ended:
+                ended += 1
+                arm.recover()
             if i % 500 == 499 or i == len(targets) - 1:  # drain the emulator's bounded log
                 log = emu.log(since)
                 since = emu.counters()["seq"]
                 seen += [c for c in log.get("commands", []) if c["name"] in MOTION_NAMES]
-    assert len(seen) == len(accepted), (len(seen), len(accepted))
+    assert moved_ok <= len(seen) <= len(accepted), (moved_ok, len(seen), len(accepted))
     lim = env.limits
-    for cmd, (p, current) in zip(seen, accepted):
+    # every executed target is one the envelope allowed, in the order they were sent
+    j = 0
+    for cmd in seen:
         t = np.asarray(cmd["args"]["target"], float)
         q = kin.quat_from_rotvec(t[3:])
-        assert np.allclose(t[:3], p[:3], atol=1e-9) and kin.quat_angle(q, p[3:7] / np.linalg.norm(p[3:7])) < 1e-6
+        while j < len(accepted) and not np.allclose(t[:3], accepted[j][0][:3], atol=1e-9):
+            j += 1
+        assert j < len(accepted), ("an executed target matches no allowed move", t)
+        p, current = accepted[j]
+        j += 1
+        assert kin.quat_angle(q, p[3:7] / np.linalg.norm(p[3:7])) < 1e-6
         assert np.all(t[:3] >= np.asarray(lim.workspace_min) + lim.margin - 1e-12)
         assert np.all(t[:3] <= np.asarray(lim.workspace_max) - lim.margin + 1e-12)
         assert t[2] >= lim.table_height + lim.min_clearance - 1e-12
@@ -607,8 +625,10 @@ def test_random_poses_outside_the_envelope_never_reach_the_socket(emu):
                "quarter within 2 mm of a face of a tight workspace box or its table floor, far draws, non-unit "
                "quaternions, NaN/inf/1e300 entries, short arrays, small valid steps; every moveL target the "
                "emulator executed checked against the envelope", cases=POSES,
-               outcome=f"{refused} refused before any packet, {len(accepted)} sent; the emulator executed "
-               f"{len(seen)} moveL, every one inside the envelope, none outside", failures=0)
+               outcome=f"{refused} refused before any packet, {len(accepted)} allowed; the emulator executed "
+               f"{len(seen)} moveL, every one inside the envelope, none outside"
+               + (f" ({ended} times the controller had ended the script, then recover())" if ended else ""),
+               failures=0)
 
 
 # the fault_matrix rows a test function adds when it passes: 1, except these

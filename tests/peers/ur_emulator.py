@@ -91,6 +91,7 @@ import sys
 import tempfile
 import threading
 import time
+import traceback
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -1435,7 +1436,7 @@ class ControlServer:
 
     def _serve(self, conn: socket.socket) -> None:
         f = conn.makefile("rwb")
-        with contextlib.suppress(OSError, ValueError):
+        try:
             for raw in f:
                 try:
                     req = json.loads(raw)
@@ -1446,6 +1447,11 @@ class ControlServer:
                 f.flush()
                 if req.get("_shutdown"):
                     break
+        except OSError:
+            pass  # the test closed its side
+        except Exception:  # the caller sees the closed channel and the stderr tail: say why here
+            traceback.print_exc(file=sys.stderr)
+            sys.stderr.flush()
         conn.close()
 
 
