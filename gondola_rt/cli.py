@@ -145,10 +145,11 @@ def _add_sim_options(p: argparse.ArgumentParser) -> None:
                    "with the simulator's masks, the reference setting; or a model bundle directory written by "
                    "export/to_onnx.py (execution provider: --device). The demo runs the oracle on the same episodes "
                    "beside a learned planner (default: nano)")
-    g.add_argument("--policy", default=SIM_DEFAULTS["policy"], metavar="geometric|BUNDLE",
-                   help="the motion policy: 'geometric' = primitives from the labelled cloud; or a model bundle "
-                   "directory with a policy graph = the learned 3D-LOTUS++ policy on ONNX (docs/policy.md; random "
-                   "weights only test the plumbing) (default: geometric)")
+    g.add_argument("--policy", default=SIM_DEFAULTS["policy"], metavar="geometric|lotus|BUNDLE",
+                   help="the motion policy: 'geometric' = primitives from the labelled cloud; 'lotus' = the shipped "
+                   "models/lotus-nano, the 3D-LOTUS++ policy trained on the stand-in (below the geometric policy's "
+                   "success: docs/policy_training.md); or a model bundle directory with a policy graph = that "
+                   "learned 3D-LOTUS++ policy on ONNX (docs/policy.md) (default: geometric)")
     g.add_argument("--ac", action="append", metavar="1|5",
                    help="action chunk: re-plan after 1 or after up to 5 key poses; '1,5' runs both (default: 1; the "
                    "demo runs both)")

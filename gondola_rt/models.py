@@ -34,6 +34,9 @@ SHIPPED: dict[str, ShippedModel] = {
     "nano": ShippedModel(
         name="nano", role="planner", folder="gondola-nano", cell="gembench4",
         summary="gondola-nano, the planner trained on the stand-in (models/gondola-nano/PROVENANCE.md)"),
+    "lotus": ShippedModel(
+        name="lotus", role="policy", folder="lotus-nano", cell="gembench4",
+        summary="lotus-nano, the 3D-LOTUS++ policy trained on the stand-in (models/lotus-nano/PROVENANCE.md)"),
 }
 
 DEFAULT_PLANNER = "nano"

@@ -360,3 +360,16 @@ def test_the_shipped_planner_on_another_cell_says_it_was_trained_elsewhere(capsy
     err = capsys.readouterr().err
     assert f"was trained on the {SHIPPED['nano'].cell} cell's cameras only; on --cell d435x3" in err
     assert json.loads(out.read_text())["config"]["cell_option"] == "d435x3"
+
+
+def test_the_shipped_policy_by_name(capsys, tmp_path):
+    from gondola_rt.models import SHIPPED, models_dir
+
+    out = tmp_path / "r.json"
+    assert main(["--sim", "--planner", "oracle", "--policy", "lotus", "--task", "push_button+0", "--max-steps", "1",
+                 "--out", str(out)]) == 0
+    assert "ONNX policy lotus-nano (shipped" in capsys.readouterr().err
+    config = json.loads(out.read_text())["config"]
+    lotus = SHIPPED["lotus"]
+    assert Path(config["policy"]).resolve() == (models_dir() / lotus.folder).resolve()
+    assert config["cell_option"] == lotus.cell  # its training cell, as for the shipped planner

@@ -54,10 +54,19 @@ class SimRun:
 
 
 def _policy_option(value: str) -> str:
-    """'geometric', or a model bundle directory holding the learned policy (checked here, with its files)."""
+    """'geometric', or a model bundle directory holding the learned policy (checked here, with its files);
+    a shipped policy's name ('lotus') is its directory under models/."""
+    from gondola_rt.models import ShippedModelError, shipped, shipped_path
+
+    m = shipped(value, "policy")
+    if m is not None:
+        try:
+            value = str(shipped_path(m))
+        except ShippedModelError as e:
+            raise SimOptionError(f"--policy {m.name}: {e}") from None
     return model_option("policy", value, "--policy", SimOptionError,
                         "the learned ONNX policy is a model bundle directory with a policy graph (neither "
-                        f"'geometric' nor a directory{did_you_mean(value, ['geometric'])}; write one with python "
+                        f"'geometric', 'lotus' nor a directory{did_you_mean(value, ['geometric', 'lotus'])}; write one with python "
                         "export/lotus/export_policy.py --policy CKPT --clip DIR --out BUNDLE)")
 
 
@@ -212,11 +221,14 @@ def resolve(args: Any) -> SimRun:
 
     from gondola_rt.models import shipped_by_path
 
-    trained = shipped_by_path(planner) if planner != "oracle" else None
+    # a shipped model's training cell is the default --cell (the planner's first, then the policy's)
+    shipped_models = [m for m in (shipped_by_path(planner) if planner != "oracle" else None,
+                                  shipped_by_path(policy) if policy != "geometric" else None) if m is not None]
+    trained = shipped_models[0] if shipped_models else None
     note = ""
     if trained is not None and args.cell is not None and args.cell != trained.cell:
-        note = (f"note: the planner {trained.folder} was trained on the {trained.cell} cell's cameras only; on "
-                f"--cell {args.cell} expect a lower success rate")
+        note = (f"note: the {trained.role} {trained.folder} was trained on the {trained.cell} cell's cameras only; "
+                f"on --cell {args.cell} expect a lower success rate")
     try:
         cell = choose_cell(args.cell or (trained.cell if trained else None), args.cams)
     except CellOptionError as e:
@@ -263,8 +275,8 @@ def _describe(run: SimRun) -> str:
     eps = f"{run.episodes} episode{'s' if run.episodes > 1 else ''}"
     acs = " and ".join(f"AC={a}" for a in run.action_chunks)
     head = "demo (no --task or --level given): " if run.demo else ""
-    planner = "oracle planner" if run.planner == "oracle" else f"ONNX planner {_planner_name(run.planner)}"
-    policy = "geometric policy" if run.policy == "geometric" else f"ONNX policy {run.policy}"
+    planner = "oracle planner" if run.planner == "oracle" else f"ONNX planner {_model_name(run.planner)}"
+    policy = "geometric policy" if run.policy == "geometric" else f"ONNX policy {_model_name(run.policy)}"
     device = f", --device {run.device}" if run.device else ""
     s = (f"gondola-rt --sim {head}{eps} of {what}; {planner} + {policy}{device}, {acs}, "
          f"cell {run.cell} (cameras {', '.join(run.cameras)}), seeds {run.seed}..{run.seed + run.episodes - 1}, "
@@ -276,14 +288,14 @@ def _describe(run: SimRun) -> str:
     return s + (f"\n{run.note}" if run.note else "")
 
 
-def _planner_name(planner: str, short: bool = False) -> str:
+def _model_name(path: str, short: bool = False) -> str:
     """'gondola-nano (shipped, PATH)' for a shipped bundle, else the bundle path; `short`: the folder name."""
     from gondola_rt.models import shipped_by_path
 
-    m = shipped_by_path(planner)
+    m = shipped_by_path(path)
     if short:
-        return m.folder if m else Path(planner).name
-    return f"{m.folder} (shipped, {planner})" if m else planner
+        return m.folder if m else Path(path).name
+    return f"{m.folder} (shipped, {path})" if m else path
 
 
 def _oracle_reference(run: SimRun, specs: Sequence[Any]) -> list[Any]:
@@ -441,7 +453,7 @@ def run(run: SimRun, argv: Sequence[str] | None = None) -> int:
         else:
             reference = {"planner": "oracle", "summary": summarize(ref), "episodes": [o.to_dict() for o in ref]}
             print("\nthe learned planner beside the oracle on the same episodes:")
-            print(format_comparison(summary, reference["summary"], _planner_name(run.planner, short=True)), end="")
+            print(format_comparison(summary, reference["summary"], _model_name(run.planner, short=True)), end="")
     doc = {
         "format": RESULTS_FORMAT,
         "command": ["gondola-rt", *(argv if argv is not None else sys.argv[1:])],
