@@ -122,7 +122,7 @@ def _inject(emu, rg6, fault: Fault, name: str, at_fraction: float | None = None,
 
 def _event_seq(emu, event: str) -> int:
     seqs = [e["seq"] for e in emu.log().get("events", []) if e["event"] == event]
-    assert seqs, f"the emulator logged no {event!r} event"
+    assert seqs, f"the emulator logged no {event!r} event; its events: {emu.log().get('events', [])}"
     return seqs[0]
 
 
@@ -460,7 +460,9 @@ def test_child_fault(emu, rg6, tmp_path, sig, point):
     ended, the recording closed as interrupted, exit 130. SIGKILL: the controller's RTDE watchdog
     stops the program and the arm, the recording keeps every finished step. A truncated RTDE package:
     a safe stop naming the lost connection, or (ur_rtde 1.6) a crash of the process, which the
-    watchdog then handles as a SIGKILL; either way the arm stops and nothing more is sent."""
+    watchdog then handles as a SIGKILL; either way the arm stops and nothing more is sent. When the
+    driver's dashboard stop came first, ur_rtde can reconnect and upload its script again before it
+    crashes: that script has no watchdog and stays loaded, idle, until the next connect replaces it."""
     child = subprocess.Popen([sys.executable, "-u", str(Path(fc.__file__)), "--record", str(tmp_path / "ep"),
                               "--gripper-port", str(rg6.port)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                              text=True)
@@ -501,6 +503,7 @@ def test_child_fault(emu, rg6, tmp_path, sig, point):
     time.sleep(0.1)
     text = "".join(out)
     crashed = rc == -signal.SIGSEGV
+    idle_script = False
     if sig == "SIGINT":
         assert rc == 130, text
         assert "interrupted: the arm was stopped" in text
@@ -515,23 +518,48 @@ def test_child_fault(emu, rg6, tmp_path, sig, point):
         while (emu.state()["program_running"] or emu.state()["moving"]) and time.monotonic() < deadline:
             time.sleep(0.02)
         if moves_before:
-            assert _event_seq(emu, "watchdog") > seq
+            # the program that ran the move has ended: by the controller's watchdog, or by the driver's
+            # dashboard stop when it saw the broken stream before ur_rtde crashed the process
+            events = emu.log(seq).get("events", [])
+            ends = [e for e in events if e["event"] == "program_stopped"]
+            assert any(e["why"].startswith("RTDE watchdog") or e["why"] == "dashboard stop" for e in ends), events
+            if emu.state()["program_running"]:
+                # ur_rtde reconnected on its own and uploaded its script again after that stop, then the
+                # process died: the script is idle (no motion after the fault, checked below)
+                assert [e for e in events if e["event"] == "program_started" and e["seq"] > ends[0]["seq"]], events
+                assert not emu.state()["moving"] and not emu.state()["watchdog"], emu.state()
+                idle_script = True
         else:  # the watchdog is armed with the first move: before it, ur_rtde's script stays loaded, idle
             assert emu.state()["program_running"] and not emu.state()["watchdog"]
             emu.reset()
     assert_nothing_after(emu, rg6, seq, writes)
     assert len(_moves(emu)) == moves_before
-    assert_stopped(emu)
+    if idle_script:
+        st = emu.state()
+        assert not st["moving"] and np.abs(st["qd"]).max() < 1e-6, st["motion"]
+        emu.reset()
+    else:
+        assert_stopped(emu)
     ep = load_episode(tmp_path / "ep")
     for s in ep.steps:
         s.arrays()
-    # step 0 ended before the fault; a safe stop also records the step it stopped
-    assert len(ep.steps) == (0 if point == "before_move0" else 2 if sig == "rtde_truncated" and rc == 0 else 1)
+    # step 0 ended before the fault; a safe stop also records the step it stopped, and a crash can come
+    # before, during or after that write or after the end record (a step file is written under .tmp and renamed when whole)
+    if crashed:
+        assert len(ep.steps) in (1, 2), [s.info for s in ep.steps]
+    else:
+        assert len(ep.steps) == (0 if point == "before_move0" else 2 if sig == "rtde_truncated" else 1)
     if sig == "SIGINT":
         assert ep.complete and ep.status == "interrupted" and "KeyboardInterrupt" in ep.end["reason"]
+    elif crashed and ep.complete:  # the crash came after the safe stop had closed the recording
+        assert ep.status == "safe_stop" and len(ep.steps) == 2
     elif sig == "SIGKILL" or crashed:
         assert not ep.complete and ep.begin is not None
-        assert not list((tmp_path / "ep").glob("*.tmp"))
+        partial = list((tmp_path / "ep").glob("*.tmp"))
+        if sig == "SIGKILL":
+            assert not partial
+        else:
+            assert len(partial) <= 1 and all(not p.with_suffix("").exists() for p in partial), partial
     else:
         assert ep.complete and ep.status == "safe_stop"
     _passed_row(f"process:{sig}:{point}" + (":crashed" if crashed else ""))
