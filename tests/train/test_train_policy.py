@@ -20,7 +20,7 @@ from gondola_rt.policy.lotus import NEEDS  # noqa: E402
 from train.policy_data import ACTIONS, EpisodeReader, PolicyCache, build_cache, episode_dirs  # noqa: E402
 from train.train_policy import LearnedText, main, preset_config, quat_to_euler_xyz_deg, step_sample  # noqa: E402
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 SHIPPED = ROOT / "models" / "lotus-nano"
 VARIATIONS = ("put_cube_in_bowl+0", "push_button+0")  # grasp, move to a location, release; push down
 
@@ -37,14 +37,6 @@ def cache(dataset, tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("policy-cache") / "cache.npz"
     build_cache([dataset], path, progress=False, log=lambda s: None)
     return path
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def test_cache_holds_the_runtime_input_and_the_replayed_primitives(cache):
