@@ -1,7 +1,11 @@
-"""Planner benchmark: ONNX Runtime fp32 / int8 / int4 against torch eager fp32, on the Sa2VA-1B shapes.
+"""Planner benchmark: ONNX Runtime fp32 / int8 / int4 against torch eager (fp32, bf16) and OpenVINO, on the Sa2VA-1B shapes.
 
-    python bench/planner.py [--work DIR] [--threads 1 2] [--tokens 16] [--repeats 2]
+    python bench/planner.py [--work DIR] [--threads 1 2] [--tokens 16] [--repeats 2] [--preset sa2va-1b]
                             [--engines torch,fp32,int8,int4-mlas,int4] [--out results/bench_planner.json] [--markdown OUT.md]
+
+Peers beyond the default set: `torch-bf16` (torch eager under bf16 autocast, Sa2VA's own dtype; run
+only where the CPU has AVX512-BF16 or AMX, reported as skipped elsewhere) and the OpenVINO engines
+of bench/planner_openvino.py (`ov-fp32`, `ov-int8`, `ov-nncf`; `pip install openvino nncf`).
 
 Builds (or reuses, from --work) the `sa2va-1b` random-weight checkpoint and its fp32 / int8 / int4
 bundles, then, once per thread count and in a fresh subprocess, loads every engine and runs the
@@ -28,17 +32,19 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-PRESET = "sa2va-1b"
+PRESET = "sa2va-1b"  # --preset: a tiny-a/tiny-b checkpoint checks the machinery in seconds
 QUANTS = ("fp32", "int8", "int4")
 # The int4 bundle three ways (gondola_rt/planner/cpu_kernels/): int4-mlas, onnxruntime's own
 # MatMulNBits (GONDOLA_CPU_KERNELS=off); int4-matmul, each MatMulNBits as gondola.cpu::MatMulQ4;
 # int4, as the runtime runs it on this CPU (the decode branch fused to gondola.cpu::DecodeLayerQ4).
-ENGINES = ("torch", "fp32", "int8", "int4-mlas", "int4-matmul", "int4")
+ENGINES = ("torch", "torch-bf16", "fp32", "int8", "int4-mlas", "int4-matmul", "int4", "ov-fp32", "ov-int8", "ov-nncf")
 # all six together would peak near this VM's 23.6 GiB: the default leaves int4-matmul out
 DEFAULT_ENGINES = ("torch", "fp32", "int8", "int4-mlas", "int4")
-BUNDLE_OF = {"fp32": "fp32", "int8": "int8", "int4-mlas": "int4", "int4-matmul": "int4", "int4": "int4"}
+BUNDLE_OF = {"fp32": "fp32", "int8": "int8", "int4-mlas": "int4", "int4-matmul": "int4", "int4": "int4",
+             "ov-fp32": "fp32", "ov-int8": "int8", "ov-nncf": "fp32"}
 CPU_KERNELS = {"int4-mlas": "off", "int4-matmul": "matmul"}  # the others: the runtime's default
-LABELS = {"torch": "torch eager fp32", "fp32": "ORT fp32", "int8": "ORT int8", "int4-mlas": "ORT int4 (MLAS MatMulNBits)",
+LABELS = {"torch": "torch eager fp32", "torch-bf16": "torch eager bf16 (autocast)",
+          "ov-fp32": "OpenVINO fp32", "ov-int8": "OpenVINO on the int8 ONNX", "ov-nncf": "OpenVINO int8 (nncf)", "fp32": "ORT fp32", "int8": "ORT int8", "int4-mlas": "ORT int4 (MLAS MatMulNBits)",
           "int4-matmul": "ORT int4 (Rust MatMulQ4)", "int4": "ORT int4 (Rust DecodeLayerQ4)"}
 VIEWS, HEIGHT, WIDTH = 3, 480, 640
 PHRASES = 2  # [SEG] phrases segmented in the planning step (object + location)
@@ -52,6 +58,7 @@ STAGE_LABELS = {
     "sam2_decoder_1x3": "SAM2 decoder (1 phrase x 3 views)", "sam2_decoder": "SAM2 decoder (2 phrases x 3 views)",
     "preprocess": "of which preprocessing (numpy, all engines)", "total": "**whole planning step**",
 }
+BF16_ISA = {"avx512_bf16", "amx_tile"}
 TARGETS = {"int4_decode_vs_torch": 3.0, "int4_decode_of_bound": 0.5, "step_vs_torch": 2.0}
 
 
@@ -143,7 +150,7 @@ def code_keys() -> tuple[str, str]:
     return graphs, f"{graphs}-{bundle}"
 
 
-def prepare(work: Path, quants: list[str], log) -> dict[str, str]:
+def prepare(work: Path, quants: list[str], log, preset: str = PRESET) -> dict[str, str]:
     """The checkpoint and one bundle per precision under `work`, reused when their key matches."""
     import torch
 
@@ -154,11 +161,12 @@ def prepare(work: Path, quants: list[str], log) -> dict[str, str]:
     torch.set_num_threads(os.cpu_count() or 1)
     ckpt = work / "checkpoint"
     done = ckpt / ".bench-complete"
-    if not done.is_file():
+    if not done.is_file() or done.read_text() != preset:
         shutil.rmtree(ckpt, ignore_errors=True)
+        shutil.rmtree(work / "bundles", ignore_errors=True)
         t0 = now()
-        write_tiny_checkpoint(ckpt, PRESET, seed=0)
-        done.write_text(PRESET)
+        write_tiny_checkpoint(ckpt, preset, seed=0)
+        done.write_text(preset)
         log(f"checkpoint {ckpt}: written in {time.perf_counter() - t0:.0f} s")
     else:
         log(f"checkpoint {ckpt}: reused")
@@ -262,12 +270,13 @@ class TorchEngine:
     """The export-side GondolaPlanner in eager fp32: transformers' Qwen2 with a DynamicCache, as
     `generate` drives it (inference mode, logits of the last position only, hidden states returned)."""
 
-    def __init__(self, checkpoint: Path, manifest):
+    def __init__(self, checkpoint: Path, manifest, bf16: bool = False):
         import torch
 
         from export.gondola.checkpoint import load_checkpoint
 
-        self.name = "torch"
+        self.name = "torch-bf16" if bf16 else "torch"
+        self.bf16 = bf16
         self.torch = torch
         self.model = load_checkpoint(checkpoint).model.eval()
         self.m = manifest
@@ -285,7 +294,8 @@ class TorchEngine:
         lm = model.language_model
         t, tok_ms = {}, []
         K, H, W = inp.rgb.shape[:3]
-        with torch.inference_mode():
+        amp = torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16)
+        with torch.inference_mode(), amp:
             t_start = t0 = now()
             pix = torch.from_numpy(vision_pixels(inp.rgb, m.vision.image_size, m.vision.mean, m.vision.std))
             feats = model.extract_feature(pix)
@@ -301,7 +311,7 @@ class TorchEngine:
             cache = out.cache
             preds = [int(out.logits[0, -1].argmax())]
             t["prefill"] = ms(t0)
-            first = out.logits[0, -1].numpy().copy()
+            first = out.logits[0, -1].float().numpy().copy()
             pos, hidden_rows = S, []
             t0 = now()
             for tok in inp.forced:
@@ -328,7 +338,7 @@ class TorchEngine:
                 prompts = model.text_hidden_fcs(hs)
                 low, iou = model.sam2_decode(*(f.repeat(P, 1, 1, 1) for f in sam),
                                              prompts.repeat_interleave(K, dim=0)[:, None, :])
-                return best_masks(low, iou, H, W).reshape(P, K, H, W)
+                return best_masks(low.float(), iou.float(), H, W, sam2_size=m.sam2.image_size).reshape(P, K, H, W)
 
             t0 = now()
             masks = decode(seg)
@@ -337,7 +347,8 @@ class TorchEngine:
             t0 = now()
             decode(seg[:1])
             t["sam2_decoder_1x3"] = ms(t0)
-        return StepOut(t, tok_ms, feats.numpy(), first, preds, seg.numpy(), masks.numpy())
+        f32 = (lambda x: x.float().numpy()) if self.bf16 else (lambda x: x.numpy())
+        return StepOut(t, tok_ms, f32(feats), np.asarray(first, np.float32), preds, f32(seg), masks.numpy())
 
 
 def make_inputs(bundle: Path, tokens: int, seed: int = 0) -> Inputs:
@@ -362,7 +373,9 @@ def make_inputs(bundle: Path, tokens: int, seed: int = 0) -> Inputs:
     n_ctx = int(np.count_nonzero(ids == m.special_tokens["<IMG_CONTEXT>"]))
     if n_ctx != n_llm * m.vision.num_image_tokens:
         raise SystemExit(f"FAIL prompt: {n_ctx} <IMG_CONTEXT> tokens, expected {n_llm * m.vision.num_image_tokens}")
-    forced = rng.integers(300, 1000, tokens).astype(np.int64)  # ordinary BPE tokens, no stop or special ids
+    # ordinary BPE tokens, no stop or special ids (300..999, or the middle of a small preset's vocabulary)
+    hi = min(1000, m.llm.vocab_size * 2 // 3)
+    forced = rng.integers(min(300, hi // 2), hi, tokens).astype(np.int64)
     return Inputs(rgb, ids, forced)
 
 
@@ -396,22 +409,38 @@ def worker(args) -> dict:
     bw = [bandwidth_gbs(threads=t) for t in sorted({1, threads})]
     rbw = [read_bandwidth_gbs(threads=t) for t in sorted({1, threads})]
     engines = {}
+    skipped = {}
+    inp = make_inputs(Path(bundles["fp32"]), args.tokens)
     t0 = now()
     for name in names:
-        if name == "torch":
+        if name in ("torch", "torch-bf16"):
             import torch
 
             torch.set_num_threads(threads)
             info["torch_threads"] = torch.get_num_threads()
             info["torch"] = torch.__version__
-            engines[name] = TorchEngine(Path(bundles["checkpoint"]), read_manifest(bundles["fp32"]))
+            if name == "torch-bf16" and not BF16_ISA & set(machine_info()["isa"]):
+                skipped[name] = ("this CPU has neither AVX512-BF16 nor AMX, so bf16 matmuls have no native "
+                                 "instructions here and bf16 is not the dtype a user would pick on it")
+                continue
+            engines[name] = TorchEngine(Path(bundles["checkpoint"]), read_manifest(bundles["fp32"]),
+                                        bf16=name == "torch-bf16")
+        elif name.startswith("ov-"):
+            try:
+                from planner_openvino import OvEngine, ov_version
+            except ImportError as e:
+                skipped[name] = f"OpenVINO is not installed ({e}); pip install openvino nncf"
+                continue
+            info["openvino"] = ov_version()
+            engines[name] = OvEngine(name, Path(bundles[BUNDLE_OF[name]]), threads, step_out=StepOut,
+                                     phrases=PHRASES, calib_rgb=inp.rgb)
         else:
             engines[name] = OrtEngine(name, Path(bundles[BUNDLE_OF[name]]), threads)
+    names = [n for n in names if n in engines]
     info["load_seconds"] = time.perf_counter() - t0
     import onnxruntime as ort
 
     info["onnxruntime"] = ort.__version__
-    inp = make_inputs(Path(bundles["fp32"]), args.tokens)
     info["prompt_tokens"] = int(len(inp.ids))
     info["tokens"] = args.tokens
     m = read_manifest(bundles["fp32"])
@@ -460,7 +489,7 @@ def worker(args) -> dict:
             if n != "torch":
                 agree[n] = agreement(first_outs[n], first_outs["torch"])
     info.update(
-        engines=res_engines, agreement=agree, bandwidth_gbs=max(bw), bandwidth_runs=bw,
+        engines=res_engines, skipped=skipped, agreement=agree, bandwidth_gbs=max(bw), bandwidth_runs=bw,
         read_bandwidth_gbs=max(rbw), read_bandwidth_runs=rbw,
         preprocess=stats(prep[1:] or prep), load_end=load_str(),
         peak_rss_gb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
@@ -519,6 +548,26 @@ def verdicts(res: dict) -> list[dict]:
     return out
 
 
+PEERS = ("torch", "torch-bf16", "ov-fp32", "ov-int8", "ov-nncf")
+
+
+def peer_ratios(res: dict) -> list[str]:
+    """The whole step of each runtime engine against each peer that ran: peer time / runtime time."""
+    e = res["engines"]
+    peers = [p for p in PEERS if p in e]
+    ours = [n for n in e if n not in PEERS]
+    if not peers or not ours:
+        return []
+    best = min(peers, key=lambda p: e[p]["stages"]["total"]["median"])
+    lines = ["", "| whole step: × faster than | " + " | ".join(LABELS[p] for p in peers) + " |",
+             "|---|" + "---|" * len(peers)]
+    for n in ours:
+        mine = e[n]["stages"]["total"]["median"]
+        lines.append(f"| {LABELS[n]} | " + " | ".join(f"{e[p]['stages']['total']['median'] / mine:.2f}×" for p in peers) + " |")
+    lines.append(f"\nThe fastest peer here: {LABELS[best]}, {e[best]['stages']['total']['median'] / 1e3:.2f} s a step.")
+    return lines
+
+
 def report(machine: dict, results: list[dict], load_start: str, load_end: str) -> str:
     lines = [
         "### Measured table (`bench/planner.py`)",
@@ -529,7 +578,10 @@ def report(machine: dict, results: list[dict], load_start: str, load_end: str) -
     r0 = results[0]
     lines += [
         f"- onnxruntime {r0.get('onnxruntime', '?')}, torch {r0.get('torch', '–')}, numpy {machine['numpy']}; "
-        f"{PRESET} random weights (InternViT-300M 448 px, Qwen2.5-0.5B, SAM2.1 hiera-tiny 1024 px)",
+        f"{machine.get('preset', PRESET)} random weights" + (
+            " (InternViT-300M 448 px, Qwen2.5-0.5B, SAM2.1 hiera-tiny 1024 px)" if machine.get("preset", PRESET) == PRESET
+            else " (a small preset: a check of the machinery, not a measurement of the Sa2VA-1B step)"),
+        f"- OpenVINO {r0['openvino']}" if r0.get("openvino") else "- OpenVINO: not run",
         f"- {VIEWS} views at {WIDTH}×{HEIGHT}; prompt {r0['prompt_tokens']} tokens ({VIEWS}×256 image tokens + text); "
         f"{r0['tokens']} teacher-forced decode tokens (the same ids for every engine); {PHRASES} phrases",
         f"- {r0['repeats']} timed rounds after one warm-up round, engines interleaved (order rotated each round); "
@@ -579,6 +631,9 @@ def report(machine: dict, results: list[dict], load_start: str, load_end: str) -
             for n, a in res["agreement"].items():
                 lines.append(f"| {LABELS[n]} | {a['vision_cosine']:.6f} | {a['prefill_logits_cosine']:.6f} | "
                              f"{a['top1_agree']:.2f} | {a['seg_hidden_cosine']:.6f} | {a['mask_iou_min']:.4f} |")
+        for n, why in res.get("skipped", {}).items():
+            lines.append(f"\n{LABELS[n]}: skipped, {why}.")
+        lines += peer_ratios(res)
         v = verdicts(res)
         if v:
             lines += ["", "| target | measured | verdict |", "|---|---|---|"]
@@ -623,6 +678,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", type=Path, default=Path.home() / ".cache" / "gondola-rt" / "bench_planner",
                     help="checkpoint and bundle cache (default ~/.cache/gondola-rt/bench_planner; ~15 GB)")
+    ap.add_argument("--preset", default=PRESET, help=f"checkpoint preset of export/gondola/tiny.py (default {PRESET})")
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="thread counts, one run each (default 1 2)")
     ap.add_argument("--tokens", type=int, default=16, help="teacher-forced decode tokens per step (default 16)")
     ap.add_argument("--repeats", type=int, default=2, help="timed rounds after the warm-up round (default 2)")
@@ -646,7 +702,7 @@ def main() -> None:
 
     if args.prepare:
         quants = [q for q in QUANTS if q in {BUNDLE_OF.get(e) for e in args.engines} or q == "fp32"]
-        res = prepare(args.work, quants, lambda msg: print(msg, file=sys.stderr, flush=True))
+        res = prepare(args.work, quants, lambda msg: print(msg, file=sys.stderr, flush=True), args.preset)
         args.result.write_text(json.dumps(res))
         return
     if args.worker:
@@ -654,9 +710,12 @@ def main() -> None:
         return
 
     machine = machine_info()
+    machine["preset"] = args.preset
     load_start = load_str()
     print(f"load average at start: {load_start}", file=sys.stderr)
-    bundles = run_sub(["--prepare", "--work", str(args.work), "--engines", ",".join(args.engines)], "prepare")
+    work = args.work if args.preset == PRESET else args.work / args.preset
+    bundles = run_sub(["--prepare", "--work", str(work), "--engines", ",".join(args.engines), "--preset", args.preset],
+                      "prepare")
     if args.prepare_only:
         print(json.dumps(bundles, indent=1))
         return
