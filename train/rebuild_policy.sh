@@ -9,7 +9,7 @@
 # models/lotus-nano (and update its PROVENANCE.md) once its metrics are checked.
 # Env: PYTHON (default .venv/bin/python), GONDOLA_RT (default .venv/bin/gondola-rt), EPISODES (online
 # episodes per task, default 20), MINUTES (training time limit, default 38), QUANT (fp32 or int8,
-# default fp32). About 1.5 h on 2 CPU cores: data 10 min, training 38 min, online 30-40 min.
+# default fp32). About 1.5 h on 2 CPU cores: data 10 min, training 32-38 min, online (AC=1 and 5) 30-40 min.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 WORK=${1:-results/lotus-nano}
@@ -46,8 +46,8 @@ E="$WORK/run/export"
 
 # 5. online: level 1 in the stand-in on unseen seeds 1000.. (training uses 0..15, validation 5000..),
 # the learned policy and the geometric one on the same scenes, the oracle planner for both
-"$RT" --sim --cell gembench4 --level 1 --episodes "$EPISODES" --seed 1000 --ac 1 --planner oracle \
+"$RT" --sim --cell gembench4 --level 1 --episodes "$EPISODES" --seed 1000 --ac 1,5 --planner oracle \
     --policy "$WORK/bundle" --jobs 1 --out "$WORK/online_lotus.json" --overwrite
-"$RT" --sim --cell gembench4 --level 1 --episodes "$EPISODES" --seed 1000 --ac 1 --planner oracle \
+"$RT" --sim --cell gembench4 --level 1 --episodes "$EPISODES" --seed 1000 --ac 1,5 --planner oracle \
     --policy geometric --jobs 1 --out "$WORK/online_geometric.json" --overwrite
 echo "rebuilt: $WORK/bundle (training: $WORK/run/summary.json; online: $WORK/online_lotus.json vs $WORK/online_geometric.json)"
