@@ -112,10 +112,15 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run", action="store_true", help="run the reliability tests first")
     ap.add_argument("--long", type=int, metavar="N", help="with --run: also fuzz N examples per entry point")
+    ap.add_argument("--long-rust", type=int, metavar="N",
+                    help="also run the Rust proptest harness alone at N cases into the long-run column")
     ap.add_argument("--long-faults", type=int, metavar="N",
                     help="with --run: also every point of the fault matrix and N random poses at the UR emulator")
     a = ap.parse_args()
     rc = run(a.long) if a.run else 0
+    if a.long_rust:
+        LONG.mkdir(parents=True, exist_ok=True)
+        rc = _cargo(LONG, a.long_rust) or rc
     if a.run and a.long_faults:
         rc = run_long_faults(a.long_faults) or rc
     text = DOC.read_text()
