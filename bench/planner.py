@@ -30,6 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from step_parts import teacher_forced, time_mask_decoders
 
 ROOT = Path(__file__).resolve().parents[1]
 PRESET = "sa2va-1b"  # --preset: a tiny-a/tiny-b checkpoint checks the machinery in seconds
@@ -228,7 +229,7 @@ class OrtEngine:
         self.weight_bytes = onnx_weight_bytes(self.llm_path)
 
     def step(self, inp: Inputs) -> StepOut:
-        p, dec, t, tok_ms = self.planner, self.planner.decoder, {}, []
+        p, dec, t = self.planner, self.planner.decoder, {}
         size = inp.rgb.shape[1:3]
         t_start = t0 = now()
         feats = p.vision_features(inp.rgb)
@@ -241,28 +242,17 @@ class OrtEngine:
         preds = [int(np.argmax(logits[0, -1]))]
         t["prefill"] = ms(t0)
         first = logits[0, -1].copy()
-        pos, hidden_rows = len(inp.ids), []
         t0 = now()
-        for tok in inp.forced:
-            t1 = now()
-            logits, hidden = dec.step(io, dec.embed_ids(np.array([tok])), pos, cache)
-            preds.append(int(np.argmax(logits[0, -1])))
-            hidden_rows.append(hidden[0, -1].copy())
-            pos += 1
-            tok_ms.append(ms(t1))
+        more, hidden_rows, tok_ms = teacher_forced(
+            lambda tok, pos: dec.step(io, dec.embed_ids(np.array([tok])), pos, cache), inp.forced, len(inp.ids))
+        preds += more
         t["decode"] = ms(t0)
         del cache
         seg = np.stack(hidden_rows[-PHRASES:])
         t0 = now()
         sam = p.encode_views(inp.rgb)
         t["sam2_encoder"] = ms(t0)
-        t0 = now()
-        masks = p.decode_masks(sam, list(seg), size)
-        t["sam2_decoder"] = ms(t0)
-        t["total"] = ms(t_start)
-        t0 = now()
-        p.decode_masks(sam, list(seg[:1]), size)
-        t["sam2_decoder_1x3"] = ms(t0)
+        masks = time_mask_decoders(lambda hs: p.decode_masks(sam, list(hs), size), seg, t, t_start)
         return StepOut(t, tok_ms, feats, first, preds, seg, masks)
 
 
@@ -340,13 +330,7 @@ class TorchEngine:
                                              prompts.repeat_interleave(K, dim=0)[:, None, :])
                 return best_masks(low.float(), iou.float(), H, W, sam2_size=m.sam2.image_size).reshape(P, K, H, W)
 
-            t0 = now()
-            masks = decode(seg)
-            t["sam2_decoder"] = ms(t0)
-            t["total"] = ms(t_start)
-            t0 = now()
-            decode(seg[:1])
-            t["sam2_decoder_1x3"] = ms(t0)
+            masks = time_mask_decoders(decode, seg, t, t_start)
         f32 = (lambda x: x.float().numpy()) if self.bf16 else (lambda x: x.numpy())
         return StepOut(t, tok_ms, f32(feats), np.asarray(first, np.float32), preds, f32(seg), masks.numpy())
 

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from step_parts import teacher_forced, time_mask_decoders
 
 OV_ENGINES = ("ov-fp32", "ov-int8", "ov-nncf")
 OV_BUNDLE_OF = {"ov-fp32": "fp32", "ov-int8": "int8", "ov-nncf": "fp32"}
@@ -137,7 +138,7 @@ class OvEngine:
         from gondola_rt.planner.masks import masks_from_logits
         from gondola_rt.planner.preprocess import sam2_pixels, vision_pixels
 
-        m, t, tok_ms = self.manifest, {}, []
+        m, t = self.manifest, {}
         K, H, W = inp.rgb.shape[:3]
         t_start = t0 = _now()
         pix = vision_pixels(inp.rgb, m.vision.image_size, m.vision.mean, m.vision.std)
@@ -152,17 +153,17 @@ class OvEngine:
         preds = [int(np.argmax(logits[0, -1]))]
         t["prefill"] = _ms(t0)
         first = logits[0, -1].copy()
-        pos, hidden_rows = len(inp.ids), []
+        state = {"cache": cache}
+
+        def step(tok: int, pos: int) -> tuple[np.ndarray, np.ndarray]:
+            logits, hidden, state["cache"] = self._llm(self._embed(np.array([tok])), pos, state["cache"])
+            return logits, hidden
+
         t0 = _now()
-        for tok in inp.forced:
-            t1 = _now()
-            logits, hidden, cache = self._llm(self._embed(np.array([tok])), pos, cache)
-            preds.append(int(np.argmax(logits[0, -1])))
-            hidden_rows.append(hidden[0, -1].copy())
-            pos += 1
-            tok_ms.append(_ms(t1))
+        more, hidden_rows, tok_ms = teacher_forced(step, inp.forced, len(inp.ids))
+        preds += more
         t["decode"] = _ms(t0)
-        del cache
+        del cache, state
         seg = np.stack(hidden_rows[-self.phrases:])
         t0 = _now()
         image = sam2_pixels(inp.rgb, m.sam2.image_size, m.sam2.mean, m.sam2.std)
@@ -181,13 +182,7 @@ class OvEngine:
             logits_best = low[np.arange(P * K), np.argmax(iou, axis=1)]
             return masks_from_logits(logits_best, m.sam2.image_size, (H, W)).reshape(P, K, H, W)
 
-        t0 = _now()
-        masks = decode(seg)
-        t["sam2_decoder"] = _ms(t0)
-        t["total"] = _ms(t_start)
-        t0 = _now()
-        decode(seg[:1])
-        t["sam2_decoder_1x3"] = _ms(t0)
+        masks = time_mask_decoders(decode, seg, t, t_start)
         return self.step_out(t, tok_ms, feats, first, preds, seg, masks)
 
 
