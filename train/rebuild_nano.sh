@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Rebuild models/gondola-nano from scratch: datasets, training, int8 export, offline and online metrics.
+# Rebuild models/gondola-nano from scratch: datasets, three training stages, int8 export, offline and online metrics.
 #
 #   bash train/rebuild_nano.sh [WORK_DIR]        (default WORK_DIR: results/gondola-nano)
 #
@@ -7,8 +7,8 @@
 # continues from its train_state.pt. The new bundle goes to WORK_DIR/bundle; copy it over
 # models/gondola-nano (and update its PROVENANCE.md) once its metrics are checked.
 # Env: PYTHON (default .venv/bin/python), GONDOLA_RT (default .venv/bin/gondola-rt), EPISODES (online
-# episodes per task, default 5, as docs/results.md). About 2.5 hours on 2 CPU cores (the two training
-# stages about 50 + 60 minutes).
+# episodes per task, default 5, as docs/results.md). About 4.5 hours on 2 CPU cores (the three training
+# stages about 50 + 60 + 85 minutes).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 WORK=${1:-results/gondola-nano}
@@ -40,12 +40,21 @@ RESUME=()
     --val-data "$WORK/data_val" --out "$WORK/run2" --epochs 3 --batch-size 8 --lr 5e-4 --seed 1 --threads 1 \
     --val-max 48 --phrase-weight 2 "${RESUME[@]}"
 
+# Stage 3, every weight from stage 2's checkpoint: the set grown to 32 episodes per variation
+# (seeds 0..31; the first 16 are stage 2's episodes), 2 epochs of 1562 steps at lr 4e-4
+[[ -d "$WORK/data_train32" ]] || cp -r "$WORK/data_train16" "$WORK/data_train32"
+"$RT" data build "$WORK/data_train32" --all --episodes 32 --seed 0 --cell gembench4 --jobs 2 --quiet
+RESUME=()
+[[ -f "$WORK/run3/train_state.pt" ]] && RESUME=(--resume)
+"$PY" -m train.train_planner --mode full --init-checkpoint "$WORK/run2/checkpoint" --data "$WORK/data_train32" \
+    --val-data "$WORK/data_val" --out "$WORK/run3" --epochs 2 --batch-size 8 --lr 4e-4 --seed 2 --threads 1 \
+    --val-max 48 --phrase-weight 2 --max-minutes 80 "${RESUME[@]}"
 # 3. export (int8) and the runtime's offline metrics on the held-out seeds
-"$PY" export/to_onnx.py --checkpoint "$WORK/run2/checkpoint" --out "$WORK/bundle" --quant int8 --threads 1 --overwrite
+"$PY" export/to_onnx.py --checkpoint "$WORK/run3/checkpoint" --out "$WORK/bundle" --quant int8 --threads 1 --overwrite
 "$PY" -m train.eval_onnx "$WORK/bundle" "$WORK/data_val" --threads 1 --quiet --out "$WORK/offline.json"
 
 # 4. online: level 1 in the stand-in, the bundle and the oracle on the same seeds, 1000.. (the
-# training episodes use seeds 0..15 of each variation, the validation set 5000..)
+# training episodes use seeds 0..31 of each variation, the validation set 5000..)
 "$RT" --sim --cell gembench4 --level 1 --episodes "$EPISODES" --seed 1000 --ac 1 --jobs 2 --planner "$WORK/bundle" \
     --out "$WORK/online_nano.json" --overwrite
 "$RT" --sim --cell gembench4 --level 1 --episodes "$EPISODES" --seed 1000 --ac 1 --planner oracle \
