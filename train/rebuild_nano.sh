@@ -30,25 +30,24 @@ RESUME=()
 "$PY" -m train.train_planner --data "$WORK/data_train" --val-data "$WORK/data_val" --out "$WORK/run" \
     --epochs 5 --batch-size 8 --lr 1e-3 --seed 0 --threads 1 --val-max 48 --phrase-weight 2 "${RESUME[@]}"
 
-# Stage 2, every weight from stage 1's checkpoint: the set grown to 16 episodes per variation
-# (seeds 0..15; the first 8 are stage 1's episodes), 3 epochs of 764 steps at half the peak rate
-[[ -d "$WORK/data_train16" ]] || cp -r "$WORK/data_train" "$WORK/data_train16"
-"$RT" data build "$WORK/data_train16" --all --episodes 16 --seed 0 --cell gembench4 --jobs 2 --quiet
-RESUME=()
-[[ -f "$WORK/run2/train_state.pt" ]] && RESUME=(--resume)
-"$PY" -m train.train_planner --mode full --init-checkpoint "$WORK/run/checkpoint" --data "$WORK/data_train16" \
-    --val-data "$WORK/data_val" --out "$WORK/run2" --epochs 3 --batch-size 8 --lr 5e-4 --seed 1 --threads 1 \
-    --val-max 48 --phrase-weight 2 "${RESUME[@]}"
-
-# Stage 3, every weight from stage 2's checkpoint: the set grown to 32 episodes per variation
-# (seeds 0..31; the first 16 are stage 2's episodes), 2 epochs of 1562 steps at lr 4e-4
-[[ -d "$WORK/data_train32" ]] || cp -r "$WORK/data_train16" "$WORK/data_train32"
-"$RT" data build "$WORK/data_train32" --all --episodes 32 --seed 0 --cell gembench4 --jobs 2 --quiet
-RESUME=()
-[[ -f "$WORK/run3/train_state.pt" ]] && RESUME=(--resume)
-"$PY" -m train.train_planner --mode full --init-checkpoint "$WORK/run2/checkpoint" --data "$WORK/data_train32" \
-    --val-data "$WORK/data_val" --out "$WORK/run3" --epochs 2 --batch-size 8 --lr 4e-4 --seed 2 --threads 1 \
-    --val-max 48 --phrase-weight 2 --max-minutes 80 "${RESUME[@]}"
+# A later stage: the previous set copied and grown to EPISODES per variation (the build keeps the
+# episodes it has), then every weight trained from the previous stage's checkpoint
+grow_and_train() {  # FROM_DATA DATA EPISODES INIT_RUN RUN train_planner-args...
+    local from=$1 data=$2 episodes=$3 init=$4 run=$5
+    shift 5
+    [[ -d "$WORK/$data" ]] || cp -r "$WORK/$from" "$WORK/$data"
+    "$RT" data build "$WORK/$data" --all --episodes "$episodes" --seed 0 --cell gembench4 --jobs 2 --quiet
+    local resume=()
+    [[ -f "$WORK/$run/train_state.pt" ]] && resume=(--resume)
+    "$PY" -m train.train_planner --mode full --init-checkpoint "$WORK/$init/checkpoint" --data "$WORK/$data" \
+        --val-data "$WORK/data_val" --out "$WORK/$run" --batch-size 8 --threads 1 --val-max 48 --phrase-weight 2 \
+        "$@" "${resume[@]}"
+}
+# Stage 2: 16 episodes per variation (seeds 0..15; the first 8 are stage 1's), 3 epochs of 764 steps
+# at half the peak rate
+grow_and_train data_train data_train16 16 run run2 --epochs 3 --lr 5e-4 --seed 1
+# Stage 3: 32 episodes per variation (seeds 0..31), 2 epochs of 1562 steps at lr 4e-4, at most 80 min
+grow_and_train data_train16 data_train32 32 run2 run3 --epochs 2 --lr 4e-4 --seed 2 --max-minutes 80
 # 3. export (int8) and the runtime's offline metrics on the held-out seeds
 "$PY" export/to_onnx.py --checkpoint "$WORK/run3/checkpoint" --out "$WORK/bundle" --quant int8 --threads 1 --overwrite
 "$PY" -m train.eval_onnx "$WORK/bundle" "$WORK/data_val" --threads 1 --quiet --out "$WORK/offline.json"
