@@ -30,6 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from planner_openvino import OV_BUNDLE_OF, OV_LABELS
 from step_parts import teacher_forced, time_mask_decoders
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -41,12 +42,11 @@ QUANTS = ("fp32", "int8", "int4")
 ENGINES = ("torch", "torch-bf16", "fp32", "int8", "int4-mlas", "int4-matmul", "int4", "ov-fp32", "ov-int8", "ov-nncf")
 # all six together would peak near this VM's 23.6 GiB: the default leaves int4-matmul out
 DEFAULT_ENGINES = ("torch", "fp32", "int8", "int4-mlas", "int4")
-BUNDLE_OF = {"fp32": "fp32", "int8": "int8", "int4-mlas": "int4", "int4-matmul": "int4", "int4": "int4",
-             "ov-fp32": "fp32", "ov-int8": "int8", "ov-nncf": "fp32"}
+BUNDLE_OF = {"fp32": "fp32", "int8": "int8", "int4-mlas": "int4", "int4-matmul": "int4", "int4": "int4", **OV_BUNDLE_OF}
 CPU_KERNELS = {"int4-mlas": "off", "int4-matmul": "matmul"}  # the others: the runtime's default
 LABELS = {"torch": "torch eager fp32", "torch-bf16": "torch eager bf16 (autocast)",
-          "ov-fp32": "OpenVINO fp32", "ov-int8": "OpenVINO on the int8 ONNX", "ov-nncf": "OpenVINO int8 (nncf)", "fp32": "ORT fp32", "int8": "ORT int8", "int4-mlas": "ORT int4 (MLAS MatMulNBits)",
-          "int4-matmul": "ORT int4 (Rust MatMulQ4)", "int4": "ORT int4 (Rust DecodeLayerQ4)"}
+          "fp32": "ORT fp32", "int8": "ORT int8", "int4-mlas": "ORT int4 (MLAS MatMulNBits)",
+          "int4-matmul": "ORT int4 (Rust MatMulQ4)", "int4": "ORT int4 (Rust DecodeLayerQ4)", **OV_LABELS}
 VIEWS, HEIGHT, WIDTH = 3, 480, 640
 PHRASES = 2  # [SEG] phrases segmented in the planning step (object + location)
 WARM_TOKENS = 2  # decode tokens of each step left out of the per-token figure
