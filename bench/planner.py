@@ -30,8 +30,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from planner_openvino import OV_BUNDLE_OF, OV_LABELS
-from step_parts import teacher_forced, time_mask_decoders
+from planner_openvino import OV_BUNDLE_OF, OV_ENGINES, OV_LABELS
+from step_parts import ms, now, teacher_forced, time_mask_decoders
 
 ROOT = Path(__file__).resolve().parents[1]
 PRESET = "sa2va-1b"  # --preset: a tiny-a/tiny-b checkpoint checks the machinery in seconds
@@ -39,7 +39,7 @@ QUANTS = ("fp32", "int8", "int4")
 # The int4 bundle three ways (gondola_rt/planner/cpu_kernels/): int4-mlas, onnxruntime's own
 # MatMulNBits (GONDOLA_CPU_KERNELS=off); int4-matmul, each MatMulNBits as gondola.cpu::MatMulQ4;
 # int4, as the runtime runs it on this CPU (the decode branch fused to gondola.cpu::DecodeLayerQ4).
-ENGINES = ("torch", "torch-bf16", "fp32", "int8", "int4-mlas", "int4-matmul", "int4", "ov-fp32", "ov-int8", "ov-nncf")
+ENGINES = ("torch", "torch-bf16", "fp32", "int8", "int4-mlas", "int4-matmul", "int4", *OV_ENGINES)
 # all six together would peak near this VM's 23.6 GiB: the default leaves int4-matmul out
 DEFAULT_ENGINES = ("torch", "fp32", "int8", "int4-mlas", "int4")
 BUNDLE_OF = {"fp32": "fp32", "int8": "int8", "int4-mlas": "int4", "int4-matmul": "int4", "int4": "int4", **OV_BUNDLE_OF}
@@ -61,14 +61,6 @@ STAGE_LABELS = {
 }
 BF16_ISA = {"avx512_bf16", "amx_tile"}
 TARGETS = {"int4_decode_vs_torch": 3.0, "int4_decode_of_bound": 0.5, "step_vs_torch": 2.0}
-
-
-def now() -> float:
-    return time.perf_counter()
-
-
-def ms(t0: float) -> float:
-    return (time.perf_counter() - t0) * 1e3
 
 
 def load_str() -> str:

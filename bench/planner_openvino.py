@@ -18,12 +18,11 @@ KV binding, so the `llm` graph's `present.*` outputs are fed back as the next `p
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from step_parts import teacher_forced, time_mask_decoders
+from step_parts import ms, now, teacher_forced, time_mask_decoders
 
 OV_ENGINES = ("ov-fp32", "ov-int8", "ov-nncf")
 OV_BUNDLE_OF = {"ov-fp32": "fp32", "ov-int8": "int8", "ov-nncf": "fp32"}
@@ -32,21 +31,12 @@ GRAPHS = ("vision", "embed_tokens", "llm", "seg_proj", "sam2_encoder", "sam2_dec
 STATIC_INT8 = ("vision", "sam2_encoder")  # nncf.quantize with calibration; the rest: int8 weights
 
 
-def _now() -> float:
-    return time.perf_counter()
-
-
-def _ms(t0: float) -> float:
-    return (time.perf_counter() - t0) * 1e3
-
-
 class _Compiled:
     """One OpenVINO compiled model behind a small `run(feeds) -> {name: array}` call."""
 
     def __init__(self, compiled: Any) -> None:
         self.compiled = compiled
         self.request = compiled.create_infer_request()
-        self.outputs = [next(iter(sorted(o.get_names()))) for o in compiled.outputs]
         self._out_names = [set(o.get_names()) for o in compiled.outputs]
 
     def run(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -140,18 +130,18 @@ class OvEngine:
 
         m, t = self.manifest, {}
         K, H, W = inp.rgb.shape[:3]
-        t_start = t0 = _now()
+        t_start = t0 = now()
         pix = vision_pixels(inp.rgb, m.vision.image_size, m.vision.mean, m.vision.std)
         feats = self.graphs["vision"].run({"pixel_values": pix})["image_features"]
-        t["vision"] = _ms(t0)
-        t0 = _now()
+        t["vision"] = ms(t0)
+        t0 = now()
         embeds = self._embed(inp.ids).copy()
         embeds[0, inp.ids == self.img_ctx] = feats.reshape(-1, feats.shape[-1])
         cap = len(inp.ids) + len(inp.forced)
         cache = [np.zeros((1, m.llm.num_kv_heads, cap, m.llm.head_dim), np.float32) for _ in self.past]
         logits, _, cache = self._llm(embeds, 0, cache)
         preds = [int(np.argmax(logits[0, -1]))]
-        t["prefill"] = _ms(t0)
+        t["prefill"] = ms(t0)
         first = logits[0, -1].copy()
         state = {"cache": cache}
 
@@ -159,17 +149,17 @@ class OvEngine:
             logits, hidden, state["cache"] = self._llm(self._embed(np.array([tok])), pos, state["cache"])
             return logits, hidden
 
-        t0 = _now()
+        t0 = now()
         more, hidden_rows, tok_ms = teacher_forced(step, inp.forced, len(inp.ids))
         preds += more
-        t["decode"] = _ms(t0)
+        t["decode"] = ms(t0)
         del cache, state
         seg = np.stack(hidden_rows[-self.phrases:])
-        t0 = _now()
+        t0 = now()
         image = sam2_pixels(inp.rgb, m.sam2.image_size, m.sam2.mean, m.sam2.std)
         enc = self.graphs["sam2_encoder"].run({"image": image})
         sam = (enc["image_embed"], enc["feat_s0"], enc["feat_s1"])
-        t["sam2_encoder"] = _ms(t0)
+        t["sam2_encoder"] = ms(t0)
 
         def decode(hs: np.ndarray) -> np.ndarray:
             P = hs.shape[0]
