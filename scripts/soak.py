@@ -277,14 +277,14 @@ def report(samples: Sequence[Sample], out: Path, png: Path, meta: dict[str, Any]
         d = Path(reliability_dir)
         d.mkdir(parents=True, exist_ok=True)
         row = {"row": "soak", "cases": len(samples), "failures": len(parts), "tried": SOAK_TRIED,
-               "outcome": f"{text}; {v['errors']} episodes raised" + (f"; over the limit: {', '.join(parts)}"
+               "outcome": f"planner {meta.get('planner', 'oracle')}: {text}; {v['errors']} episodes raised" + (f"; over the limit: {', '.join(parts)}"
                                                                       if parts else "")}
         (d / "soak.json").write_text(json.dumps(row, indent=1, sort_keys=True) + "\n")
     return 0 if v["passed"] else 1
 
 
-SOAK_TRIED = ("consecutive gondola-rt --sim episodes in one process (scripts/soak.py: the oracle planner, the geometric "
-              "policy, the level-1 tasks in turn); RSS, open fds and threads sampled after every episode, the "
+SOAK_TRIED = ("consecutive gondola-rt --sim episodes in one process (scripts/soak.py: the planner of --planner, an "
+              "oracle or a bundle, the geometric policy, the level-1 tasks in turn); RSS, open fds and threads sampled after every episode, the "
               "loop-step latency per episode; passes when the median of each in the last 10 % of episodes is < 1 % "
               "above that of the first 10 % after the warm-up (10 %), and the last 10 %'s median latency lies in the "
               "first's interquartile range")
