@@ -58,10 +58,12 @@ fn cell_of(p: [f64; 3], inv: f64) -> [i64; 3] {
 
 fn pack(c: [i64; 3]) -> u64 {
     // 21 bits per axis, offset so that negative cells pack too; eps-cells of a 1 km scene fit.
+    // Wrapping: cells of points far outside that range (eps tiny against the coordinates) only
+    // share a key with other far cells, and the distance test sorts them out.
     let o = 1i64 << 20;
-    ((c[0] + o) as u64 & 0x1F_FFFF)
-        | (((c[1] + o) as u64 & 0x1F_FFFF) << 21)
-        | (((c[2] + o) as u64 & 0x1F_FFFF) << 42)
+    (c[0].wrapping_add(o) as u64 & 0x1F_FFFF)
+        | ((c[1].wrapping_add(o) as u64 & 0x1F_FFFF) << 21)
+        | ((c[2].wrapping_add(o) as u64 & 0x1F_FFFF) << 42)
 }
 
 /// Which of `pts` stay in their label after DBSCAN: `true` for members of kept clusters.
@@ -85,7 +87,12 @@ fn kept_members(pts: &[[f64; 3]], params: DbscanParams) -> Vec<bool> {
         for dz in -1..=1 {
             for dy in -1..=1 {
                 for dx in -1..=1 {
-                    if let Some(list) = cells.get(&pack([c[0] + dx, c[1] + dy, c[2] + dz])) {
+                    let near = [
+                        c[0].wrapping_add(dx),
+                        c[1].wrapping_add(dy),
+                        c[2].wrapping_add(dz),
+                    ];
+                    if let Some(list) = cells.get(&pack(near)) {
                         for &j in list {
                             let q = pts[j as usize];
                             let (ex, ey, ez) = (p[0] - q[0], p[1] - q[1], p[2] - q[2]);

@@ -228,7 +228,7 @@ impl Fuser {
 
         // Steps 7–8.
         let num_voxels = label.len();
-        let keep = sample_indices(num_voxels, self.params.max_points, seed);
+        let keep = sample_indices(num_voxels, self.params.max_points, seed)?;
         let mut xyz = Vec::with_capacity(3 * keep.len());
         let mut rgb = Vec::with_capacity(3 * keep.len());
         let mut out_label = Vec::with_capacity(keep.len());

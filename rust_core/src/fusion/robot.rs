@@ -110,6 +110,9 @@ impl RobotModel {
                     }
                     let radius = r * sc + pad;
                     let half_length = h * sc;
+                    if !(radius.is_finite() && half_length.is_finite()) {
+                        return Err(inflated_too_large(i, s, sc, pad));
+                    }
                     Inflated::Capsule {
                         radius,
                         half_length,
@@ -128,6 +131,9 @@ impl RobotModel {
                         ));
                     }
                     let half = [s[0] * sc + pad, s[1] * sc + pad, s[2] * sc + pad];
+                    if half.iter().any(|x| !x.is_finite()) {
+                        return Err(inflated_too_large(i, s, sc, pad));
+                    }
                     Inflated::Cuboid {
                         half,
                         parry: Cuboid::new(Vector3::new(half[0], half[1], half[2])),
@@ -175,6 +181,12 @@ impl RobotModel {
                 &format!("world_from_link[{i}]"),
             )?;
             let world_from_shape = world_from_link_i.compose(&link.link_from_shape);
+            if world_from_shape.m.iter().flatten().any(|x| !x.is_finite()) {
+                return Err(FusionError::input(
+                    format!("world_from_link[{i}]"),
+                    "composed with the link's shape pose, it is not finite (translations too large)",
+                ));
+            }
             let iso = world_from_shape.to_isometry();
             let aabb = match &link.inflated {
                 Inflated::Capsule { parry, .. } => parry.aabb(&iso),
@@ -199,6 +211,14 @@ impl RobotModel {
             union,
         })
     }
+}
+
+/// A shape whose size * scale + padding overflows.
+fn inflated_too_large(i: usize, size: &[f64], scale: f64, padding: f64) -> FusionError {
+    FusionError::input(
+        format!("size[{i}]"),
+        format!("{size:?} scaled by {scale} and padded by {padding} is not finite"),
+    )
 }
 
 #[inline(always)]
@@ -235,14 +255,16 @@ impl PosedRobot<'_> {
         &self.aabbs
     }
 
-    /// Rasterises the link AABBs into coarse cells of `spec` (None with more than 64 links).
+    /// Rasterises the link AABBs into coarse cells of `spec` (None with more than 64 links, or
+    /// when the coarse grid would exceed `voxel::DENSE_MAX_CELLS` cells: a workspace of millions
+    /// of voxels per axis; callers then test every point with `classify`, the same answer).
     pub fn link_cells(
         &self,
         spec: &crate::fusion::voxel::GridSpec,
         shift: u32,
     ) -> Option<LinkCells> {
         let d = spec.dims?;
-        if self.aabbs.len() > 64 {
+        if self.aabbs.len() > 64 || shift >= u64::BITS || d.contains(&0) {
             return None;
         }
         let dims = [
@@ -250,7 +272,11 @@ impl PosedRobot<'_> {
             (d[1] >> shift) + 1,
             (d[2] >> shift) + 1,
         ];
-        let mut bits = vec![0u64; (dims[0] * dims[1] * dims[2]) as usize];
+        let cells = dims[0]
+            .checked_mul(dims[1])
+            .and_then(|c| c.checked_mul(dims[2]))
+            .filter(|c| *c <= crate::fusion::voxel::DENSE_MAX_CELLS)?;
+        let mut bits = vec![0u64; cells as usize];
         let cell_of = |x: f64, a: usize| -> u64 {
             let k = crate::fusion::voxel::floor_i64((x - spec.origin[a]) * spec.inv_voxel)
                 .clamp(0, d[a] as i64 - 1);
@@ -331,10 +357,16 @@ impl PosedRobot<'_> {
         let mut result = OUTSIDE;
         let pt = Point3::new(p[0], p[1], p[2]);
         for (i, link) in self.model.links.iter().enumerate() {
-            let iso = &self.isometries[i];
+            // parry's `contains_point` in two steps, so that a point that is not finite in the
+            // shape's frame (NaN or inf in the world, or so far away that the transform
+            // overflows) is outside: parry's point-segment projection asserts on one.
+            let local = self.isometries[i].inverse_transform_point(&pt);
+            if local.iter().any(|x| !x.is_finite()) {
+                continue;
+            }
             let inside = match &link.inflated {
-                Inflated::Capsule { parry, .. } => parry.contains_point(iso, &pt),
-                Inflated::Cuboid { parry, .. } => parry.contains_point(iso, &pt),
+                Inflated::Capsule { parry, .. } => parry.contains_local_point(&local),
+                Inflated::Cuboid { parry, .. } => parry.contains_local_point(&local),
             };
             if inside {
                 if !link.gripper {

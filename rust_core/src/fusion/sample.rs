@@ -1,5 +1,7 @@
 //! Seeded subsampling (step 7) and the policy's input features (step 8).
 
+use crate::fusion::error::{FusionError, Result};
+
 /// SplitMix64: tiny, fast, and trivially reproducible from Python.
 #[derive(Debug, Clone)]
 pub struct SplitMix64(u64);
@@ -18,19 +20,50 @@ impl SplitMix64 {
 }
 
 /// Sorted indices of `min(n, max_points)` points: all when n fits, else a partial Fisher–Yates draw.
-pub fn sample_indices(n: usize, max_points: usize, seed: u64) -> Vec<u32> {
-    let mut idx: Vec<u32> = (0..n as u32).collect();
+/// The indices are u32: `n` above `u32::MAX` is an error.
+pub fn sample_indices(n: usize, max_points: usize, seed: u64) -> Result<Vec<u32>> {
+    let Ok(n32) = u32::try_from(n) else {
+        return Err(FusionError::input(
+            "n",
+            format!("at most {} points, got {n}", u32::MAX),
+        ));
+    };
     if n <= max_points {
-        return idx;
+        return Ok((0..n32).collect());
     }
+    let mut idx = if n > SPARSE_ABOVE && max_points < n / 16 {
+        sparse_draw(n, max_points, seed)
+    } else {
+        let mut idx: Vec<u32> = (0..n32).collect();
+        let mut rng = SplitMix64::new(seed);
+        for i in 0..max_points {
+            let j = i + (rng.next_u64() % (n - i) as u64) as usize;
+            idx.swap(i, j);
+        }
+        idx.truncate(max_points);
+        idx
+    };
+    idx.sort_unstable();
+    Ok(idx)
+}
+
+/// Above this many points a draw of few of them keeps only the swapped entries.
+const SPARSE_ABOVE: usize = 1 << 20;
+
+/// The same partial Fisher–Yates draw as `sample_indices` over a virtual `0..n` that stores only
+/// the entries the swaps moved (memory in `max_points`, not `n`): the same indices.
+fn sparse_draw(n: usize, max_points: usize, seed: u64) -> Vec<u32> {
+    let mut moved: std::collections::HashMap<usize, u32> = std::collections::HashMap::new();
     let mut rng = SplitMix64::new(seed);
+    let mut out = Vec::with_capacity(max_points);
     for i in 0..max_points {
         let j = i + (rng.next_u64() % (n - i) as u64) as usize;
-        idx.swap(i, j);
+        let at_j = moved.get(&j).copied().unwrap_or(j as u32);
+        let at_i = moved.get(&i).copied().unwrap_or(i as u32);
+        moved.insert(j, at_i);
+        out.push(at_j);
     }
-    idx.truncate(max_points);
-    idx.sort_unstable();
-    idx
+    out
 }
 
 /// `features = [xyz - centroid, z - table_height]` (N,4) and the centroid (zeros when empty).
@@ -77,12 +110,41 @@ mod tests {
 
     #[test]
     fn sampling_is_deterministic_sorted_unique() {
-        let a = sample_indices(10_000, 4096, 7);
-        assert_eq!(a, sample_indices(10_000, 4096, 7));
-        assert_ne!(a, sample_indices(10_000, 4096, 8));
+        let a = sample_indices(10_000, 4096, 7).unwrap();
+        assert_eq!(a, sample_indices(10_000, 4096, 7).unwrap());
+        assert_ne!(a, sample_indices(10_000, 4096, 8).unwrap());
         assert_eq!(a.len(), 4096);
         assert!(a.windows(2).all(|w| w[0] < w[1]));
-        assert_eq!(sample_indices(10, 4096, 1), (0..10).collect::<Vec<u32>>());
+        assert_eq!(
+            sample_indices(10, 4096, 1).unwrap(),
+            (0..10).collect::<Vec<u32>>()
+        );
+    }
+
+    #[test]
+    fn sparse_draw_is_the_dense_draw() {
+        for (n, max_points, seed) in [(100usize, 3usize, 1u64), (5000, 40, 9), (1 << 12, 255, 3)] {
+            let mut dense: Vec<u32> = (0..n as u32).collect();
+            let mut rng = SplitMix64::new(seed);
+            for i in 0..max_points {
+                let j = i + (rng.next_u64() % (n - i) as u64) as usize;
+                dense.swap(i, j);
+            }
+            dense.truncate(max_points);
+            assert_eq!(sparse_draw(n, max_points, seed), dense);
+        }
+    }
+
+    #[test]
+    fn more_points_than_u32_is_an_error() {
+        // `n as u32` truncates (1 << 32) + 5 to 5: the draw then indexed past those 5 indices
+        assert!(matches!(
+            sample_indices((1 << 32) + 5, 10, 0),
+            Err(FusionError::Input { .. })
+        ));
+        let big = sample_indices(u32::MAX as usize, 100, 7).unwrap();
+        assert_eq!(big.len(), 100);
+        assert!(big.windows(2).all(|w| w[0] < w[1]));
     }
 
     #[test]

@@ -78,7 +78,17 @@ impl<'a> Views<'a> {
                 format!("images must be non-empty, got H={h} W={w}"),
             ));
         }
-        let n = k * h * w;
+        // Checked: sizes whose product wraps would pass the length checks with short arrays.
+        let n = k
+            .checked_mul(h)
+            .and_then(|kh| kh.checked_mul(w))
+            .filter(|n| n.checked_mul(3).is_some() && k.checked_mul(16).is_some())
+            .ok_or_else(|| {
+                FusionError::input(
+                    "depth",
+                    format!("(K,H,W)=({k},{h},{w}) is too large to address"),
+                )
+            })?;
         let depth_len = match depth {
             Depth::U16(d) => d.len(),
             Depth::F32(d) => d.len(),

@@ -181,6 +181,14 @@ impl LayerDims {
                 format!("heads must be a multiple of kv_heads and head_dim even: {d:?}"),
             ));
         }
+        // heads * head_dim sizes the q and attention rows (kv_heads <= heads): it must not wrap,
+        // or weights of the wrapped width would pass the shape checks.
+        if d.heads.checked_mul(d.head_dim).is_none() {
+            return Err(Int4Error::input(
+                "dims",
+                format!("heads * head_dim is too large to address: {d:?}"),
+            ));
+        }
         check_eps(d.eps)
     }
 
@@ -368,14 +376,25 @@ pub fn decode_layer(
     w.check(d)?;
     expect_len("hidden", h.len(), d.hidden)?;
     let (hd, cap) = (d.head_dim, cache.capacity);
-    expect_len("past_key", cache.key.len(), d.kv_heads * cap * hd)?;
-    expect_len("past_value", cache.value.len(), d.kv_heads * cap * hd)?;
+    // Checked: a capacity whose cache size wraps would pass with a short cache.
+    let cache_len = d
+        .kv_width()
+        .checked_mul(cap)
+        .ok_or_else(|| Int4Error::input("past_key", format!("capacity {cap} is too large")))?;
+    expect_len("past_key", cache.key.len(), cache_len)?;
+    expect_len("past_value", cache.value.len(), cache_len)?;
     if visible == 0 || visible > cap {
         return Err(Int4Error::input(
             "attention_mask",
             format!("covers {visible} positions, the cache holds 1..={cap}"),
         ));
     }
+    let scores_len = d.heads.checked_mul(visible).ok_or_else(|| {
+        Int4Error::input(
+            "attention_mask",
+            format!("{visible} positions for {} heads", d.heads),
+        )
+    })?;
     if rope.half * 2 != hd {
         return Err(Int4Error::input(
             "cos/sin",
@@ -409,7 +428,7 @@ pub fn decode_layer(
     let scale = 1.0 / (hd as f32).sqrt();
     let rep = d.heads / d.kv_heads;
     let attn = Disjoint::new(resized(&mut s.attn, d.q_width()));
-    let scores = Disjoint::new(resized(&mut s.scores, d.heads * visible));
+    let scores = Disjoint::new(resized(&mut s.scores, scores_len));
     let (q, keys, values) = (&s.q, &*cache.key, &*cache.value);
     par.run(d.kv_heads, &|g| {
         let kv = g * cap * hd..(g * cap + visible) * hd;
@@ -465,6 +484,7 @@ pub fn decode_head(
     logits: &mut [f32],
     row: &mut QuantizedRow,
 ) -> Result<()> {
+    check_eps(eps)?;
     expect_len("norm", norm.len(), h.len())?;
     expect_len("hidden_states", hidden.len(), h.len())?;
     expect_shape("lm_head", lm_head, h.len(), logits.len())?;

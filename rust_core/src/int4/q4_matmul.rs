@@ -39,22 +39,30 @@ impl<'a> Q4Weights<'a> {
             ));
         }
         let blocks = k.div_ceil(BLOCK);
-        if packed.len() != n * blocks * BLOB {
+        // Checked: a product that wraps would match a short buffer.
+        let (Some(n_scales), Some(n_bytes)) = (
+            n.checked_mul(blocks),
+            n.checked_mul(blocks).and_then(|s| s.checked_mul(BLOB)),
+        ) else {
+            return Err(Int4Error::input(
+                "MatMulNBits",
+                format!("N={n} K={k} is too large to address"),
+            ));
+        };
+        if packed.len() != n_bytes {
             return Err(Int4Error::input(
                 "B",
                 format!(
-                    "expected N*ceil(K/32)*16 = {} bytes for N={n} K={k}, got {}",
-                    n * blocks * BLOB,
+                    "expected N*ceil(K/32)*16 = {n_bytes} bytes for N={n} K={k}, got {}",
                     packed.len()
                 ),
             ));
         }
-        if scales.len() != n * blocks {
+        if scales.len() != n_scales {
             return Err(Int4Error::input(
                 "scales",
                 format!(
-                    "expected N*ceil(K/32) = {} floats for N={n} K={k}, got {}",
-                    n * blocks,
+                    "expected N*ceil(K/32) = {n_scales} floats for N={n} K={k}, got {}",
                     scales.len()
                 ),
             ));
@@ -242,13 +250,14 @@ pub fn gemv_columns(
 
 /// y = A · W for `m` rows of A (row-major [m, K]), serially.
 pub fn matmul(a: &[f32], m: usize, w: &Q4Weights, y: &mut [f32]) -> Result<()> {
-    if a.len() != m * w.k {
+    // Checked: with a product that wraps, short buffers would pass and the rows overrun them.
+    if m.checked_mul(w.k) != Some(a.len()) {
         return Err(Int4Error::input(
             "A",
             format!("expected {m}x{} floats, got {}", w.k, a.len()),
         ));
     }
-    if y.len() != m * w.n {
+    if m.checked_mul(w.n) != Some(y.len()) {
         return Err(Int4Error::input(
             "Y",
             format!("expected {m}x{} floats, got {}", w.n, y.len()),

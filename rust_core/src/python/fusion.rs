@@ -487,7 +487,7 @@ fn sample_indices<'py>(
     if n > u32::MAX as usize {
         return Err(ARGS.value_error(format!("n: at most {} points, got {n}", u32::MAX)));
     }
-    Ok(flat(py, sample::sample_indices(n, max_points, seed)))
+    Ok(flat(py, sample::sample_indices(n, max_points, seed)?))
 }
 
 #[pyfunction]
