@@ -6,6 +6,8 @@ results/reliability/ (the normal suite's short run) and results/reliability-long
                                                           # (and the Rust proptest at 20000 cases)
     python scripts/reliability_table.py --run --long-faults 100000  # also every fault-matrix point and
                                                           # 100000 random poses at the UR emulator
+    python scripts/reliability_table.py --rust --long-rust 1000000  # only the Rust proptest harnesses:
+                                                          # at their default 256 cases, then 10^6 each
     python scripts/reliability_table.py                   # only rewrite the table from the JSON files
 
 The soak's long run is scripts/soak.py with --reliability-dir results/reliability-long (its
@@ -29,9 +31,14 @@ DOC = ROOT / "docs" / "reliability.md"
 TESTS = ["tests/test_bundle_hostile.py", "tests/test_fuzz_core.py", "tests/test_fault_matrix.py",
          "tests/test_resource_limits.py", "tests/test_soak.py"]
 PANIC_TEST = "tests/test_ort_op_panic.py"
+# The proptest harnesses of the pure-Rust core (rust_core/tests/<name>.rs); each writes one
+# fuzz_rust_<entry>.json per entry point. CI runs them at 256 cases through `cargo test --release`.
+RUST_HARNESSES = ["fuzz_ptv3", "fuzz_fusion", "fuzz_int4"]
+RUST_ROWS = ["ptv3", "backproject", "crop_mask", "voxel_downsample", "dbscan_clean", "sample_indices",
+             "policy_features", "robot_model", "fuser", "q4_matmul", "q4_gemv", "decode_layer", "decode_head"]
 ROWS = ["bundle_files", "bundle_manifest", "bundle_escape", "bundle_tokenizer", "bundle_hash", "fuzz_backproject",
-        "fuzz_cloud_steps", "fuzz_fuser", "fuzz_ptv3", "fuzz_matmul_q4", "fuzz_rust_ptv3", "ort_op_panic",
-        "fault_matrix", "random_poses", "disk_full", "bundle_memory", "camera_busy", "soak"]
+        "fuzz_cloud_steps", "fuzz_fuser", "fuzz_ptv3", "fuzz_matmul_q4", *(f"fuzz_rust_{e}" for e in RUST_ROWS),
+        "ort_op_panic", "fault_matrix", "random_poses", "disk_full", "bundle_memory", "camera_busy", "soak"]
 # long-run rows no --run option runs again: scripts/soak.py writes soak.json (half an hour or more)
 KEPT_LONG = {"soak.json"}
 BEGIN, END = "<!-- table: scripts/reliability_table.py -->", "<!-- end table -->"
@@ -80,11 +87,16 @@ def run_long_faults(poses: int) -> int:
 
 
 def _cargo(out: Path, cases: int | None) -> int:
-    """The proptest harness of the pure-Rust core (a test build; the Python extension is not rebuilt)."""
+    """The proptest harnesses of the pure-Rust core at `cases` cases per entry point (None: their
+    default, 256), in one cargo run (a test build; the Python extension is not rebuilt)."""
+    out.mkdir(parents=True, exist_ok=True)
+    for row in RUST_ROWS:  # a failing harness writes no counts: no stale row
+        (out / f"fuzz_rust_{row}.json").unlink(missing_ok=True)
     env = dict(os.environ, GONDOLA_RELIABILITY_DIR=str(out))
     if cases:
         env["PROPTEST_CASES"] = str(cases)
-    return subprocess.call(["cargo", "test", "--release", "--test", "fuzz_ptv3"], cwd=ROOT / "rust_core", env=env)
+    tests = [a for h in RUST_HARNESSES for a in ("--test", h)]
+    return subprocess.call(["cargo", "test", "--release", "--no-fail-fast", *tests], cwd=ROOT / "rust_core", env=env)
 
 
 def _load(d: Path) -> dict[str, dict]:
@@ -112,14 +124,19 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run", action="store_true", help="run the reliability tests first")
     ap.add_argument("--long", type=int, metavar="N", help="with --run: also fuzz N examples per entry point")
+    ap.add_argument("--rust", action="store_true",
+                    help="run only the Rust proptest harnesses, at their default 256 cases, into the normal-suite "
+                    "column (--run runs them too)")
     ap.add_argument("--long-rust", type=int, metavar="N",
-                    help="also run the Rust proptest harness alone at N cases into the long-run column")
+                    help="also run the Rust proptest harnesses alone at N cases per entry point into the long-run "
+                    "column")
     ap.add_argument("--long-faults", type=int, metavar="N",
                     help="with --run: also every point of the fault matrix and N random poses at the UR emulator")
     a = ap.parse_args()
     rc = run(a.long) if a.run else 0
+    if a.rust and not a.run:
+        rc = _cargo(SHORT, None) or rc
     if a.long_rust:
-        LONG.mkdir(parents=True, exist_ok=True)
         rc = _cargo(LONG, a.long_rust) or rc
     if a.run and a.long_faults:
         rc = run_long_faults(a.long_faults) or rc
