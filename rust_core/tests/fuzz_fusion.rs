@@ -1003,3 +1003,51 @@ fn classify_exact_of_a_point_far_from_a_tiny_capsule_is_outside() {
         }
     }
 }
+
+#[test]
+fn a_point_far_below_the_origin_of_a_fine_grid_is_an_error() {
+    // voxel_downsample_is_ok_or_an_error with overflow checks: floor_i64 of -2e292 computed
+    // i64::MIN - 1
+    let r = voxel_downsample(
+        &[-0.3, 0.0, 0.0],
+        &[0; 3],
+        &[0],
+        1.4764146513237043e-293,
+        [0.0; 3],
+    );
+    assert!(matches!(r, Err(FusionError::Input { .. })), "{r:?}");
+}
+
+#[test]
+fn a_robot_link_larger_than_the_workspace_covers_every_coarse_cell() {
+    // fuser_is_ok_or_an_error with overflow checks: the AABB's low corner, far below the grid,
+    // floored to i64::MIN - 1, which wrapped to i64::MAX and clamped to the grid's last cell, so
+    // that only the far corner's coarse cells listed the link and the other points skipped it
+    let ws = Workspace::new([-0.5; 3], [0.5; 3], -1.0).unwrap();
+    let params = FusionParams::new(ws, 0.03, DbscanParams::new(0.02, 3, 0.3).unwrap(), 64).unwrap();
+    let id = [
+        1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1.,
+    ];
+    let robot =
+        RobotModel::new(&[1], &id, &[1e299, 1e299, 1e299], &[false], &[0.0], &[1.0]).unwrap();
+    let mut fuser = Fuser::new(params, Some(robot), 1).unwrap();
+    let look_down = [
+        1., 0., 0., 0., 0., -1., 0., 0., 0., 0., -1., 1., 0., 0., 0., 1.,
+    ];
+    let depth = [1000u16; 4];
+    let views = Views::new(
+        1,
+        2,
+        2,
+        Depth::U16(&depth),
+        None,
+        &[20.0, 20.0, 0.5, 0.5],
+        &look_down,
+        None,
+        None,
+    )
+    .unwrap();
+    // every point is inside the arm link: removed
+    let cloud = fuser.fuse(&views, Some(&id), 0).unwrap();
+    assert_eq!((cloud.num_points, cloud.label.len()), (0, 0));
+}

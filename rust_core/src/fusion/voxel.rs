@@ -158,7 +158,13 @@ impl GridSpec {
             Some(kx + d[0] * (ky + d[1] * kz))
         } else {
             let half = AXIS_LIMIT / 2;
-            let (x, y, z) = (kx + half, ky + half, kz + half);
+            let (Some(x), Some(y), Some(z)) = (
+                kx.checked_add(half),
+                ky.checked_add(half),
+                kz.checked_add(half),
+            ) else {
+                return None;
+            };
             if [x, y, z].iter().any(|c| *c < 0 || *c >= AXIS_LIMIT) {
                 return None;
             }
@@ -171,8 +177,9 @@ impl GridSpec {
 #[inline(always)]
 pub fn floor_i64(x: f64) -> i64 {
     let t = x as i64;
+    // saturating: below i64::MIN the cast saturates, and t - 1 would wrap to i64::MAX
     if (t as f64) > x {
-        t - 1
+        t.saturating_sub(1)
     } else {
         t
     }
