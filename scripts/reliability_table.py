@@ -2,8 +2,8 @@
 results/reliability/ (the normal suite's short run) and results/reliability-long/ (a long fuzz run).
 
     python scripts/reliability_table.py --run             # run the tests (short), then write the table
-    python scripts/reliability_table.py --run --long 20000  # also the fuzz tests at 20000 examples each
-                                                          # (and the Rust proptest at 20000 cases)
+    python scripts/reliability_table.py --long-python 1000000  # the Python fuzz tests alone, 10^6 examples
+                                                          # per entry point (seeded random draws)
     python scripts/reliability_table.py --run --long-faults 100000  # also every fault-matrix point and
                                                           # 100000 random poses at the UR emulator
     python scripts/reliability_table.py --rust --long-rust 1000000  # only the Rust proptest harnesses:
@@ -39,8 +39,8 @@ RUST_ROWS = ["ptv3", "backproject", "crop_mask", "voxel_downsample", "dbscan_cle
 ROWS = ["bundle_files", "bundle_manifest", "bundle_escape", "bundle_tokenizer", "bundle_hash", "fuzz_backproject",
         "fuzz_cloud_steps", "fuzz_fuser", "fuzz_ptv3", "fuzz_matmul_q4", *(f"fuzz_rust_{e}" for e in RUST_ROWS),
         "ort_op_panic", "fault_matrix", "random_poses", "disk_full", "bundle_memory", "camera_busy", "soak"]
-# long-run rows no --run option runs again: scripts/soak.py writes soak.json (half an hour or more)
-KEPT_LONG = {"soak.json"}
+PY_FUZZ_ROWS = ["fuzz_backproject", "fuzz_cloud_steps", "fuzz_fuser", "fuzz_ptv3", "fuzz_matmul_q4"]
+OP_LONG = 20_000  # the MatMulQ4 row's long run: one onnxruntime session per example (~7 ms each)
 BEGIN, END = "<!-- table: scripts/reliability_table.py -->", "<!-- end table -->"
 
 
@@ -51,13 +51,11 @@ def _pytest(files: list[str], env: dict, junit: Path | None = None) -> int:
     return subprocess.call(cmd, cwd=ROOT, env=env)
 
 
-def run(long_examples: int | None) -> int:
+def run() -> int:
     env = dict(os.environ, GONDOLA_RELIABILITY_DIR=str(SHORT))
     SHORT.mkdir(parents=True, exist_ok=True)
-    for d in (SHORT, LONG) if long_examples else (SHORT,):  # a failing test writes no counts: no stale row
-        for p in d.glob("*.json"):
-            if not (d == LONG and p.name in KEPT_LONG):
-                p.unlink()
+    for p in SHORT.glob("*.json"):  # a failing test writes no counts: no stale row
+        p.unlink()
     rc = _pytest(TESTS, env)
     junit = SHORT / "ort_op_panic.xml"
     rc_panic = _pytest([PANIC_TEST], env, junit)
@@ -70,11 +68,18 @@ def run(long_examples: int | None) -> int:
         "outcome": f"{n - bad} of {n} tests pass: the panic is an onnxruntime error naming the op, and the same "
         "process runs a normal inference afterwards"}, indent=1) + "\n")
     rc_cargo = _cargo(SHORT, None)
-    if long_examples:
-        envl = dict(os.environ, GONDOLA_RELIABILITY_DIR=str(LONG), GONDOLA_FUZZ_EXAMPLES=str(long_examples))
-        rc = rc or _pytest(["tests/test_fuzz_core.py"], envl)
-        rc_cargo = rc_cargo or _cargo(LONG, long_examples)
     return rc or rc_panic or rc_cargo
+
+
+def run_long_python(examples: int) -> int:
+    """tests/test_fuzz_core.py at `examples` per entry point, drawn from seeded `random.Random`s
+    (GONDOLA_FUZZ_BACKEND=random: hypothesis's own engine would take hours per 10^6)."""
+    LONG.mkdir(parents=True, exist_ok=True)
+    for row in PY_FUZZ_ROWS:
+        (LONG / f"{row}.json").unlink(missing_ok=True)
+    env = dict(os.environ, GONDOLA_RELIABILITY_DIR=str(LONG), GONDOLA_FUZZ_BACKEND="random",
+               GONDOLA_FUZZ_EXAMPLES=str(examples), GONDOLA_FUZZ_OP_EXAMPLES=str(min(examples, OP_LONG)))
+    return _pytest(["tests/test_fuzz_core.py"], env)
 
 
 def run_long_faults(poses: int) -> int:
@@ -123,7 +128,9 @@ def table() -> str:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run", action="store_true", help="run the reliability tests first")
-    ap.add_argument("--long", type=int, metavar="N", help="with --run: also fuzz N examples per entry point")
+    ap.add_argument("--long-python", type=int, metavar="N",
+                    help=f"also run the Python fuzz tests alone at N examples per entry point (MatMulQ4: at most "
+                    f"{OP_LONG:,}) into the long-run column")
     ap.add_argument("--rust", action="store_true",
                     help="run only the Rust proptest harnesses, at their default 256 cases, into the normal-suite "
                     "column (--run runs them too)")
@@ -133,9 +140,11 @@ def main() -> int:
     ap.add_argument("--long-faults", type=int, metavar="N",
                     help="with --run: also every point of the fault matrix and N random poses at the UR emulator")
     a = ap.parse_args()
-    rc = run(a.long) if a.run else 0
+    rc = run() if a.run else 0
     if a.rust and not a.run:
         rc = _cargo(SHORT, None) or rc
+    if a.long_python:
+        rc = run_long_python(a.long_python) or rc
     if a.long_rust:
         rc = _cargo(LONG, a.long_rust) or rc
     if a.run and a.long_faults:

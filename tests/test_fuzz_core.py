@@ -23,7 +23,6 @@ from collections import Counter
 from typing import Any, Callable
 
 import numpy as np
-import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
