@@ -40,7 +40,8 @@ QUANTS = ("fp32", "int8", "int4")
 # MatMulNBits (GONDOLA_CPU_KERNELS=off); int4-matmul, each MatMulNBits as gondola.cpu::MatMulQ4;
 # int4, as the runtime runs it on this CPU (the decode branch fused to gondola.cpu::DecodeLayerQ4).
 ENGINES = ("torch", "torch-bf16", "fp32", "int8", "int4-mlas", "int4-matmul", "int4", *OV_ENGINES)
-# all six together would peak near this VM's 23.6 GiB: the default leaves int4-matmul out
+# all six together would peak near this VM's 23.6 GiB: the default leaves int4-matmul out (the peers:
+# two runs, bench/README.md)
 DEFAULT_ENGINES = ("torch", "fp32", "int8", "int4-mlas", "int4")
 BUNDLE_OF = {"fp32": "fp32", "int8": "int8", "int4-mlas": "int4", "int4-matmul": "int4", "int4": "int4", **OV_BUNDLE_OF}
 CPU_KERNELS = {"int4-mlas": "off", "int4-matmul": "matmul"}  # the others: the runtime's default
