@@ -242,10 +242,10 @@ class Outcomes:
         self.c["result"] += 1
 
 
-def _finish(row: str, entry: str, oc: Outcomes, tried: str) -> None:
+def _finish(row: str, entry: str, oc: Outcomes, tried: str, examples: int = EXAMPLES) -> None:
     n = sum(oc.c.values())
     record(row, tried=f"{entry}: {tried}", cases=n, outcome=", ".join(f"{k} {v}" for k, v in sorted(oc.c.items())),
-           failures=0, examples_setting=EXAMPLES, backend=BACKEND)
+           failures=0, examples_setting=examples, backend=BACKEND)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -420,4 +420,5 @@ def test_fuzz_matmul_q4_op():
         oc.call(go, check, typed=CONTRACT + ort_errors)
     fuzz(example, OP_EXAMPLES)
     _finish("fuzz_matmul_q4", "gondola.cpu::MatMulQ4 (onnxruntime custom op)", oc, "K/N/bits/block_size "
-            "attributes, packed weights B, scales S and input A each valid or hostile, one session per case")
+            "attributes, packed weights B, scales S and input A each valid or hostile, one session per case",
+            OP_EXAMPLES)
