@@ -458,6 +458,7 @@ def worker(args) -> dict:
             "cold": runs[n][0].timings,
             "weight_bytes": weights[n],
             "cpu_kernels": kernels[n],
+            "label": engine_label(n, kernels[n]),
             "token_ms": [o.token_ms for o in timed],
         }
     agree = {}
@@ -526,6 +527,18 @@ def verdicts(res: dict) -> list[dict]:
 
 
 PEERS = ("torch", "torch-bf16", "ov-fp32", "ov-int8", "ov-nncf")
+RUST_KERNEL_ENGINES = ("int4-matmul", "int4")
+
+
+def engine_label(name: str, kernels: dict) -> str:
+    """The engine's label, or what it ran instead where this CPU has no Rust kernels (no AVX-512 VNNI)."""
+    if name in RUST_KERNEL_ENGINES and not kernels:
+        return "ORT int4 (MLAS MatMulNBits: the Rust kernels need AVX-512 VNNI)"
+    return LABELS[name]
+
+
+def _label(e: dict, name: str) -> str:
+    return e[name].get("label", LABELS[name]) if name in e else LABELS[name]
 
 
 def peer_ratios(res: dict) -> list[str]:
@@ -536,12 +549,12 @@ def peer_ratios(res: dict) -> list[str]:
     if not peers or not ours:
         return []
     best = min(peers, key=lambda p: e[p]["stages"]["total"]["median"])
-    lines = ["", "| whole step: × faster than | " + " | ".join(LABELS[p] for p in peers) + " |",
+    lines = ["", "| whole step: × faster than | " + " | ".join(_label(e, p) for p in peers) + " |",
              "|---|" + "---|" * len(peers)]
     for n in ours:
         mine = e[n]["stages"]["total"]["median"]
-        lines.append(f"| {LABELS[n]} | " + " | ".join(f"{e[p]['stages']['total']['median'] / mine:.2f}×" for p in peers) + " |")
-    lines.append(f"\nThe fastest peer here: {LABELS[best]}, {e[best]['stages']['total']['median'] / 1e3:.2f} s a step.")
+        lines.append(f"| {_label(e, n)} | " + " | ".join(f"{e[p]['stages']['total']['median'] / mine:.2f}×" for p in peers) + " |")
+    lines.append(f"\nThe fastest peer here: {_label(e, best)}, {e[best]['stages']['total']['median'] / 1e3:.2f} s a step.")
     return lines
 
 
@@ -574,7 +587,7 @@ def report(machine: dict, results: list[dict], load_start: str, load_end: str) -
             f"{res['load_end']}; bandwidth {res['bandwidth_gbs']:.1f} GB/s copy, {res['read_bandwidth_gbs']:.1f} GB/s "
             f"read-only; peak RSS {res['peak_rss_gb']:.1f} GiB)",
             "",
-            "| stage | " + " | ".join(LABELS[n] for n in names) + " |",
+            "| stage | " + " | ".join(_label(e, n) for n in names) + " |",
             "|---|" + "---|" * len(names),
         ]
         for key in ("vision", "prefill", "decode_token", "decode", "sam2_encoder", "sam2_decoder_1x3", "sam2_decoder",
@@ -596,20 +609,20 @@ def report(machine: dict, results: list[dict], load_start: str, load_end: str) -
             rbound = wb / (res["read_bandwidth_gbs"] * 1e9) * 1e3
             tok = e[n]["stages"]["decode_token"]["median"]
             x = f"{tref['decode_token']['median'] / tok:.2f}×" if tref else "–"
-            lines.append(f"| {LABELS[n]} | {wb / 1e9:.3f} GB | {bound:.1f} | {tok:.1f} | {1e3 / tok:.1f} | "
+            lines.append(f"| {_label(e, n)} | {wb / 1e9:.3f} GB | {bound:.1f} | {tok:.1f} | {1e3 / tok:.1f} | "
                          f"{100 * bound / tok:.0f} % | {100 * rbound / tok:.0f} % | {x} |")
         swapped = {n: e[n].get("cpu_kernels") for n in names if e[n].get("cpu_kernels")}
         lines += ["", "Rust kernels: " + ("; ".join(
-            f"{LABELS[n]}: " + ", ".join(f"{g} " + " + ".join(f"{k} {op}" for op, k in ops.items()) for g, ops in v.items())
+            f"{_label(e, n)}: " + ", ".join(f"{g} " + " + ".join(f"{k} {op}" for op, k in ops.items()) for g, ops in v.items())
             for n, v in swapped.items()) or "not used (no AVX-512 VNNI here)")]
         if res["agreement"]:
             lines += ["", "| vs torch (warm-up round) | vision cosine | prefill logits cosine | top-1 agree | "
                       "[SEG] hidden cosine | mask IoU (min) |", "|---|---|---|---|---|---|"]
             for n, a in res["agreement"].items():
-                lines.append(f"| {LABELS[n]} | {a['vision_cosine']:.6f} | {a['prefill_logits_cosine']:.6f} | "
+                lines.append(f"| {_label(e, n)} | {a['vision_cosine']:.6f} | {a['prefill_logits_cosine']:.6f} | "
                              f"{a['top1_agree']:.2f} | {a['seg_hidden_cosine']:.6f} | {a['mask_iou_min']:.4f} |")
         for n, why in res.get("skipped", {}).items():
-            lines.append(f"\n{LABELS[n]}: skipped, {why}.")
+            lines.append(f"\n{_label(e, n)}: skipped, {why}.")
         lines += peer_ratios(res)
         v = verdicts(res)
         if v:
