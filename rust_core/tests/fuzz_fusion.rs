@@ -21,7 +21,7 @@ use fuzz_common::{
 use gondola_core::fusion::dbscan::{dbscan_clean, DbscanParams};
 use gondola_core::fusion::geometry::Workspace;
 use gondola_core::fusion::pipeline::{
-    backproject_all, classify_points, crop_mask, Fuser, FusionParams,
+    backproject_all, classify_points, crop_mask, FusedCloud, Fuser, FusionParams,
 };
 use gondola_core::fusion::robot::RobotModel;
 use gondola_core::fusion::sample::{policy_features, sample_indices};
@@ -914,16 +914,13 @@ fn views_whose_size_wraps_are_an_error() {
     assert!(matches!(r, Err(FusionError::Input { .. })), "{r:?}");
 }
 
-#[test]
-fn fuser_with_a_robot_and_a_fine_grid_is_not_out_of_memory() {
-    // 10^6 voxels per axis: the robot's coarse link cells would have been 250001^3 words
-    let ws = Workspace::new([-0.5; 3], [0.5; 3], -1.0).unwrap();
-    let params = FusionParams::new(ws, 1e-6, DbscanParams::new(0.02, 3, 0.3).unwrap(), 64).unwrap();
-    let id = [
-        1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1.,
-    ];
-    let robot = RobotModel::new(&[1], &id, &[0.1, 0.1, 0.1], &[true], &[0.0], &[1.0]).unwrap();
-    let mut fuser = Fuser::new(params, Some(robot), 1).unwrap();
+/// A 2x2 depth view 1 m above the origin looking down, fused with one robot link at `link_pose`.
+fn fuse_one_view_looking_down(
+    params: FusionParams,
+    robot: RobotModel,
+    link_pose: &[f64; 16],
+) -> Result<FusedCloud, FusionError> {
+    let mut fuser = Fuser::new(params, Some(robot), 1)?;
     let look_down = [
         1., 0., 0., 0., 0., -1., 0., 0., 0., 0., -1., 1., 0., 0., 0., 1.,
     ];
@@ -938,9 +935,20 @@ fn fuser_with_a_robot_and_a_fine_grid_is_not_out_of_memory() {
         &look_down,
         None,
         None,
-    )
-    .unwrap();
-    let cloud = fuser.fuse(&views, Some(&id), 0).unwrap();
+    )?;
+    fuser.fuse(&views, Some(link_pose), 0)
+}
+
+#[test]
+fn fuser_with_a_robot_and_a_fine_grid_is_not_out_of_memory() {
+    // 10^6 voxels per axis: the robot's coarse link cells would have been 250001^3 words
+    let ws = Workspace::new([-0.5; 3], [0.5; 3], -1.0).unwrap();
+    let params = FusionParams::new(ws, 1e-6, DbscanParams::new(0.02, 3, 0.3).unwrap(), 64).unwrap();
+    let id = [
+        1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1.,
+    ];
+    let robot = RobotModel::new(&[1], &id, &[0.1, 0.1, 0.1], &[true], &[0.0], &[1.0]).unwrap();
+    let cloud = fuse_one_view_looking_down(params, robot, &id).unwrap();
     assert_eq!(cloud.label, vec![1; cloud.label.len()]);
 }
 
@@ -1030,24 +1038,7 @@ fn a_robot_link_larger_than_the_workspace_covers_every_coarse_cell() {
     ];
     let robot =
         RobotModel::new(&[1], &id, &[1e299, 1e299, 1e299], &[false], &[0.0], &[1.0]).unwrap();
-    let mut fuser = Fuser::new(params, Some(robot), 1).unwrap();
-    let look_down = [
-        1., 0., 0., 0., 0., -1., 0., 0., 0., 0., -1., 1., 0., 0., 0., 1.,
-    ];
-    let depth = [1000u16; 4];
-    let views = Views::new(
-        1,
-        2,
-        2,
-        Depth::U16(&depth),
-        None,
-        &[20.0, 20.0, 0.5, 0.5],
-        &look_down,
-        None,
-        None,
-    )
-    .unwrap();
     // every point is inside the arm link: removed
-    let cloud = fuser.fuse(&views, Some(&id), 0).unwrap();
+    let cloud = fuse_one_view_looking_down(params, robot, &id).unwrap();
     assert_eq!((cloud.num_points, cloud.label.len()), (0, 0));
 }

@@ -140,20 +140,16 @@ pub fn product(sizes: &[usize]) -> Option<usize> {
     sizes.iter().try_fold(1usize, |p, s| p.checked_mul(*s))
 }
 
-/// SplitMix64 for array contents (proptest picks the seed).
-pub struct Fill(u64);
+/// Array contents from the crate's SplitMix64 (proptest picks the seed).
+pub struct Fill(gondola_core::fusion::sample::SplitMix64);
 
 impl Fill {
     pub fn new(seed: u64) -> Self {
-        Fill(seed)
+        Fill(gondola_core::fusion::sample::SplitMix64::new(seed))
     }
 
     pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
+        self.0.next_u64()
     }
 
     /// Uniform in [0, 1).
