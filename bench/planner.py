@@ -458,7 +458,6 @@ def worker(args) -> dict:
             "cold": runs[n][0].timings,
             "weight_bytes": weights[n],
             "cpu_kernels": kernels[n],
-            "label": engine_label(n, kernels[n]),
             "token_ms": [o.token_ms for o in timed],
         }
     agree = {}
@@ -538,7 +537,8 @@ def engine_label(name: str, kernels: dict) -> str:
 
 
 def _label(e: dict, name: str) -> str:
-    return e[name].get("label", LABELS[name]) if name in e else LABELS[name]
+    """`name`'s label in a result's engines `e` (an engine that did not run: its plain label)."""
+    return engine_label(name, e[name].get("cpu_kernels", {})) if name in e else LABELS[name]
 
 
 def peer_ratios(res: dict) -> list[str]:
