@@ -14,9 +14,9 @@
 mod fuzz_common;
 
 use fuzz_common::{
-    len_off, len_off_w, length, poison, poison_f32, poison_f64, poison_w, pose_fault, pose_fault_w,
-    product, real, real_w, runner, size, size_w, spoil_pose, variant, write_row, Fill, PoseFault,
-    Tally, HOSTILE_F64, HUGE_SIZES,
+    len_off, len_off_w, length, poison, poison_values, poison_w, pose_fault, pose_fault_w, product,
+    real, real_w, runner, size, size_w, spoil_pose, variant, write_row, Fill, PoseFault, Tally,
+    HOSTILE_F64, HUGE_SIZES,
 };
 use gondola_core::fusion::dbscan::{dbscan_clean, DbscanParams};
 use gondola_core::fusion::geometry::Workspace;
@@ -166,7 +166,7 @@ impl ViewKnobs {
                     }
                 })
                 .collect();
-            poison_f32(&mut d, &self.depth_poison);
+            poison_values(&mut d, &self.depth_poison);
             (None, d)
         } else {
             let d: Vec<u16> = (0..nd)
@@ -185,7 +185,7 @@ impl ViewKnobs {
                 let base = if self.f32_depth { 1.0 } else { 0.001 };
                 let mut s = vec![base; len];
                 if m == 2 {
-                    poison_f64(&mut s, &self.scale_poison);
+                    poison_values(&mut s, &self.scale_poison);
                 }
                 Some(s)
             }
@@ -198,7 +198,7 @@ impl ViewKnobs {
                 _ => (h as f64 - 1.0) / 2.0 + fill.f64_in(-1.0, 1.0),
             })
             .collect();
-        poison_f64(&mut intrinsics, &self.intr_poison);
+        poison_values(&mut intrinsics, &self.intr_poison);
         let np = length(product(&[k, 16]), self.off[3], &mut fill, 256);
         let mut poses: Vec<f64> = Vec::with_capacity(np);
         while poses.len() < np {
@@ -339,7 +339,7 @@ fn build_cloud(seed: u64, n: usize, bad: &[(usize, usize)], tail: usize) -> Vec<
             xyz.push((x + fill.f64_in(-0.03, 0.03)) as f32);
         }
     }
-    poison_f32(&mut xyz, bad);
+    poison_values(&mut xyz, bad);
     xyz.extend(std::iter::repeat_n(0.1f32, tail));
     xyz
 }
@@ -644,7 +644,7 @@ impl RobotKnobs {
             spoil_pose(&mut link_from_shape[16 * i..16 * i + 16], self.shape_fault);
         }
         let mut size = fill.f64s((3 * l).saturating_add_signed(self.off[2]), 0.02, 0.1);
-        poison_f64(&mut size, &self.size_poison);
+        poison_values(&mut size, &self.size_poison);
         let gripper = (0..l.saturating_add_signed(self.off[3]))
             .map(|_| fill.below(3) == 0)
             .collect();

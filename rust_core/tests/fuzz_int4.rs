@@ -17,8 +17,8 @@ mod fuzz_common;
 use std::cell::RefCell;
 
 use fuzz_common::{
-    len_off, len_off_w, length, poison, poison_f32, product, real, runner, size, size_w, variant,
-    write_row, Fill, Tally,
+    len_off, len_off_w, length, poison, poison_values, product, real, runner, size, size_w,
+    variant, write_row, Fill, Tally,
 };
 use gondola_core::int4::decode_layer::{
     decode_head, decode_layer, gemv, gemv_group, LayerCache, LayerDims, LayerWeights, Parallel,
@@ -85,7 +85,7 @@ impl WeightKnobs {
         let ns = length(product(&[n, blocks]), self.off_s, fill, 1 << 12);
         let packed = fill.bytes(nb);
         let mut scales = fill.f32s(ns, -0.05, 0.05);
-        poison_f32(&mut scales, &self.scale_poison);
+        poison_values(&mut scales, &self.scale_poison);
         WeightBufs {
             packed,
             scales,
@@ -103,7 +103,7 @@ impl WeightBufs {
 
 fn activations(fill: &mut Fill, n: usize, bad: &[(usize, usize)]) -> Vec<f32> {
     let mut a = fill.f32s(n, -2.0, 2.0);
-    poison_f32(&mut a, bad);
+    poison_values(&mut a, bad);
     a
 }
 
@@ -383,7 +383,7 @@ fn decode_layer_is_ok_or_an_error() {
                 .map(|(&n, &off)| fill.f32s(n.saturating_add_signed(off), 0.5, 1.5))
                 .collect();
             for (v, bad) in vecs.iter_mut().zip(&kn.poisons) {
-                poison_f32(v, bad);
+                poison_values(v, bad);
             }
             let half = kn.rope_head_dim / 2;
             let cos = fill.f32s(
@@ -509,7 +509,7 @@ fn decode_head_is_ok_or_an_error() {
                 };
                 let h = activations(&mut fill, hidden, &bad_h);
                 let mut norm = fill.f32s(hidden.saturating_add_signed(off_norm), 0.5, 1.5);
-                poison_f32(&mut norm, &bad_norm);
+                poison_values(&mut norm, &bad_norm);
                 let mut out_hidden = vec![0f32; hidden.saturating_add_signed(off_hidden)];
                 let mut logits = vec![0f32; vocab.saturating_add_signed(off_logits)];
                 let mut row = row.borrow_mut();

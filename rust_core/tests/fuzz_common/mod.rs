@@ -225,24 +225,27 @@ impl Fill {
     }
 }
 
-/// Puts the hostile values `poison` names into `v`.
-pub fn poison_f64(v: &mut [f64], poison: &[(usize, usize)]) {
-    if v.is_empty() {
-        return;
-    }
-    let n = v.len();
-    for &(i, h) in poison {
-        v[i % n] = HOSTILE_F64[h % HOSTILE_F64.len()];
-    }
+/// Floats with a table of hostile values.
+pub trait Hostile: Copy + 'static {
+    const TABLE: &'static [Self];
 }
 
-pub fn poison_f32(v: &mut [f32], poison: &[(usize, usize)]) {
+impl Hostile for f64 {
+    const TABLE: &'static [f64] = &HOSTILE_F64;
+}
+
+impl Hostile for f32 {
+    const TABLE: &'static [f32] = &HOSTILE_F32;
+}
+
+/// Puts the hostile values `poison` names into `v`.
+pub fn poison_values<T: Hostile>(v: &mut [T], poison: &[(usize, usize)]) {
     if v.is_empty() {
         return;
     }
     let n = v.len();
     for &(i, h) in poison {
-        v[i % n] = HOSTILE_F32[h % HOSTILE_F32.len()];
+        v[i % n] = T::TABLE[h % T::TABLE.len()];
     }
 }
 
