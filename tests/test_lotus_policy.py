@@ -72,6 +72,30 @@ def test_predict_matches_torch_and_is_well_formed(bundle):
     assert set(policy.last_timings_ms) == {"prepare", "indices", "graph", "decode", "total"}
 
 
+def test_floor_raises_only_the_poses_below_it_and_the_envelope_accepts_them(bundle):
+    from gondola_rt.loop.safety import EnvelopeLimits, SafetyEnvelope
+
+    path, _ = bundle
+    cloud = _cloud(900, seed=0)
+    free = LotusPolicy(path, seed=3).predict("push down", cloud).poses
+    # a floor between the lowest and the highest predicted z, at a height float32 rounds below
+    z = free[:, 2].astype(np.float64)
+    floor = float(np.float32((z.min() + z.max()) / 2)) + 1e-9
+    env = SafetyEnvelope(EnvelopeLimits((-5, -5, -5), (5, 5, 5), table_height=0.0, min_clearance=floor,
+                                        tcp_speed=1, tcp_accel=1, max_step=10))
+    assert env.floor == pytest.approx(floor)
+    clamped = LotusPolicy(path, seed=3, floor=env.floor).predict("push down", cloud).poses
+    low = z < floor
+    assert low.any() and (~low).any(), z
+    np.testing.assert_array_equal(clamped[~low], free[~low])  # untouched above the floor
+    np.testing.assert_array_equal(clamped[low][:, [0, 1, 3, 4, 5, 6, 7, 8]], free[low][:, [0, 1, 3, 4, 5, 6, 7, 8]])
+    assert (clamped[low, 2] >= floor).all() and (clamped[low, 2] - floor < 1e-6).all()
+    for pose in clamped:
+        assert env.check(pose[:7].astype(np.float64)).ok
+    with pytest.raises(ValueError, match="floor: expected a finite height"):
+        LotusPolicy(path, floor=float("nan"))
+
+
 def test_seeded_orders_are_reproducible_and_vary(bundle):
     path, _ = bundle
     cloud = _cloud(800, seed=2)

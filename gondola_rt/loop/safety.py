@@ -141,6 +141,11 @@ class SafetyEnvelope:
         kw.update(overrides)
         return cls(EnvelopeLimits(**kw))
 
+    @property
+    def floor(self) -> float:
+        """The lowest TCP z a target may have: the table top plus the clearance."""
+        return self.limits.table_height + self.limits.min_clearance
+
     def check(
         self,
         target_pose: ArrayLike,
@@ -179,7 +184,7 @@ class SafetyEnvelope:
         ]
         if bad:
             return Verdict(False, f"target {_fmt(xyz)} outside the workspace box (margin {lim.margin} m): " + "; ".join(bad), "workspace")
-        floor = lim.table_height + lim.min_clearance
+        floor = self.floor
         if xyz[2] < floor:
             return Verdict(
                 False,

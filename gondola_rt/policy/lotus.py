@@ -16,6 +16,7 @@ poses ran.
 from __future__ import annotations
 
 import json
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -254,16 +255,27 @@ def policy_input(cloud: Any, *, max_points: int, seed: int = 0, table_height: fl
 class LotusPolicy:
     """`Policy` over the bundle's `policy` graph. `orders`: the serialisation order per stage
     (0 z, 1 z-trans, 2 hilbert, 3 hilbert-trans), or None to draw them i.i.d. uniform per call from
-    `numpy.random.default_rng(seed)` as the original's randperms do."""
+    `numpy.random.default_rng(seed)` as the original's randperms do. `floor`: the lowest TCP z the
+    loop's safety envelope accepts (`SafetyEnvelope.floor`); a predicted z below it is raised to
+    it, as the geometric policy raises its own poses. Without it only the decoding's table + 5 mm
+    applies (3D-LOTUS++'s), and a grasp the network puts a few mm under the envelope's floor is
+    refused on every call of an unchanged scene."""
 
     def __init__(self, bundle: str | Path, *, table_height: float = 0.0, seed: int = 0,
                  orders: Sequence[int] | None = None, strict_grounding: bool = True, num_threads: int | None = None,
-                 providers: Sequence[str] | None = None, fallback: GeometricPolicy | None = None) -> None:
+                 providers: Sequence[str] | None = None, fallback: GeometricPolicy | None = None,
+                 floor: float | None = None) -> None:
         import onnxruntime as ort
 
         self.bundle = PolicyBundle.read(bundle)
         self.spec = self.bundle.spec
         self.table_height = float(table_height)
+        if floor is not None and not math.isfinite(floor):
+            raise PolicyError(f"floor: expected a finite height in metres, got {floor}")
+        self.floor: np.float32 | None = None
+        if floor is not None:  # the float32 poses must not round below the envelope's float64 floor
+            f = np.float32(floor)
+            self.floor = f if float(f) >= floor else np.nextafter(f, np.float32(np.inf))
         self.seed = int(seed)
         self.strict_grounding = strict_grounding
         if orders is not None:
@@ -358,6 +370,8 @@ class LotusPolicy:
         outputs = self.session.run(list(OUTPUT_NAMES), feeds)
         t3 = time.perf_counter()
         dec = decode(outputs, coord, inp.centroid, inp.table_height, self.spec)
+        if self.floor is not None:
+            dec["poses"][:, 2] = np.maximum(dec["poses"][:, 2], self.floor)
         t4 = time.perf_counter()
         self.last_decoded = dec | {"orders": np.asarray(orders)}
         self.last_timings_ms = {"prepare": (t1 - t0) * 1e3, "indices": (t2 - t1) * 1e3, "graph": (t3 - t2) * 1e3,

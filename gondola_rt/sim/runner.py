@@ -127,7 +127,7 @@ class SimContext:
 
             choice = choose_providers(device) if device else None
             self.lotus_policy = LotusPolicy(policy, table_height=self.cell.table_height,
-                                            num_threads=fusion_threads or None,
+                                            floor=self.envelope.floor, num_threads=fusion_threads or None,
                                             providers=choice.providers if choice else None)
             got = self.lotus_policy.session.get_providers()
             if choice is not None:
