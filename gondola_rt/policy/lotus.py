@@ -267,15 +267,15 @@ class LotusPolicy:
                  floor: float | None = None) -> None:
         import onnxruntime as ort
 
+        self.floor: np.float32 | None = None
+        if floor is not None:
+            if not math.isfinite(floor):
+                raise PolicyError(f"floor: expected a finite height in metres, got {floor}")
+            f = np.float32(floor)  # the float32 poses must not round below the envelope's float64 floor
+            self.floor = f if float(f) >= floor else np.nextafter(f, np.float32(np.inf))
         self.bundle = PolicyBundle.read(bundle)
         self.spec = self.bundle.spec
         self.table_height = float(table_height)
-        if floor is not None and not math.isfinite(floor):
-            raise PolicyError(f"floor: expected a finite height in metres, got {floor}")
-        self.floor: np.float32 | None = None
-        if floor is not None:  # the float32 poses must not round below the envelope's float64 floor
-            f = np.float32(floor)
-            self.floor = f if float(f) >= floor else np.nextafter(f, np.float32(np.inf))
         self.seed = int(seed)
         self.strict_grounding = strict_grounding
         if orders is not None:
