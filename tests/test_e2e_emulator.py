@@ -123,20 +123,23 @@ def test_an_l1_task_completes_with_the_arm_driven_through_ur_rtde(emu, gripper, 
 
 
 def test_a_protective_stop_mid_run_ends_in_a_safe_stop(emu, gripper, tmp_path, capsys):
+    run_over = threading.Event()  # a run that ends early must not leave the poller to a later test
+
     def inject_on_the_second_move():
-        deadline = time.monotonic() + 30.0
-        while time.monotonic() < deadline:
+        while not run_over.wait(0.02):
             if sum(c["name"] == "MOVEL" for c in _commands(emu)) >= 2:
                 emu.inject("protective_stop", at_fraction=0.5)
                 return
-            time.sleep(0.02)
 
     injector = threading.Thread(target=inject_on_the_second_move, daemon=True)
     injector.start()
     t0 = time.monotonic()
-    rc = main(_argv(gripper, "--record", str(tmp_path)))
+    try:
+        rc = main(_argv(gripper, "--record", str(tmp_path)))
+    finally:
+        run_over.set()
+        injector.join(1.0)
     assert time.monotonic() - t0 < 30.0
-    injector.join(1.0)
     out = capsys.readouterr().out
     assert rc == 1, out
     assert "SAFE STOP: step 0: pose 1: the arm did not complete the move (protective stop during the move" in out

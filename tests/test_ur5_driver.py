@@ -170,8 +170,11 @@ def test_move_reaches_the_target_with_the_cell_limits_and_the_watchdog(make_arm,
     assert np.linalg.norm(got[:3] - target[:3]) < 0.003
     assert kin.quat_angle(kin.quat_from_rotvec(got[3:]), target[3:]) < 0.01
     cmds = _commands(emu)
-    assert [c["name"] for c in cmds] == ["SET_TCP", "SET_WATCHDOG", "MOVEL"]
+    # the watchdog is strict while the arm moves and slower once it stands still
+    assert [c["name"] for c in cmds] == ["SET_TCP", "SET_WATCHDOG", "MOVEL", "SET_WATCHDOG"]
     assert cmds[1]["args"]["min_frequency"] == pytest.approx(10.0)
+    assert cmds[3]["args"]["min_frequency"] == pytest.approx(2.0)
+    assert emu.state()["watchdog"]["min_frequency"] == pytest.approx(2.0)
     mv = cmds[2]["args"]
     assert mv["speed"] == pytest.approx(cell.limits.tcp_speed) and mv["acceleration"] == pytest.approx(cell.limits.tcp_accel)
     assert mv["async"] is True
@@ -186,9 +189,21 @@ def test_move_reaches_the_target_with_the_cell_limits_and_the_watchdog(make_arm,
     kicks = [p for p in emu.log()["packets"] if p["values"] == {"input_int_register_0": 0}]
     assert len(kicks) - n0 >= 5, "the keep-alive kicks the armed watchdog between moves"
     assert emu.state()["program_running"], "the watchdog did not fire"
-    # a second move and back
+    # a second move: strict again for its duration, then slow
     assert arm.move_to(_target(arm, dz=0.05)), arm.last_error
-    assert _names(emu).count("SET_WATCHDOG") == 1
+    rates = [c["args"]["min_frequency"] for c in _commands(emu) if c["name"] == "SET_WATCHDOG"]
+    assert rates == pytest.approx([10.0, 2.0, 10.0, 2.0])
+    assert _names(emu)[-3:] == ["SET_WATCHDOG", "MOVEL", "SET_WATCHDOG"]
+
+
+def test_a_busy_process_between_moves_does_not_end_the_script(make_arm, emu):
+    """Between moves the arm stands still and the process does its heavy work (cameras, planning):
+    kicks that pause for longer than a move's 1/watchdog_hz leave the script running."""
+    arm = make_arm()
+    assert arm.move_to(_target(arm, dx=0.04)), arm.last_error
+    arm._worker.call("hold", time.sleep, 0.3, timeout=2.0)  # no kick for 0.3 s, three times 1/10 Hz
+    assert emu.state()["program_running"], [e for e in emu.log()["events"] if e["event"] == "watchdog"]
+    assert arm.move_to(_target(arm, dx=-0.04)), arm.last_error
 
 
 def test_a_target_outside_the_envelope_is_refused_before_any_packet(make_arm, emu, cell):

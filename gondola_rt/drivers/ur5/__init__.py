@@ -21,10 +21,12 @@ What it does, in order:
   watchdog and reads the safety mode, safety status bits, robot status, runtime state,
   `isProtectiveStopped`/`isEmergencyStopped`, the connection and the freshness of the state
   stream, until the async operation ends and the TCP is within `goal_tolerance` of the target.
-* **Watchdog**: armed (`setWatchdog(watchdog_hz)`) when the first motion is sent, i.e. when a plan
-  starts running, and kicked from then on — every cycle during a move, by a keep-alive between
-  moves — until `close()`. If this process hangs, dies or loses the network for longer than
-  1/watchdog_hz, the controller stops the program and the arm.
+* **Watchdog**: armed when the first motion is sent, i.e. when a plan starts running, and kicked
+  from then on — every cycle during a move, by a keep-alive between moves — until `close()`. It is
+  set to `watchdog_hz` (10 Hz) before each moveL and to `idle_watchdog_hz` (2 Hz) once the arm
+  stands still, where the cameras and the planner can hold this process for longer than 0.1 s.
+  If this process hangs, dies or loses the network for longer than 1/watchdog_hz during a move,
+  the controller stops the program and the arm.
 * **Stops**: a protective or emergency stop, a dropped connection, a stale state stream, a
   controller-side script error or a timeout make the move return False, record why in `last_error`
   and `fault` (with the safety status), and end the control script; later moves return False until

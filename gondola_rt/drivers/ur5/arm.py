@@ -36,6 +36,7 @@ class UR5Arm(MotionMixin, RecoveryMixin):
         connect: bool = True,
         frequency: float = -1.0,
         watchdog_hz: float = 10.0,
+        idle_watchdog_hz: float = 2.0,
         cycle_s: float = 0.008,
         goal_tolerance: float = 0.005,
         angle_tolerance: float = 0.02,
@@ -52,6 +53,9 @@ class UR5Arm(MotionMixin, RecoveryMixin):
         self.dry_run = bool(dry_run)
         self.frequency = float(frequency)
         self.watchdog_hz = float(watchdog_hz)
+        # between moves (perception, planning, the gripper) the arm stands still: a slower watchdog
+        # there keeps a busy process from ending the script, and a dead one is still caught
+        self.idle_watchdog_hz = min(float(idle_watchdog_hz), self.watchdog_hz)
         self.cycle_s = float(cycle_s)
         self.goal_tolerance = float(goal_tolerance)
         self.angle_tolerance = float(angle_tolerance)
@@ -80,7 +84,7 @@ class UR5Arm(MotionMixin, RecoveryMixin):
         self._receive: Any = None
         self._zombies: list[Any] = []  # interfaces a stuck call may still use: never destroyed
         self._lost = False
-        self._watchdog_armed = False
+        self._watchdog_hz_now = 0.0  # the rate the controller's watchdog is set to; 0: not armed
         self._last_kick = 0.0
         self._kick_period = 1.0 / (4.0 * self.watchdog_hz) if self.watchdog_hz > 0 else math.inf
         self._last_ts: float | None = None
@@ -149,7 +153,7 @@ class UR5Arm(MotionMixin, RecoveryMixin):
             self._control = rtde_control.RTDEControlInterface(self.host, self.frequency)
         except Exception as e:
             raise URConnectionError(f"RTDEControlInterface({self.host}) failed: {e}") from e
-        self._watchdog_armed = False
+        self._watchdog_hz_now = 0.0
         if not self._call("setTcp", self._control.setTcp, self.tcp_offset):
             raise URConnectionError(f"setTcp({self.tcp_offset}) was refused by the controller: {self._status().describe()}")
         self._wait_new_state()
@@ -188,8 +192,9 @@ class UR5Arm(MotionMixin, RecoveryMixin):
 
     def _keepalive(self) -> None:
         """Worker idle hook: kick the armed watchdog between moves."""
-        if (self._watchdog_armed and self._control is not None and not self._lost and self.fault is None
-                and time.monotonic() - self._last_kick >= self._kick_period):
+        # half the period: a status kick just before an idle tick would otherwise double the gap
+        if (self._watchdog_hz_now > 0 and self._control is not None and not self._lost and self.fault is None
+                and time.monotonic() - self._last_kick >= 0.5 * self._kick_period):
             self._control.kickWatchdog()
             self._last_kick = time.monotonic()
 
@@ -333,7 +338,7 @@ class UR5Arm(MotionMixin, RecoveryMixin):
             elif self.dry_run:
                 self._send("stopScript")
         finally:
-            self._watchdog_armed = False
+            self._watchdog_hz_now = 0.0
             lost = self._lost and not self.dry_run
             self._disconnect_interfaces()
             if lost:

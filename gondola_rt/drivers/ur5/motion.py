@@ -80,11 +80,8 @@ class MotionMixin:
             if st.stopped_by_safety or not st.connected or not st.fresh or not st.program_running:
                 return self._stopped(self._settle(st), "before the move")
             return self._fail(f"not moving: the robot is not ready (robot mode {st.robot_mode_name})", st, fault=True)
-        if not self._watchdog_armed and self.watchdog_hz > 0:
-            if not self._send("setWatchdog", self.watchdog_hz):
-                return self._stopped(self._settle(self._status()), "when the watchdog was set")
-            self._watchdog_armed = True
-            self._last_kick = time.monotonic()
+        if not self._set_watchdog(self.watchdog_hz):
+            return self._stopped(self._settle(self._status()), "when the watchdog was set")
         op0 = st.async_op_id
         current = self.ur_tcp_pose()
         dist = float(np.linalg.norm(np.asarray(target[:3]) - current[:3]))
@@ -109,11 +106,24 @@ class MotionMixin:
                 self._safe_stop("move timed out")
                 return self._fail(f"the move did not finish within {budget:.1f} s; stopped", st, fault=True)
             time.sleep(max(0.0, self.cycle_s - (time.monotonic() - t_cycle)))
+        if not self._set_watchdog(self.idle_watchdog_hz):  # the arm is still: a missed kick is no danger
+            log.warning("UR5 %s: setWatchdog(%g) after the move was refused; it stays at %g Hz", self.host,
+                        self.idle_watchdog_hz, self._watchdog_hz_now)
         reached = self.ur_tcp_pose()
         err = float(np.linalg.norm(reached[:3] - np.asarray(target[:3])))
         aerr = kin.quat_angle(kin.quat_from_rotvec(reached[3:]), kin.quat_from_rotvec(target[3:]))
         if err > self.goal_tolerance or aerr > self.angle_tolerance:
             return self._fail(f"the move ended {1000 * err:.1f} mm / {math.degrees(aerr):.1f} deg from the target", st)
+        return True
+
+    def _set_watchdog(self, hz: float) -> bool:
+        """Set the controller's RTDE watchdog to hz (<= 0: leave it) unless it is there already."""
+        if hz <= 0 or hz == self._watchdog_hz_now:
+            return True
+        if not self._send("setWatchdog", hz):
+            return False
+        self._watchdog_hz_now = hz
+        self._last_kick = time.monotonic()
         return True
 
     def _settle(self, st: URStatus, timeout: float = 0.5) -> URStatus:

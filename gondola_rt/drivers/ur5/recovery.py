@@ -26,7 +26,7 @@ class RecoveryMixin:
             self._call("stopScript", self._control.stopScript, timeout=3.0)
         except Exception as e:
             log.warning("UR5 %s: stopScript failed: %s", self.host, e)
-        self._watchdog_armed = False
+        self._watchdog_hz_now = 0.0
 
     def _dashboard_stop(self) -> None:
         """Best effort after a lost RTDE connection: `stop` on a fresh dashboard socket."""
@@ -95,7 +95,7 @@ class RecoveryMixin:
         on Ctrl-C and on errors too. The watchdog is armed first (at `watchdog_hz`: a recorder's
         camera work can hold this process for longer than a move's 1/watchdog_hz), so a hung or
         dead process makes the controller stop the program, which ends free-drive. Moves are
-        refused meanwhile; afterwards the watchdog is back at the driver's rate."""
+        refused meanwhile; afterwards the watchdog is at the driver's rate between moves."""
         if self.dry_run:
             raise URError("teach mode needs a live connection: not in a dry run")
         if self.fault is not None or self._control is None:
@@ -105,11 +105,8 @@ class RecoveryMixin:
         if not st.ok:
             raise URError(f"cannot enter teach mode: the robot is not ready [{st.describe()}]")
         hz = min(float(watchdog_hz), self.watchdog_hz) if self.watchdog_hz > 0 else float(watchdog_hz)
-        if hz > 0:
-            if not self._send("setWatchdog", hz):
-                raise URError(f"setWatchdog({hz:g}) was refused [{self._status().describe()}]")
-            self._watchdog_armed = True
-            self._last_kick = time.monotonic()
+        if hz > 0 and not self._set_watchdog(hz):
+            raise URError(f"setWatchdog({hz:g}) was refused [{self._status().describe()}]")
         self._teaching = True
         try:
             if not self._send("teachMode"):
@@ -118,11 +115,12 @@ class RecoveryMixin:
             yield self
         finally:
             self._end_teach_mode()
-            if hz > 0 and self.watchdog_hz > 0 and self.fault is None:
+            if hz > 0 and self.idle_watchdog_hz > 0 and self.fault is None:
                 try:
-                    self._send("setWatchdog", self.watchdog_hz)
+                    self._set_watchdog(self.idle_watchdog_hz)
                 except Exception as e:
-                    log.warning("UR5 %s: setting the watchdog back to %g Hz failed: %s", self.host, self.watchdog_hz, e)
+                    log.warning("UR5 %s: setting the watchdog back to %g Hz failed: %s", self.host,
+                                self.idle_watchdog_hz, e)
 
     def _end_teach_mode(self) -> None:
         """endTeachMode(); when that fails, end the control script (which ends free-drive); when
@@ -209,7 +207,7 @@ class RecoveryMixin:
             if not self._call("setTcp", self._control.setTcp, self.tcp_offset):
                 raise URRecoveryError("setTcp after the re-upload was refused")
             self._wait_new_state()
-        self._watchdog_armed = False
+        self._watchdog_hz_now = 0.0
         self.fault, self.last_error = None, None
         st = self._status()
         log.info("UR5 %s: recovered: %s", self.host, st.describe())
