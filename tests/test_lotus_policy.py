@@ -96,6 +96,48 @@ def test_floor_raises_only_the_poses_below_it_and_the_envelope_accepts_them(bund
         LotusPolicy(path, floor=float("nan"))
 
 
+def test_reached_drops_the_leading_poses_the_arm_already_holds(bundle):
+    path, _ = bundle
+    cloud = _cloud(900, seed=0)
+    orders = [0, 1, 2, 3, 0]
+    p = LotusPolicy(path, orders=orders, reached=0.02)
+    first = p.predict("push down", cloud).poses
+    assert len(first) == 5  # nothing executed yet: nothing to compare with
+    for held in range(3):  # the arm stands at pose `held` of that prediction
+        p.reset()
+        p.predict("push down", cloud)
+        p.on_executed(held + 1, False)
+        again = p.predict("push down", cloud).poses
+        k = 5 - len(again)
+        np.testing.assert_array_equal(again, first[k:])  # the same prediction, its head cut
+        at = first[held]
+        for pose in first[:k]:  # every dropped pose: where the arm is, same gripper, no stop
+            assert np.linalg.norm(pose[:3] - at[:3]) <= 0.02 and (pose[7] >= 0.5) == (at[7] >= 0.5) and pose[8] < 0.5
+        nxt = again[0]
+        assert len(again) == 1 or np.linalg.norm(nxt[:3] - at[:3]) > 0.02 or (nxt[7] >= 0.5) != (at[7] >= 0.5) \
+            or nxt[8] >= 0.5
+    np.testing.assert_array_equal(LotusPolicy(path, orders=orders).predict("push down", cloud).poses, first)
+    with pytest.raises(ValueError, match="reached: expected a positive distance"):
+        LotusPolicy(path, reached=0.0)
+
+    # the rule on hand-built poses: the arm holds [0.5, 0, 0.2], gripper open
+    def pose(x, y, z, open_=1.0, stop=0.0):
+        return [x, y, z, 0.0, 0.0, 0.0, 1.0, open_, stop]
+
+    p._last_poses = np.array([pose(0.5, 0.0, 0.2)], np.float32)
+    p.on_executed(1, False)
+    far = pose(0.5, 0.0, 0.05)
+    cases = {
+        "two within 2 cm, then a move": ([pose(0.51, 0.0, 0.2), pose(0.5, 0.015, 0.2), far], 2),
+        "already a move": ([far, pose(0.5, 0.0, 0.2)], 0),
+        "same place, the gripper closes": ([pose(0.5, 0.0, 0.2, open_=0.0), far], 0),
+        "same place, a stop": ([pose(0.5, 0.0, 0.2, stop=1.0), far], 0),
+        "every pose where it is: the last is kept": ([pose(0.5, 0.0, 0.2)] * 5, 4),
+    }
+    for name, (poses, k) in cases.items():
+        assert p._first_move(np.array(poses, np.float32)) == k, name
+
+
 def test_seeded_orders_are_reproducible_and_vary(bundle):
     path, _ = bundle
     cloud = _cloud(800, seed=2)

@@ -252,6 +252,9 @@ def policy_input(cloud: Any, *, max_points: int, seed: int = 0, table_height: fl
     return PolicyInput(feat, label.astype(np.int64), centroid, table, sampled)
 
 
+REACHED_M = 0.02  # LotusPolicy's `reached`: two 1 cm position bins, the spread of one pose between calls
+
+
 class LotusPolicy:
     """`Policy` over the bundle's `policy` graph. `orders`: the serialisation order per stage
     (0 z, 1 z-trans, 2 hilbert, 3 hilbert-trans), or None to draw them i.i.d. uniform per call from
@@ -259,13 +262,21 @@ class LotusPolicy:
     loop's safety envelope accepts (`SafetyEnvelope.floor`); a predicted z below it is raised to
     it, as the geometric policy raises its own poses. Without it only the decoding's table + 5 mm
     applies (3D-LOTUS++'s), and a grasp the network puts a few mm under the envelope's floor is
-    refused on every call of an unchanged scene."""
+    refused on every call of an unchanged scene. `reached`: leading predicted poses within this
+    distance (metres) of the last executed pose, with the same gripper state and no stop, are
+    dropped (at least one pose is kept). The network is stateless: standing at a primitive's first
+    pose it predicts that pose again, and at AC=1 the loop would execute that null move on every
+    call. Two position bins by default; None keeps every pose."""
 
     def __init__(self, bundle: str | Path, *, table_height: float = 0.0, seed: int = 0,
                  orders: Sequence[int] | None = None, strict_grounding: bool = True, num_threads: int | None = None,
                  providers: Sequence[str] | None = None, fallback: GeometricPolicy | None = None,
-                 floor: float | None = None) -> None:
+                 floor: float | None = None, reached: float | None = REACHED_M) -> None:
         import onnxruntime as ort
+
+        if reached is not None and not (math.isfinite(reached) and reached > 0):
+            raise PolicyError(f"reached: expected a positive distance in metres or None, got {reached}")
+        self.reached = None if reached is None else float(reached)
 
         self.floor: np.float32 | None = None
         if floor is not None:
@@ -317,6 +328,7 @@ class LotusPolicy:
     def reset(self) -> None:
         self._rng = np.random.default_rng(self.seed)
         self._last_pose: NDArray[np.float64] | None = None  # last executed [x y z qx qy qz qw]
+        self._last_open: bool | None = None  # the gripper state of the last executed pose
         self._last_poses: NDArray[np.float32] | None = None  # the last prediction
         self._from_fallback = False
         self.fallback.reset()
@@ -326,9 +338,20 @@ class LotusPolicy:
 
     def on_executed(self, num_executed: int, completed: bool) -> None:
         if num_executed > 0 and self._last_poses is not None:
-            self._last_pose = self._last_poses[min(num_executed, len(self._last_poses)) - 1, :7].astype(np.float64)
+            row = self._last_poses[min(num_executed, len(self._last_poses)) - 1]
+            self._last_pose, self._last_open = row[:7].astype(np.float64), bool(row[7] >= 0.5)
         if self._from_fallback:
             self.fallback.on_executed(num_executed, completed)
+
+    def _first_move(self, poses: NDArray[np.float32]) -> int:
+        """Index of the first pose that is not the last executed one (see `reached`)."""
+        assert self._last_pose is not None and self.reached is not None
+        near = np.linalg.norm(poses[:, :3].astype(np.float64) - self._last_pose[:3], axis=1) <= self.reached
+        same = near & ((poses[:, 7] >= 0.5) == self._last_open) & (poses[:, 8] < 0.5)
+        k = 0
+        while k < len(poses) - 1 and same[k]:
+            k += 1
+        return k
 
     # -- Policy -----------------------------------------------------------------------------------
     def prepare(self, cloud: Any) -> PolicyInput:
@@ -372,6 +395,8 @@ class LotusPolicy:
         dec = decode(outputs, coord, inp.centroid, inp.table_height, self.spec)
         if self.floor is not None:
             dec["poses"][:, 2] = np.maximum(dec["poses"][:, 2], self.floor)
+        if self.reached is not None and self._last_pose is not None:
+            dec["poses"] = dec["poses"][self._first_move(dec["poses"]):]
         t4 = time.perf_counter()
         self.last_decoded = dec | {"orders": np.asarray(orders)}
         self.last_timings_ms = {"prepare": (t1 - t0) * 1e3, "indices": (t2 - t1) * 1e3, "graph": (t3 - t2) * 1e3,
