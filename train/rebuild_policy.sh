@@ -9,7 +9,11 @@
 # models/lotus-nano (and update its PROVENANCE.md) once its metrics are checked.
 # Env: PYTHON (default .venv/bin/python), GONDOLA_RT (default .venv/bin/gondola-rt), EPISODES (online
 # episodes per task, default 20), MINUTES (training time limit, default 38), QUANT (fp32 or int8,
-# default fp32). About 1.5 h on 2 CPU cores: data 10 min, training 32-38 min, online (AC=1 and 5) 30-40 min.
+# default fp32), SEED (training seed, default 2: the shipped run's). The seed moves the online
+# results a lot (seeds 0, 1, 2 of this recipe: 38, 14, 46 of 60 validation episodes at AC=1, 40, 43,
+# 53 at AC=5), so step 5 runs the validation scenes online first: compare a new run there, never on
+# the test seeds, before it replaces the shipped bundle.
+# About 1.6 h on 2 CPU cores: data 10 min, training 32-38 min, online (validation, then test) 40-50 min.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 WORK=${1:-results/lotus-nano}
@@ -18,6 +22,7 @@ RT=${GONDOLA_RT:-.venv/bin/gondola-rt}
 EPISODES=${EPISODES:-20}
 MINUTES=${MINUTES:-38}
 QUANT=${QUANT:-fp32}
+SEED=${SEED:-2}
 L1=pick_cube+0,push_button+0,put_cube_in_bowl+0,stack_blocks+0,open_drawer+0,slide_block+0
 mkdir -p "$WORK"
 export OMP_NUM_THREADS=1
@@ -36,7 +41,7 @@ export OMP_NUM_THREADS=1
 RESUME=()
 [[ -f "$WORK/run/last.pt" ]] && RESUME=(--resume)
 "$PY" train/train_policy.py --train "$WORK/train.npz" --val "$WORK/val.npz" --out "$WORK/run" --preset nano \
-    --epochs 5 --accum 8 --lr 1e-3 --rot-deg 20 --seed 0 --threads 1 --max-minutes "$MINUTES" "${RESUME[@]}"
+    --epochs 5 --accum 8 --lr 1e-3 --rot-deg 20 --seed "$SEED" --threads 1 --max-minutes "$MINUTES" "${RESUME[@]}"
 
 # 4. export the best epoch (by validation position error) as a policy-only bundle
 rm -rf "$WORK/bundle"
@@ -44,10 +49,14 @@ E="$WORK/run/export"
 "$PY" export/lotus/export_policy.py --policy "$E/model.pt" --policy-config "$E/config.yaml" \
     --text "$E/policy_text.npz" --out "$WORK/bundle" --quant "$QUANT" --threads 1
 
-# 5. online: level 1 in the stand-in on unseen seeds 1000.. (training uses 0..15, validation 5000..),
-# the learned policy and the geometric one on the same scenes, the oracle planner for both
+# 5. online, the oracle planner: first the validation scenes (seeds 5000.., 10 per task), where runs
+# are compared; then unseen test seeds 1000.. (training uses 0..15), the learned policy and the
+# geometric one on the same scenes
+"$RT" --sim --cell gembench4 --level 1 --episodes 10 --seed 5000 --ac 1,5 --planner oracle \
+    --policy "$WORK/bundle" --jobs 1 --out "$WORK/online_lotus_val.json" --overwrite
 "$RT" --sim --cell gembench4 --level 1 --episodes "$EPISODES" --seed 1000 --ac 1,5 --planner oracle \
     --policy "$WORK/bundle" --jobs 1 --out "$WORK/online_lotus.json" --overwrite
 "$RT" --sim --cell gembench4 --level 1 --episodes "$EPISODES" --seed 1000 --ac 1,5 --planner oracle \
     --policy geometric --jobs 1 --out "$WORK/online_geometric.json" --overwrite
-echo "rebuilt: $WORK/bundle (training: $WORK/run/summary.json; online: $WORK/online_lotus.json vs $WORK/online_geometric.json)"
+echo "rebuilt: $WORK/bundle (training: $WORK/run/summary.json; online: $WORK/online_lotus_val.json on validation," \
+    "$WORK/online_lotus.json vs $WORK/online_geometric.json on test)"
