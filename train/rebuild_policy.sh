@@ -10,9 +10,9 @@
 # Env: PYTHON (default .venv/bin/python), GONDOLA_RT (default .venv/bin/gondola-rt), EPISODES (online
 # episodes per task, default 20), MINUTES (training time limit, default 38), QUANT (fp32 or int8,
 # default fp32), SEED (training seed, default 2: the shipped run's). The seed moves the online
-# results a lot (seeds 0, 1, 2 of this recipe: 38, 14, 46 of 60 validation episodes at AC=1, 40, 43,
-# 53 at AC=5), so step 5 runs the validation scenes online first: compare a new run there, never on
-# the test seeds, before it replaces the shipped bundle.
+# results a lot (the seed table in models/lotus-nano/PROVENANCE.md), so step 5 runs the validation
+# scenes online first: compare a new run there, never on the test seeds, before it replaces the
+# shipped bundle.
 # About 1.6 h on 2 CPU cores: data 10 min, training 32-38 min, online (validation, then test) 40-50 min.
 set -euo pipefail
 cd "$(dirname "$0")/.."
