@@ -142,26 +142,50 @@ def indices_for(coord: np.ndarray, cfg: LotusConfig, orders) -> dict:
     return {k: torch.as_tensor(np.asarray(idx[k])) for k in index_names(cfg.ptv3.num_stages)}
 
 
-def losses(outputs, coord: torch.Tensor, rel: torch.Tensor, ebins: torch.Tensor, pose: torch.Tensor,
-           valid: torch.Tensor, cfg: LotusConfig, heatmap: str = "plain") -> dict[str, torch.Tensor]:
-    pos, rot, open_l, stop_l = outputs
+HEATMAPS = ("plain", "dist", "grounded")
+
+
+def position_target(coord: torch.Tensor, rel: torch.Tensor, num_bins: int, cfg: LotusConfig, heatmap: str = "plain",
+                    label: torch.Tensor | None = None) -> torch.Tensor:
+    """The (T, 3, N·2B) distribution the position logits are trained towards, per step and axis.
+    Candidates are `coord[n, c] + (b - B)·bin` within one bin of the target `rel` (T, 3). `plain`:
+    uniform over them; `dist`: by 1/distance; `grounded`: uniform over the candidates on object and
+    target points (labels 2, 3) where any is in the window, else plain. Near a large surface (a drawer
+    front, a cabinet side) the plain window holds thousands of obstacle candidates at the target's
+    height, so the target there says little about where on the object the pose belongs. No candidate
+    in the window: the nearest one."""
+    if heatmap not in HEATMAPS:
+        raise ValueError(f"heatmap: expected one of {HEATMAPS}, got {heatmap!r}")
     a = cfg.action
-    t, _, n, nb = pos.shape
-    v = valid.float()
-    nv = v.sum().clamp(min=1)
-    shift = (torch.arange(nb, dtype=torch.float32) - a.pos_bins) * a.pos_bin_size  # (2B,)
+    t, n = rel.shape[0], coord.shape[0]
+    shift = (torch.arange(num_bins, dtype=torch.float32) - a.pos_bins) * a.pos_bin_size  # (2B,)
     cands = coord.t()[:, :, None] + shift  # (3, N, 2B)
     dist = (rel[:, :, None, None] - cands[None]).abs()  # (T, 3, N, 2B)
     near = dist <= a.pos_bin_size
-    if heatmap == "dist":  # 1 / distance inside one bin: the closest candidates dominate
+    if heatmap == "grounded":
+        if label is None:
+            raise ValueError("heatmap 'grounded' needs the point labels")
+        grounded = near & ((label == 2) | (label == 3))[None, None, :, None]
+        near = torch.where(grounded.flatten(2).any(-1)[..., None, None], grounded, near)
+    if heatmap == "dist":  # the closest candidates dominate
         target = (near.float() / dist.clamp(min=1e-4)).reshape(t, 3, -1)
-    else:  # plain: uniform over the candidates within one bin
+    else:
         target = near.float().reshape(t, 3, -1)
     empty = target.sum(-1) == 0
-    if empty.any():  # no candidate within one bin: the nearest one
+    if empty.any():
         nearest = dist.reshape(t, 3, -1).argmin(-1)
-        target = torch.where(empty[..., None], F.one_hot(nearest, n * nb).float(), target)
-    target = target / target.sum(-1, keepdim=True)
+        target = torch.where(empty[..., None], F.one_hot(nearest, n * num_bins).float(), target)
+    return target / target.sum(-1, keepdim=True)
+
+
+def losses(outputs, coord: torch.Tensor, rel: torch.Tensor, ebins: torch.Tensor, pose: torch.Tensor,
+           valid: torch.Tensor, cfg: LotusConfig, heatmap: str = "plain",
+           label: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    pos, rot, open_l, stop_l = outputs
+    t, _, n, nb = pos.shape
+    v = valid.float()
+    nv = v.sum().clamp(min=1)
+    target = position_target(coord, rel, nb, cfg, heatmap, label)
     logp = F.log_softmax(pos.reshape(t, 3, -1), dim=-1)
     pos_loss = (-(target * logp).sum(-1).mean(-1) * v).sum() / nv
     rot_ce = F.cross_entropy(rot.permute(0, 2, 1).reshape(t * 3, -1), ebins.reshape(-1), reduction="none").reshape(t, 3)
@@ -184,7 +208,7 @@ def step_sample(model: MotionPlannerPTV3CA, text: LearnedText, cache, i: int, rn
     feat_t = torch.as_tensor(feat2)
     out = model.forward_dict(feat_t, torch.as_tensor(label), text(aid), ix)
     ls = losses(out, feat_t[:, :3], torch.as_tensor(rel), torch.as_tensor(euler_bins(euler, cfg.action.euler_resolution)),
-                torch.as_tensor(pose), torch.as_tensor(valid), cfg, heatmap)
+                torch.as_tensor(pose), torch.as_tensor(valid), cfg, heatmap, torch.as_tensor(label))
     return out, ls
 
 
@@ -270,8 +294,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--weight-decay", type=float, default=0.05)
     p.add_argument("--warmup", type=int, default=30, help="optimizer steps of linear warm-up")
-    p.add_argument("--heatmap", choices=("plain", "dist"), default="plain",
-                   help="position target: uniform over the candidates within one bin (plain), or 1/distance (dist)")
+    p.add_argument("--heatmap", choices=HEATMAPS, default="plain",
+                   help="position target: uniform over the candidates within one bin (plain), 1/distance (dist), or "
+                        "plain over the object and target points' candidates where any is within the bin (grounded)")
     p.add_argument("--init", type=Path, default=None,
                    help="start from an export directory of an earlier run (model.pt + policy_text.npz); the "
                         "optimizer and schedule start afresh")

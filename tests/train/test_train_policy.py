@@ -18,11 +18,35 @@ from gondola_rt.cell import load_cell  # noqa: E402
 from gondola_rt.data.build import BuildConfig, build  # noqa: E402
 from gondola_rt.policy.lotus import NEEDS  # noqa: E402
 from train.policy_data import ACTIONS, EpisodeReader, PolicyCache, build_cache, episode_dirs  # noqa: E402
-from train.train_policy import LearnedText, main, preset_config, quat_to_euler_xyz_deg, step_sample  # noqa: E402
+from train.train_policy import (LearnedText, main, position_target, preset_config, quat_to_euler_xyz_deg,  # noqa: E402
+                                step_sample)
 
 ROOT = Path(__file__).resolve().parents[2]
 SHIPPED = ROOT / "models" / "lotus-nano"
 VARIATIONS = ("put_cube_in_bowl+0", "push_button+0")  # grasp, move to a location, release; push down
+
+
+def test_grounded_heatmap_keeps_the_object_candidates_and_falls_back_to_plain():
+    cfg = preset_config("nano")
+    nb = 2 * cfg.action.pos_bins
+    # a wall of obstacle points at the target height, one handle point 5 mm below it, one far away
+    coord = torch.tensor([[0.0, 0.0, 0.05]] * 8 + [[0.1, 0.0, 0.045], [0.3, 0.3, 0.4]])
+    label = torch.tensor([0] * 8 + [2, 2])
+    rel = torch.tensor([[0.1, 0.0, 0.05]])  # one step: x at the handle, z at the wall's height
+    plain = position_target(coord, rel, nb, cfg, "plain").reshape(1, 3, 10, nb)
+    grounded = position_target(coord, rel, nb, cfg, "grounded", label).reshape(1, 3, 10, nb)
+    for t in (plain, grounded):
+        torch.testing.assert_close(t.sum((-1, -2)), torch.ones(1, 3))
+    assert float(plain[0, 2, :8].sum()) > 0.8  # the wall holds most of the plain target in z
+    assert float(grounded[0, 2, :8].sum()) == 0 and float(grounded[0, 2, 8].sum()) == pytest.approx(1)
+    # per axis: where no object or target candidate is within the bin (x = -0.2 m is 25 cm from
+    # the nearest labelled point, past the 15 bins), grounded is plain; y and z stay grounded
+    far = torch.tensor([[-0.2, 0.0, 0.05]])
+    g, pl = position_target(coord, far, nb, cfg, "grounded", label), position_target(coord, far, nb, cfg, "plain")
+    torch.testing.assert_close(g[:, 0], pl[:, 0])
+    assert float(pl[0, 0].sum()) == pytest.approx(1) and not torch.equal(g[:, 2], pl[:, 2])
+    with pytest.raises(ValueError, match="labels"):
+        position_target(coord, rel, nb, cfg, "grounded")
 
 
 @pytest.fixture(scope="module")
