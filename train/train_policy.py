@@ -182,7 +182,7 @@ def losses(outputs, coord: torch.Tensor, rel: torch.Tensor, ebins: torch.Tensor,
            valid: torch.Tensor, cfg: LotusConfig, heatmap: str = "plain",
            label: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     pos, rot, open_l, stop_l = outputs
-    t, _, n, nb = pos.shape
+    t, _, _, nb = pos.shape
     v = valid.float()
     nv = v.sum().clamp(min=1)
     target = position_target(coord, rel, nb, cfg, heatmap, label)
