@@ -395,14 +395,15 @@ class LotusPolicy:
         dec = decode(outputs, coord, inp.centroid, inp.table_height, self.spec)
         if self.floor is not None:
             dec["poses"][:, 2] = np.maximum(dec["poses"][:, 2], self.floor)
+        poses = dec["poses"]
         if self.reached is not None and self._last_pose is not None:
-            dec["poses"] = dec["poses"][self._first_move(dec["poses"]):]
+            poses = poses[self._first_move(poses):]
         t4 = time.perf_counter()
-        self.last_decoded = dec | {"orders": np.asarray(orders)}
+        self.last_decoded = dec | {"orders": np.asarray(orders)}  # every decoded step, before `reached`
         self.last_timings_ms = {"prepare": (t1 - t0) * 1e3, "indices": (t2 - t1) * 1e3, "graph": (t3 - t2) * 1e3,
                                 "decode": (t4 - t3) * 1e3, "total": (t4 - t0) * 1e3}
-        self._last_poses = dec["poses"]
-        return KeyPoses(dec["poses"])
+        self._last_poses = poses
+        return KeyPoses(poses)
 
 
 __all__ = ["LotusPolicy", "PolicyBundle", "PolicyBundleError", "PolicyInput", "PolicySpec", "decode",
