@@ -24,6 +24,12 @@ Euler z target moves by the same angle, drawn in steps of the Euler resolution s
 bin). A translation is a no-op for this network: the input is centred (`xyz - centroid`) and
 the decoding adds the centroid back; only `z - table` would change, and the table is fixed.
 
+**Input frame** (`--frame`): `base` trains on the cloud in the base's axes (3D-LOTUS++'s);
+`bearing` turns every sample, inputs and targets, so that its object lies straight ahead of the
+base (`gondola_rt.policy.lotus.bearing_turn_deg`, the runtime's own turn), before the random
+rotation. The choice is stored in the config and the bundle's manifest, and the runtime turns the
+same way.
+
 Every step draws the four serialisation orders per stage as the original's randperms do. One cloud
 per forward (the graph's contract), `--accum` clouds per optimizer step. Validation after every
 epoch decodes with the runtime's decoding: first-pose position error, rotation error (geodesic,
@@ -43,6 +49,7 @@ if str(_ROOT) not in sys.path:
     sys.path.insert(0, str(_ROOT))
 
 import argparse  # noqa: E402
+import dataclasses  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
 import random  # noqa: E402
@@ -55,11 +62,17 @@ from torch.nn import functional as F  # noqa: E402
 
 from export.lotus.config import ActionConfig, LotusConfig, PTv3Config  # noqa: E402
 from export.lotus.model import MotionPlannerPTV3CA, index_names  # noqa: E402
+from gondola_rt.policy.lotus import turn_poses_back  # noqa: E402
 
 PRESETS = ("nano", "tiny")
 
 
-def preset_config(name: str) -> LotusConfig:
+def preset_config(name: str, frame: str = "base") -> LotusConfig:
+    cfg = _preset(name)
+    return dataclasses.replace(cfg, action=dataclasses.replace(cfg.action, frame=frame)).validate()
+
+
+def _preset(name: str) -> LotusConfig:
     if name == "nano":
         p = PTv3Config(enc_channels=(32, 48, 64, 96, 128), enc_num_head=(2, 2, 4, 4, 8),
                        enc_patch_size=(128, 128, 128, 128, 128), dec_channels=(64, 48, 64, 96),
@@ -116,14 +129,15 @@ def euler_bins(euler_deg: np.ndarray, resolution: int) -> np.ndarray:
 
 
 def augment(feat: np.ndarray, pose: np.ndarray, centroid: np.ndarray, rot_deg: float, resolution: int,
-            rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(feat', target xyz relative to the centroid (T,3), Euler degrees (T,3)) with a random z rotation."""
+            rng: np.random.Generator, turn: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(feat', target xyz relative to the centroid (T,3), Euler degrees (T,3)) turned about z by
+    `turn` (the input frame's turn, degrees) plus a random rotation within ±`rot_deg`."""
     rel = pose[:, :3].astype(np.float64) - centroid.astype(np.float64)
     euler = quat_to_euler_xyz_deg(pose[:, 3:7])
-    if rot_deg <= 0:
+    steps = int(rot_deg // resolution) if rot_deg > 0 else 0
+    theta = turn + float(rng.integers(-steps, steps + 1) * resolution) if steps else float(turn)
+    if theta == 0.0:
         return feat, rel.astype(np.float32), euler
-    steps = int(rot_deg // resolution)
-    theta = float(rng.integers(-steps, steps + 1) * resolution)
     c, s = math.cos(math.radians(theta)), math.sin(math.radians(theta))
     rz = np.array([[c, -s], [s, c]], np.float64)
     f = feat.copy()
@@ -198,10 +212,12 @@ def losses(outputs, coord: torch.Tensor, rel: torch.Tensor, ebins: torch.Tensor,
 
 def step_sample(model: MotionPlannerPTV3CA, text: LearnedText, cache, i: int, rng: np.random.Generator,
                 rot_deg: float, orders=None, heatmap: str = "plain"):
-    """Forward and losses of cache sample i (augmented with `rng` when rot_deg > 0)."""
+    """Forward and losses of cache sample i, in the config's input frame (augmented with `rng` when
+    rot_deg > 0). Also returns the frame's turn (degrees) and the network's input coordinates."""
     cfg = model.config
     feat, label, aid, pose, valid, centroid, _ = cache.sample(i)
-    feat2, rel, euler = augment(feat, pose, centroid, rot_deg, cfg.action.euler_resolution, rng)
+    turn = frame_turn(cfg, feat, label, centroid)
+    feat2, rel, euler = augment(feat, pose, centroid, rot_deg, cfg.action.euler_resolution, rng, turn)
     if orders is None:
         orders = rng.integers(0, 4, cfg.ptv3.num_stages).tolist()
     ix = indices_for(feat2[:, :3], cfg, orders)
@@ -209,7 +225,16 @@ def step_sample(model: MotionPlannerPTV3CA, text: LearnedText, cache, i: int, rn
     out = model.forward_dict(feat_t, torch.as_tensor(label), text(aid), ix)
     ls = losses(out, feat_t[:, :3], torch.as_tensor(rel), torch.as_tensor(euler_bins(euler, cfg.action.euler_resolution)),
                 torch.as_tensor(pose), torch.as_tensor(valid), cfg, heatmap, torch.as_tensor(label))
-    return out, ls
+    return out, ls, turn, feat2[:, :3]
+
+
+def frame_turn(cfg: LotusConfig, feat: np.ndarray, label: np.ndarray, centroid: np.ndarray) -> float:
+    """The runtime's turn into the config's input frame (gondola_rt.policy.lotus.FRAMES)."""
+    if cfg.action.frame == "base":
+        return 0.0
+    from gondola_rt.policy.lotus import bearing_turn_deg
+
+    return bearing_turn_deg(feat, label, centroid)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -231,9 +256,11 @@ def validate(model: MotionPlannerPTV3CA, text: LearnedText, cache, seed: int = 0
     for i in range(len(cache)):
         feat, label, aid, pose, valid, centroid, table = cache.sample(i)
         orders = rng.integers(0, 4, model.num_stages).tolist()
-        out, ls = step_sample(model, text, cache, i, rng, 0.0, orders, heatmap)
+        out, ls, turn, coord = step_sample(model, text, cache, i, rng, 0.0, orders, heatmap)
         loss.append(float(ls["loss"]))
-        dec = decode(out, feat[:, :3], centroid, table, model.config)["poses"]
+        dec = decode(out, coord, centroid, table, model.config)["poses"]
+        if turn:
+            turn_poses_back(dec, centroid, turn)
         v = valid.astype(bool)
         e = np.linalg.norm(dec[:, :3] - pose[:, :3], axis=1)
         r = quat_angle_deg(dec[:, 3:7].astype(np.float64), pose[:, 3:7].astype(np.float64))
@@ -301,6 +328,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="start from an export directory of an earlier run (model.pt + policy_text.npz); the "
                         "optimizer and schedule start afresh")
     p.add_argument("--rot-deg", type=float, default=20.0, help="random z rotation range (± degrees; 0 = off)")
+    p.add_argument("--frame", choices=("base", "bearing"), default="base",
+                   help="the cloud's input frame: the base's axes (base, 3D-LOTUS++'s) or turned so the action's "
+                        "grounded points lie straight ahead of the base (bearing); stored in the config")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--max-minutes", type=float, default=None, help="stop (and checkpoint) after this much training time")
@@ -335,7 +365,7 @@ def main(argv: list[str] | None = None) -> int:
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
-    cfg = preset_config(args.preset)
+    cfg = preset_config(args.preset, args.frame)
     model = MotionPlannerPTV3CA(cfg)
     text = LearnedText(train.actions, args.text_tokens, cfg.action.txt_ft_size, args.seed)
     params = list(model.parameters()) + list(text.parameters())
@@ -381,7 +411,7 @@ def main(argv: list[str] | None = None) -> int:
             while k < args.accum and pos < n_train:
                 i = int(order[pos])
                 rng = np.random.default_rng([args.seed, epoch, pos])
-                _, ls = step_sample(model, text, train, i, rng, args.rot_deg, heatmap=args.heatmap)
+                ls = step_sample(model, text, train, i, rng, args.rot_deg, heatmap=args.heatmap)[1]
                 (ls["loss"] / args.accum).backward()
                 for key in parts:
                     parts[key] += ls[key].item()

@@ -92,6 +92,7 @@ class ActionConfig:
     pos_bin_size: float = 0.01
     best_disc_pos: str = "max"
     euler_resolution: int = 5  # ActionHead's default; not a config key of the released runs
+    frame: str = "base"  # the frame the cloud is turned into (gondola_rt.policy.lotus.FRAMES); not a key of the released runs
 
 
 @dataclass(frozen=True)
@@ -145,6 +146,8 @@ class LotusConfig:
                     raise ConfigError(f"MODEL.ptv3_config.{key}_channels {c} is not divisible by {key}_num_head {h}")
         if p.ctx_channels != a.context_channels:
             raise ConfigError(f"ctx_channels {p.ctx_channels} != MODEL.action_config.context_channels {a.context_channels}")
+        if a.frame not in ("base", "bearing"):
+            raise ConfigError(f"MODEL.action_config.frame = {a.frame!r}: expected 'base' or 'bearing'")
         if a.dim_actions != 7 or 360 % a.euler_resolution:
             raise ConfigError(f"MODEL.action_config.dim_actions = {a.dim_actions} / euler_resolution "
                               f"{a.euler_resolution}: expected 7 and a divisor of 360")

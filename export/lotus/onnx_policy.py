@@ -328,6 +328,7 @@ def policy_section(model: MotionPlannerPTV3CA, text, text_file: Path, source: di
         "pos_bin_size": cfg.action.pos_bin_size,
         "euler_resolution": cfg.action.euler_resolution,
         "max_traj_len": cfg.action.max_traj_len,
+        "frame": cfg.action.frame,
         "text": {"file": text_file.name, "sha256": sha256_file(text_file), "encoder": text.encoder,
                  "dim": int(text.embeds.shape[1]), "actions": list(text.actions)},
         "parity": parity_file,

@@ -43,6 +43,50 @@ NEEDS: dict[str, tuple[int, ...]] = {
     "move grasped object": (Label.LOCATION,),
 }
 LABEL_NAMES = {Label.OBJECT: "object (label 2)", Label.LOCATION: "target location (label 3)"}
+# The frame the network sees the centred cloud in. `base`: the robot base's axes (3D-LOTUS++'s).
+# `bearing`: turned about the vertical so that the action's grounded points lie straight ahead of
+# the base (`bearing_turn_deg`); the poses are turned back. The cell's objects face the base, so in
+# that frame a drawer's or a handle's yaw barely varies, and the network need not read it off the
+# shape of a cabinet seen from any bearing.
+FRAMES = ("base", "bearing")
+
+
+def bearing_turn_deg(feat: NDArray, label: NDArray, centroid: NDArray) -> float:
+    """The turn (degrees, about the vertical through the centroid) that brings the action's grounded
+    points straight ahead of the base: minus the base-frame bearing of the object points' mean
+    (label 2), else the target location's (label 3), else the whole cloud's. `feat[:, :3]` is
+    `xyz - centroid` (`policy_input`)."""
+    label = np.asarray(label).reshape(-1)
+    for lab in (Label.OBJECT, Label.LOCATION):
+        sel = label == lab
+        if sel.any():
+            break
+    else:
+        sel = np.ones(len(label), bool)
+    xy = np.asarray(feat, np.float64)[sel, :2].mean(axis=0) + np.asarray(centroid, np.float64)[:2]
+    return -math.degrees(math.atan2(xy[1], xy[0]))
+
+
+def turn_feat(feat: NDArray[np.float32], deg: float) -> NDArray[np.float32]:
+    """The centred cloud `feat` turned by `deg` degrees about the vertical (a copy; z and the height
+    feature unchanged)."""
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    out = np.array(feat, np.float32, copy=True)
+    x, y = np.asarray(feat[:, 0], np.float64), np.asarray(feat[:, 1], np.float64)
+    out[:, 0], out[:, 1] = c * x - s * y, s * x + c * y
+    return out
+
+
+def turn_poses_back(poses: NDArray[np.float32], centroid: NDArray, deg: float) -> NDArray[np.float32]:
+    """Decoded (T, 9) poses of a cloud turned by `deg` about the vertical through `centroid`, in the
+    unturned frame (in place, returned)."""
+    c, s = math.cos(math.radians(-deg)), math.sin(math.radians(-deg))
+    dx = poses[:, 0].astype(np.float64) - centroid[0]
+    dy = poses[:, 1].astype(np.float64) - centroid[1]
+    poses[:, 0] = centroid[0] + c * dx - s * dy
+    poses[:, 1] = centroid[1] + s * dx + c * dy
+    poses[:, 3:7] = quat_mul(quat_about_z(-deg), poses[:, 3:7])
+    return poses
 
 
 class PolicyBundleError(PolicyError, BundleError):
@@ -63,6 +107,7 @@ class PolicySpec:
     pos_bin_size: float
     euler_resolution: int
     max_traj_len: int
+    frame: str = "base"  # the frame the network sees the cloud in (FRAMES)
 
     @classmethod
     def from_manifest(cls, d: Mapping[str, Any], where: str) -> "PolicySpec":
@@ -71,7 +116,7 @@ class PolicySpec:
                        grid_size=float(d["grid_size"]), stem_kernel=int(d["stem_kernel"]), kernel=int(d["kernel"]),
                        max_points=int(d["max_points"]), pos_bins=int(d["pos_bins"]),
                        pos_bin_size=float(d["pos_bin_size"]), euler_resolution=int(d["euler_resolution"]),
-                       max_traj_len=int(d["max_traj_len"]))
+                       max_traj_len=int(d["max_traj_len"]), frame=str(d.get("frame", "base")))
         except KeyError as e:
             raise PolicyBundleError(f"{where}: policy.{e.args[0]}: missing") from None
         except (TypeError, ValueError) as e:
@@ -79,6 +124,8 @@ class PolicySpec:
         if len(spec.patch_size) != spec.num_stages:
             raise PolicyBundleError(f"{where}: policy.patch_size has {len(spec.patch_size)} entries for "
                                     f"{spec.num_stages} stages")
+        if spec.frame not in FRAMES:
+            raise PolicyBundleError(f"{where}: policy.frame: expected one of {list(FRAMES)}, got {spec.frame!r}")
         if list(d.get("orders", ORDER_NAMES)) != list(ORDER_NAMES):
             raise PolicyBundleError(f"{where}: policy.orders must be {list(ORDER_NAMES)}, got {d.get('orders')}")
         return spec
@@ -253,6 +300,41 @@ def policy_input(cloud: Any, *, max_points: int, seed: int = 0, table_height: fl
 
 
 REACHED_M = 0.02  # LotusPolicy's `reached`: two 1 cm position bins, the spread of one pose between calls
+VIEW_AGREE_DEG = 45.0  # a view's rotation further than this from the unturned view's is left out of the mean
+
+
+def quat_about_z(deg: float) -> NDArray[np.float64]:
+    """The rotation by `deg` degrees about +z as a quaternion xyzw."""
+    half = math.radians(deg) / 2
+    return np.array([0.0, 0.0, math.sin(half), math.cos(half)])
+
+
+def quat_mul(a: NDArray, b: NDArray) -> NDArray[np.float64]:
+    """Hamilton product a·b of quaternions xyzw, broadcast over leading axes."""
+    ax, ay, az, aw = np.moveaxis(np.asarray(a, np.float64), -1, 0)
+    bx, by, bz, bw = np.moveaxis(np.asarray(b, np.float64), -1, 0)
+    return np.stack([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz], axis=-1)
+
+
+def merge_views(views: Sequence[NDArray[np.float32]], reference: int) -> NDArray[np.float32]:
+    """One (T, 9) pose array from the same prediction made in several views (poses already in the
+    base frame): the per-axis median position, the normalised mean of the quaternions that lie
+    within `VIEW_AGREE_DEG` of the `reference` view's (signs aligned to it, so q and -q agree), and
+    the mean open and stop probabilities. A view that flipped to another rotation mode (a cube's
+    90° symmetry) would drag a plain mean between modes, hence the agreement filter."""
+    stack = np.stack([np.asarray(v, np.float64) for v in views])  # (V, T, 9)
+    out = np.empty(stack.shape[1:], np.float64)
+    out[:, :3] = np.median(stack[:, :, :3], axis=0)
+    q = stack[:, :, 3:7]
+    ref = q[reference]
+    dots = np.einsum("vtc,tc->vt", q, ref)
+    q = q * np.where(dots < 0, -1.0, 1.0)[..., None]
+    agree = 2 * np.degrees(np.arccos(np.clip(np.abs(dots), 0.0, 1.0))) <= VIEW_AGREE_DEG
+    mean = (q * agree[..., None]).sum(axis=0)  # the reference view always agrees with itself
+    out[:, 3:7] = mean / np.linalg.norm(mean, axis=1, keepdims=True)
+    out[:, 7:] = stack[:, :, 7:].mean(axis=0)
+    return out.astype(np.float32)
 
 
 class LotusPolicy:
@@ -266,17 +348,25 @@ class LotusPolicy:
     distance (metres) of the last executed pose, with the same gripper state and no stop, are
     dropped (at least one pose is kept). The network is stateless: standing at a primitive's first
     pose it predicts that pose again, and at AC=1 the loop would execute that null move on every
-    call. Two position bins by default; None keeps every pose."""
+    call. Two position bins by default; None keeps every pose. `views`: turns (degrees) of the
+    cloud about the vertical through its centroid, each one network run; every view's poses are
+    turned back and merged (`merge_views`). The training augments with such turns, so each view is
+    an equally valid question, and their median and mean cancel part of the per-run error of the
+    Euler bins and the heatmap argmax. One view (0) is the original's single run."""
 
     def __init__(self, bundle: str | Path, *, table_height: float = 0.0, seed: int = 0,
                  orders: Sequence[int] | None = None, strict_grounding: bool = True, num_threads: int | None = None,
                  providers: Sequence[str] | None = None, fallback: GeometricPolicy | None = None,
-                 floor: float | None = None, reached: float | None = REACHED_M) -> None:
+                 floor: float | None = None, reached: float | None = REACHED_M,
+                 views: Sequence[float] = (0.0,)) -> None:
         import onnxruntime as ort
 
         if reached is not None and not (math.isfinite(reached) and reached > 0):
             raise PolicyError(f"reached: expected a positive distance in metres or None, got {reached}")
         self.reached = None if reached is None else float(reached)
+        self.views = tuple(float(v) for v in views)
+        if not self.views or not all(math.isfinite(v) and abs(v) <= 180 for v in self.views):
+            raise PolicyError(f"views: expected one or more turns in degrees within ±180, got {list(views)}")
 
         self.floor: np.float32 | None = None
         if floor is not None:
@@ -372,8 +462,6 @@ class LotusPolicy:
         if text is None:
             raise PolicyError(f"unknown action {action!r} for the learned policy (known: {', '.join(self.actions)})")
         self._from_fallback = False
-        from gondola_rt import _core
-
         t0 = time.perf_counter()
         inp = self.prepare(cloud)
         if self.strict_grounding:
@@ -382,29 +470,55 @@ class LotusPolicy:
                     counts = {int(k): int(v) for k, v in zip(*np.unique(inp.label, return_counts=True))}
                     raise GroundingError(f"{action!r} needs {LABEL_NAMES[lab]} points but the cloud has none "
                                          f"(label counts {counts})")
-        orders = self.orders if self.orders is not None else self._rng.integers(0, 4, self.spec.num_stages).tolist()
         t1 = time.perf_counter()
-        coord = np.ascontiguousarray(inp.feat[:, :3])
-        idx = _core.ptv3_indices(coord, orders, list(self.spec.patch_size), grid_size=self.spec.grid_size,
-                                 stem_kernel=self.spec.stem_kernel, kernel=self.spec.kernel)
-        t2 = time.perf_counter()
-        feeds = {"feat": inp.feat, "label": inp.label, "txt_embeds": text}
-        feeds.update({k: idx[k] for k in self.spec.index_names()})
-        outputs = self.session.run(list(OUTPUT_NAMES), feeds)
+        spent = {"indices": 0.0, "graph": 0.0}
+        base = bearing_turn_deg(inp.feat, inp.label, inp.centroid) if self.spec.frame == "bearing" else 0.0
+        decoded = [self._run_view(inp, text, base + turn, spent) for turn in self.views]
         t3 = time.perf_counter()
-        dec = decode(outputs, coord, inp.centroid, inp.table_height, self.spec)
+        ref = min(range(len(self.views)), key=lambda i: abs(self.views[i]))
+        dec = dict(decoded[ref])
+        if len(decoded) > 1:
+            dec["poses"] = merge_views([d["poses"] for d in decoded], ref)
+            dec["view_poses"] = np.stack([d["poses"] for d in decoded])
         if self.floor is not None:
             dec["poses"][:, 2] = np.maximum(dec["poses"][:, 2], self.floor)
         poses = dec["poses"]
         if self.reached is not None and self._last_pose is not None:
             poses = poses[self._first_move(poses):]
         t4 = time.perf_counter()
-        self.last_decoded = dec | {"orders": np.asarray(orders)}  # every decoded step, before `reached`
-        self.last_timings_ms = {"prepare": (t1 - t0) * 1e3, "indices": (t2 - t1) * 1e3, "graph": (t3 - t2) * 1e3,
-                                "decode": (t4 - t3) * 1e3, "total": (t4 - t0) * 1e3}
+        self.last_decoded = dec  # every decoded step, before `reached`
+        self.last_timings_ms = {"prepare": (t1 - t0) * 1e3, "indices": spent["indices"] * 1e3,
+                                "graph": spent["graph"] * 1e3,
+                                "decode": (t4 - t3 + t3 - t1 - spent["indices"] - spent["graph"]) * 1e3,
+                                "total": (t4 - t0) * 1e3}
         self._last_poses = poses
         return KeyPoses(poses)
 
 
+    def _run_view(self, inp: PolicyInput, text: NDArray, turn: float, spent: dict[str, float]) -> dict[str, NDArray]:
+        """One network run on the cloud turned by `turn` degrees about the vertical through its
+        centroid; the decoded poses are turned back into the base frame. Adds the index and graph
+        seconds to `spent`."""
+        from gondola_rt import _core
+
+        orders = self.orders if self.orders is not None else self._rng.integers(0, 4, self.spec.num_stages).tolist()
+        feat = turn_feat(inp.feat, turn) if turn else inp.feat
+        t0 = time.perf_counter()
+        coord = np.ascontiguousarray(feat[:, :3])
+        idx = _core.ptv3_indices(coord, orders, list(self.spec.patch_size), grid_size=self.spec.grid_size,
+                                 stem_kernel=self.spec.stem_kernel, kernel=self.spec.kernel)
+        t1 = time.perf_counter()
+        feeds = {"feat": feat, "label": inp.label, "txt_embeds": text}
+        feeds.update({k: idx[k] for k in self.spec.index_names()})
+        outputs = self.session.run(list(OUTPUT_NAMES), feeds)
+        spent["indices"] += t1 - t0
+        spent["graph"] += time.perf_counter() - t1
+        dec = decode(outputs, coord, inp.centroid, inp.table_height, self.spec) | {"orders": np.asarray(orders)}
+        if turn:
+            turn_poses_back(dec["poses"], inp.centroid, turn)
+        return dec
+
+
 __all__ = ["LotusPolicy", "PolicyBundle", "PolicyBundleError", "PolicyInput", "PolicySpec", "decode",
-           "euler_xyz_to_quat", "policy_input"]
+           "FRAMES", "bearing_turn_deg", "euler_xyz_to_quat", "merge_views", "policy_input", "quat_about_z",
+           "quat_mul", "turn_feat", "turn_poses_back"]

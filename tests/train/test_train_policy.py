@@ -152,6 +152,33 @@ def test_run_resumes_exports_and_runs_in_the_runtime(cache, dataset, tmp_path):
     assert np.allclose(np.linalg.norm(poses[:, 3:7], axis=1), 1, atol=1e-5)
 
 
+def test_bearing_frame_turns_inputs_and_targets_and_reaches_the_bundle(cache, tmp_path):
+    from export.lotus.export_policy import export_policy_into
+    from gondola_rt.policy.lotus import LotusPolicy, bearing_turn_deg, turn_feat
+    from train.train_policy import augment
+
+    c = PolicyCache(cache)
+    feat, label, _, pose, _, centroid, _ = c.sample(0)
+    turn = bearing_turn_deg(feat, label, centroid)
+    assert abs(turn) > 1.0  # the cube is off the base's x axis
+    f2, rel, euler = augment(feat, pose, centroid, 0.0, 5, np.random.default_rng(0), turn)
+    np.testing.assert_allclose(f2, turn_feat(feat, turn), atol=1e-6)
+    want = quat_to_euler_xyz_deg(pose[:, 3:7])[:, 2] + turn
+    np.testing.assert_allclose((euler[:, 2] - want + 180) % 360 - 180, 0, atol=1e-6)
+    r = np.linalg.norm(pose[:, :2] - centroid[:2], axis=1)
+    np.testing.assert_allclose(np.linalg.norm(rel[:, :2], axis=1), r, atol=1e-6)  # turned, not moved
+    # --frame bearing is stored in the config and the exported bundle, where the runtime reads it
+    work = tmp_path / "run"
+    assert main(["--train", str(cache), "--val", str(cache), "--out", str(work), "--preset", "tiny", "--epochs", "1",
+                 "--accum", "2", "--text-tokens", "2", "--no-progress", "--max-steps", "1", "--frame", "bearing"]) == 0
+    exp = work / "export"
+    assert "frame: bearing" in (exp / "config.yaml").read_text()
+    bundle = tmp_path / "bundle"
+    export_policy_into(bundle, exp / "model.pt", config=exp / "config.yaml", text_table=exp / "policy_text.npz",
+                       quant="fp32", parity=False, log=lambda s: None)
+    assert LotusPolicy(bundle).spec.frame == "bearing"
+
+
 def _fused_cloud(dataset: Path, keystep: int = 0):
     reader = EpisodeReader("gembench4")
     ep = episode_dirs(dataset, ["put_cube_in_bowl+0"])[0]  # keystep 0: grasp the cube
