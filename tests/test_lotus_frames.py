@@ -141,3 +141,36 @@ def test_an_unknown_frame_in_the_manifest_is_refused(bundle, tmp_path):  # noqa:
     (bad / "manifest.json").write_text(json.dumps(m))
     with pytest.raises(PolicyBundleError, match="policy.frame: expected one of"):
         LotusPolicy(bad)
+
+
+def test_the_manifest_views_are_the_default_and_an_argument_overrides_them(bundle, tmp_path):  # noqa: F811
+    path, _ = bundle
+    out = tmp_path / "views"
+    shutil.copytree(path, out)
+    m = json.loads((out / "manifest.json").read_text())
+    m["policy"]["views"] = [-20, 0, 20]
+    (out / "manifest.json").write_text(json.dumps(m))
+    assert LotusPolicy(path).views == (0.0,)  # no field: the single unturned run
+    assert LotusPolicy(out).views == (-20.0, 0.0, 20.0)
+    assert LotusPolicy(out, views=[0]).views == (0.0,)
+    for bad, why in (([], "none"), ([0, 400], "within ±180"), ([10, 10], "each turn once"), (["a"], "policy")):
+        m["policy"]["views"] = bad
+        (out / "manifest.json").write_text(json.dumps(m))
+        with pytest.raises(PolicyBundleError, match=why):
+            LotusPolicy(out)
+
+
+def test_export_stores_the_views(tmp_path):
+    from export.lotus.export_policy import main
+    from export.lotus.tiny import write_policy_checkpoint, write_tiny_clip
+
+    ckpt = write_policy_checkpoint(tmp_path / "ckpt", "tiny", seed=1)
+    clip = write_tiny_clip(tmp_path / "clip", 32, seed=1)
+    common = ["--policy", str(ckpt), "--policy-config", str(tmp_path / "ckpt" / "config.yaml"), "--clip", str(clip),
+              "--skip-parity"]
+    assert main(common + ["--out", str(tmp_path / "b"), "--views=-10,0,10"]) == 0  # "=": the value starts with "-"
+    assert json.loads((tmp_path / "b" / "manifest.json").read_text())["policy"]["views"] == [-10.0, 0.0, 10.0]
+    assert LotusPolicy(tmp_path / "b").views == (-10.0, 0.0, 10.0)
+    assert main(common + ["--out", str(tmp_path / "c"), "--views", "ten"]) == 2
+    assert main(common + ["--out", str(tmp_path / "d"), "--views", "0,0"]) == 1
+    assert not (tmp_path / "d" / "manifest.json").exists()

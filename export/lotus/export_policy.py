@@ -78,11 +78,18 @@ def merge_manifest(bundle: Path, graph_entry: dict, section: dict, quant: str) -
 
 def export_policy_into(bundle: str | Path, checkpoint: str | Path, *, config: str | Path | None = None,
                        clip: str | Path | None = None, text_table: str | Path | None = None, quant: str = "fp32",
-                       actions: Sequence[str] | None = None,
+                       actions: Sequence[str] | None = None, views: Sequence[float] | None = None,
                        parity: bool = True, opset: int = 18, threads: int | None = 1,
                        log: Callable[[str], None] = print):
-    """Write the policy graph, its text embeddings and parity report into `bundle`, update the manifest."""
+    """Write the policy graph, its text embeddings and parity report into `bundle`, update the manifest.
+    `views`: the turns (degrees) the runtime runs the policy in by default (manifest `policy.views`;
+    None: one unturned view)."""
     import torch
+
+    from gondola_rt.policy.lotus import views_problem
+
+    if views is not None and views_problem(list(views)):
+        raise ValueError(f"views: {views_problem(list(views))}")
 
     from export.lotus.onnx_policy import export_policy
     from export.lotus.clip_text import DEFAULT_ACTIONS, load_clip_text, load_text_table, text_embeddings
@@ -109,6 +116,8 @@ def export_policy_into(bundle: str | Path, checkpoint: str | Path, *, config: st
                                 log=log)
     finally:
         torch.set_num_threads(threads_before)
+    if views is not None:
+        res.policy_section["views"] = [float(v) for v in views]
     merge_manifest(bundle, res.graph_entry, res.policy_section, quant)
     log(f"policy ({quant}) written into {bundle}: {', '.join(f.name for f in res.files)}")
     return res
@@ -170,6 +179,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, type=Path, help="bundle directory (created, or extended)")
     p.add_argument("--quant", choices=("fp32", "int8"), default="fp32")
     p.add_argument("--actions", default=None, help="comma-separated action vocabulary (default: 3D-LOTUS++'s 8)")
+    p.add_argument("--views", default=None, metavar="DEG,...",
+                   help="the turns about the vertical (degrees) the runtime runs the policy in and merges, stored in "
+                        "the manifest; write --views=-20,-10,0,10,20 (with =, as the value starts with -) "
+                        "(default: one unturned view, 3D-LOTUS++'s single run)")
     p.add_argument("--skip-parity", action="store_true")
     p.add_argument("--opset", type=int, default=18)
     p.add_argument("--threads", type=int, default=1)
@@ -180,9 +193,14 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     actions = [a.strip() for a in args.actions.split(",") if a.strip()] if args.actions else None
     try:
+        views = [float(v) for v in args.views.split(",")] if args.views else None
+    except ValueError:
+        print(f"error: --views {args.views!r}: expected comma-separated degrees, e.g. --views=-20,-10,0,10,20", file=sys.stderr)
+        return 2
+    try:
         export_policy_into(args.out, args.policy, config=args.policy_config, clip=args.clip, text_table=args.text,
                            quant=args.quant,
-                           actions=actions, parity=not args.skip_parity, opset=args.opset, threads=args.threads)
+                           actions=actions, views=views, parity=not args.skip_parity, opset=args.opset, threads=args.threads)
     except Exception as e:  # noqa: BLE001 - a CLI: one line, then the status
         print(f"error: {type(e).__name__}: {e}", file=sys.stderr)
         return 1

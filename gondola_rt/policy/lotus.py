@@ -67,6 +67,18 @@ def bearing_turn_deg(feat: NDArray, label: NDArray, centroid: NDArray) -> float:
     return -math.degrees(math.atan2(xy[1], xy[0]))
 
 
+def views_problem(views: Sequence[float]) -> str | None:
+    """Why `views` (turns in degrees) is not usable, or None."""
+    v = list(views)
+    if not v:
+        return "expected one or more turns in degrees, got none"
+    if not all(isinstance(x, (int, float)) and math.isfinite(x) and abs(x) <= 180 for x in v):
+        return f"expected turns in degrees within ±180, got {v}"
+    if len(set(v)) != len(v):
+        return f"each turn once, got {v}"
+    return None
+
+
 def turn_feat(feat: NDArray[np.float32], deg: float) -> NDArray[np.float32]:
     """The centred cloud `feat` turned by `deg` degrees about the vertical (a copy; z and the height
     feature unchanged)."""
@@ -108,6 +120,7 @@ class PolicySpec:
     euler_resolution: int
     max_traj_len: int
     frame: str = "base"  # the frame the network sees the cloud in (FRAMES)
+    views: tuple[float, ...] = (0.0,)  # the turns (degrees) LotusPolicy runs by default (`check_views`)
 
     @classmethod
     def from_manifest(cls, d: Mapping[str, Any], where: str) -> "PolicySpec":
@@ -116,7 +129,8 @@ class PolicySpec:
                        grid_size=float(d["grid_size"]), stem_kernel=int(d["stem_kernel"]), kernel=int(d["kernel"]),
                        max_points=int(d["max_points"]), pos_bins=int(d["pos_bins"]),
                        pos_bin_size=float(d["pos_bin_size"]), euler_resolution=int(d["euler_resolution"]),
-                       max_traj_len=int(d["max_traj_len"]), frame=str(d.get("frame", "base")))
+                       max_traj_len=int(d["max_traj_len"]), frame=str(d.get("frame", "base")),
+                       views=tuple(float(v) for v in d.get("views", (0.0,))))
         except KeyError as e:
             raise PolicyBundleError(f"{where}: policy.{e.args[0]}: missing") from None
         except (TypeError, ValueError) as e:
@@ -126,6 +140,9 @@ class PolicySpec:
                                     f"{spec.num_stages} stages")
         if spec.frame not in FRAMES:
             raise PolicyBundleError(f"{where}: policy.frame: expected one of {list(FRAMES)}, got {spec.frame!r}")
+        why = views_problem(spec.views)
+        if why:
+            raise PolicyBundleError(f"{where}: policy.views: {why}")
         if list(d.get("orders", ORDER_NAMES)) != list(ORDER_NAMES):
             raise PolicyBundleError(f"{where}: policy.orders must be {list(ORDER_NAMES)}, got {d.get('orders')}")
         return spec
@@ -352,21 +369,23 @@ class LotusPolicy:
     cloud about the vertical through its centroid, each one network run; every view's poses are
     turned back and merged (`merge_views`). The training augments with such turns, so each view is
     an equally valid question, and their median and mean cancel part of the per-run error of the
-    Euler bins and the heatmap argmax. One view (0) is the original's single run."""
+    Euler bins and the heatmap argmax. One view (0) is the original's single run; None takes the
+    manifest's `policy.views` (one view when absent)."""
 
     def __init__(self, bundle: str | Path, *, table_height: float = 0.0, seed: int = 0,
                  orders: Sequence[int] | None = None, strict_grounding: bool = True, num_threads: int | None = None,
                  providers: Sequence[str] | None = None, fallback: GeometricPolicy | None = None,
                  floor: float | None = None, reached: float | None = REACHED_M,
-                 views: Sequence[float] = (0.0,)) -> None:
+                 views: Sequence[float] | None = None) -> None:
         import onnxruntime as ort
 
         if reached is not None and not (math.isfinite(reached) and reached > 0):
             raise PolicyError(f"reached: expected a positive distance in metres or None, got {reached}")
         self.reached = None if reached is None else float(reached)
-        self.views = tuple(float(v) for v in views)
-        if not self.views or not all(math.isfinite(v) and abs(v) <= 180 for v in self.views):
-            raise PolicyError(f"views: expected one or more turns in degrees within ±180, got {list(views)}")
+        if views is not None:
+            why = views_problem([float(v) for v in views])
+            if why:
+                raise PolicyError(f"views: {why}")
 
         self.floor: np.float32 | None = None
         if floor is not None:
@@ -376,6 +395,7 @@ class LotusPolicy:
             self.floor = f if float(f) >= floor else np.nextafter(f, np.float32(np.inf))
         self.bundle = PolicyBundle.read(bundle)
         self.spec = self.bundle.spec
+        self.views = self.spec.views if views is None else tuple(float(v) for v in views)
         self.table_height = float(table_height)
         self.seed = int(seed)
         self.strict_grounding = strict_grounding
@@ -520,5 +540,5 @@ class LotusPolicy:
 
 
 __all__ = ["LotusPolicy", "PolicyBundle", "PolicyBundleError", "PolicyInput", "PolicySpec", "decode",
-           "FRAMES", "bearing_turn_deg", "euler_xyz_to_quat", "merge_views", "policy_input", "quat_about_z",
+           "FRAMES", "bearing_turn_deg", "euler_xyz_to_quat", "merge_views", "policy_input", "views_problem", "quat_about_z",
            "quat_mul", "turn_feat", "turn_poses_back"]
