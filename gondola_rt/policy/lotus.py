@@ -4,8 +4,9 @@
 embeddings, checks their sha256 first, and implements `Policy.predict(action, cloud) -> KeyPoses`:
 the cloud's points (at most `max_points`, a seeded sample otherwise), centred with the height
 feature; the PTv3 index tensors from the Rust core (`_core.ptv3_indices`) with the serialisation
-orders drawn from a seeded generator; one ORT run; the decoding of 3D-LOTUS++'s
-`RobotPipeline.predict` (per-axis argmax, Euler bins, sigmoid, centroid, z clamp).
+orders drawn from a seeded generator; one ORT run per view (the manifest's `policy.views`, turns of
+the cloud about the vertical, merged; one unturned view is 3D-LOTUS++'s single run); the decoding of
+3D-LOTUS++'s `RobotPipeline.predict` (per-axis argmax, Euler bins, sigmoid, centroid, z clamp).
 
 `release` is not a network action in 3D-LOTUS++ (its pipeline sends the current pose with the gripper
 open): here it is the last executed pose with open = stop = 1, or, before any pose ran, the
