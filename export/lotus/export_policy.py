@@ -88,8 +88,9 @@ def export_policy_into(bundle: str | Path, checkpoint: str | Path, *, config: st
 
     from gondola_rt.policy.lotus import views_problem
 
-    if views is not None and views_problem(list(views)):
-        raise ValueError(f"views: {views_problem(list(views))}")
+    why = None if views is None else views_problem(list(views))
+    if why:
+        raise ValueError(f"views: {why}")
 
     from export.lotus.onnx_policy import export_policy
     from export.lotus.clip_text import DEFAULT_ACTIONS, load_clip_text, load_text_table, text_embeddings

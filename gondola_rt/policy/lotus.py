@@ -121,7 +121,7 @@ class PolicySpec:
     euler_resolution: int
     max_traj_len: int
     frame: str = "base"  # the frame the network sees the cloud in (FRAMES)
-    views: tuple[float, ...] = (0.0,)  # the turns (degrees) LotusPolicy runs by default (`check_views`)
+    views: tuple[float, ...] = (0.0,)  # the turns (degrees) LotusPolicy runs by default (`views_problem`)
 
     @classmethod
     def from_manifest(cls, d: Mapping[str, Any], where: str) -> "PolicySpec":
@@ -510,11 +510,10 @@ class LotusPolicy:
         self.last_decoded = dec  # every decoded step, before `reached`
         self.last_timings_ms = {"prepare": (t1 - t0) * 1e3, "indices": spent["indices"] * 1e3,
                                 "graph": spent["graph"] * 1e3,
-                                "decode": (t4 - t3 + t3 - t1 - spent["indices"] - spent["graph"]) * 1e3,
+                                "decode": (t4 - t1 - spent["indices"] - spent["graph"]) * 1e3,
                                 "total": (t4 - t0) * 1e3}
         self._last_poses = poses
         return KeyPoses(poses)
-
 
     def _run_view(self, inp: PolicyInput, text: NDArray, turn: float, spent: dict[str, float]) -> dict[str, NDArray]:
         """One network run on the cloud turned by `turn` degrees about the vertical through its
