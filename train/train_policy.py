@@ -62,7 +62,7 @@ from torch.nn import functional as F  # noqa: E402
 
 from export.lotus.config import ActionConfig, LotusConfig, PTv3Config  # noqa: E402
 from export.lotus.model import MotionPlannerPTV3CA, index_names  # noqa: E402
-from gondola_rt.policy.lotus import turn_poses_back  # noqa: E402
+from gondola_rt.policy.lotus import FRAMES, frame_turn_deg, turn_feat, turn_poses_back  # noqa: E402
 
 PRESETS = ("nano", "tiny")
 
@@ -135,14 +135,12 @@ def augment(feat: np.ndarray, pose: np.ndarray, centroid: np.ndarray, rot_deg: f
     rel = pose[:, :3].astype(np.float64) - centroid.astype(np.float64)
     euler = quat_to_euler_xyz_deg(pose[:, 3:7])
     steps = int(rot_deg // resolution) if rot_deg > 0 else 0
-    theta = turn + float(rng.integers(-steps, steps + 1) * resolution) if steps else float(turn)
+    theta = float(turn) + (float(rng.integers(-steps, steps + 1) * resolution) if steps else 0.0)
     if theta == 0.0:
         return feat, rel.astype(np.float32), euler
     c, s = math.cos(math.radians(theta)), math.sin(math.radians(theta))
-    rz = np.array([[c, -s], [s, c]], np.float64)
-    f = feat.copy()
-    f[:, :2] = (f[:, :2].astype(np.float64) @ rz.T).astype(np.float32)
-    rel[:, :2] = rel[:, :2] @ rz.T
+    f = turn_feat(feat, theta)
+    rel[:, :2] = rel[:, :2] @ np.array([[c, -s], [s, c]]).T
     euler = euler.copy()
     euler[:, 2] = (euler[:, 2] + theta + 180.0) % 360.0 - 180.0
     return f, rel.astype(np.float32), euler
@@ -216,7 +214,7 @@ def step_sample(model: MotionPlannerPTV3CA, text: LearnedText, cache, i: int, rn
     rot_deg > 0). Also returns the frame's turn (degrees) and the network's input coordinates."""
     cfg = model.config
     feat, label, aid, pose, valid, centroid, _ = cache.sample(i)
-    turn = frame_turn(cfg, feat, label, centroid)
+    turn = frame_turn_deg(cfg.action.frame, feat, label, centroid)
     feat2, rel, euler = augment(feat, pose, centroid, rot_deg, cfg.action.euler_resolution, rng, turn)
     if orders is None:
         orders = rng.integers(0, 4, cfg.ptv3.num_stages).tolist()
@@ -226,15 +224,6 @@ def step_sample(model: MotionPlannerPTV3CA, text: LearnedText, cache, i: int, rn
     ls = losses(out, feat_t[:, :3], torch.as_tensor(rel), torch.as_tensor(euler_bins(euler, cfg.action.euler_resolution)),
                 torch.as_tensor(pose), torch.as_tensor(valid), cfg, heatmap, torch.as_tensor(label))
     return out, ls, turn, feat2[:, :3]
-
-
-def frame_turn(cfg: LotusConfig, feat: np.ndarray, label: np.ndarray, centroid: np.ndarray) -> float:
-    """The runtime's turn into the config's input frame (gondola_rt.policy.lotus.FRAMES)."""
-    if cfg.action.frame == "base":
-        return 0.0
-    from gondola_rt.policy.lotus import bearing_turn_deg
-
-    return bearing_turn_deg(feat, label, centroid)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -328,7 +317,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="start from an export directory of an earlier run (model.pt + policy_text.npz); the "
                         "optimizer and schedule start afresh")
     p.add_argument("--rot-deg", type=float, default=20.0, help="random z rotation range (± degrees; 0 = off)")
-    p.add_argument("--frame", choices=("base", "bearing"), default="base",
+    p.add_argument("--frame", choices=FRAMES, default="base",
                    help="the cloud's input frame: the base's axes (base, 3D-LOTUS++'s) or turned so the action's "
                         "grounded points lie straight ahead of the base (bearing); stored in the config")
     p.add_argument("--seed", type=int, default=0)

@@ -146,8 +146,10 @@ class LotusConfig:
                     raise ConfigError(f"MODEL.ptv3_config.{key}_channels {c} is not divisible by {key}_num_head {h}")
         if p.ctx_channels != a.context_channels:
             raise ConfigError(f"ctx_channels {p.ctx_channels} != MODEL.action_config.context_channels {a.context_channels}")
-        if a.frame not in ("base", "bearing"):
-            raise ConfigError(f"MODEL.action_config.frame = {a.frame!r}: expected 'base' or 'bearing'")
+        from gondola_rt.policy.lotus import FRAMES
+
+        if a.frame not in FRAMES:
+            raise ConfigError(f"MODEL.action_config.frame = {a.frame!r}: expected one of {list(FRAMES)}")
         if a.dim_actions != 7 or 360 % a.euler_resolution:
             raise ConfigError(f"MODEL.action_config.dim_actions = {a.dim_actions} / euler_resolution "
                               f"{a.euler_resolution}: expected 7 and a divisor of 360")

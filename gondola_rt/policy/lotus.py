@@ -68,6 +68,11 @@ def bearing_turn_deg(feat: NDArray, label: NDArray, centroid: NDArray) -> float:
     return -math.degrees(math.atan2(xy[1], xy[0]))
 
 
+def frame_turn_deg(frame: str, feat: NDArray, label: NDArray, centroid: NDArray) -> float:
+    """The turn (degrees) into input frame `frame` (FRAMES) of a centred cloud; 0 for `base`."""
+    return bearing_turn_deg(feat, label, centroid) if frame == "bearing" else 0.0
+
+
 def views_problem(views: Sequence[float]) -> str | None:
     """Why `views` (turns in degrees) is not usable, or None."""
     v = list(views)
@@ -493,7 +498,7 @@ class LotusPolicy:
                                          f"(label counts {counts})")
         t1 = time.perf_counter()
         spent = {"indices": 0.0, "graph": 0.0}
-        base = bearing_turn_deg(inp.feat, inp.label, inp.centroid) if self.spec.frame == "bearing" else 0.0
+        base = frame_turn_deg(self.spec.frame, inp.feat, inp.label, inp.centroid)
         decoded = [self._run_view(inp, text, base + turn, spent) for turn in self.views]
         t3 = time.perf_counter()
         ref = min(range(len(self.views)), key=lambda i: abs(self.views[i]))
@@ -540,5 +545,5 @@ class LotusPolicy:
 
 
 __all__ = ["LotusPolicy", "PolicyBundle", "PolicyBundleError", "PolicyInput", "PolicySpec", "decode",
-           "FRAMES", "bearing_turn_deg", "euler_xyz_to_quat", "merge_views", "policy_input", "views_problem", "quat_about_z",
+           "FRAMES", "bearing_turn_deg", "euler_xyz_to_quat", "frame_turn_deg", "merge_views", "policy_input", "views_problem", "quat_about_z",
            "quat_mul", "turn_feat", "turn_poses_back"]
